@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# Creates the Python venv that holds the independent interop peers (Cyclone DDS, rosbags,
+# mcap) used by the DDS / CDR / MCAP interop tests. Idempotent: a stamp file keyed on the
+# requirement list lets repeat runs skip pip entirely.
+set -euo pipefail
+
+repo_root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+venv="$repo_root/.venv"
+
+# Exact pins where the peers' APIs matter (rosbags' fielddefs layout, Cyclone's IDL/QoS
+# API); ranges elsewhere.
+requirements=(
+  "cyclonedds==11.0.1"
+  "rosbags==0.11.9"
+  "mcap>=1.2,<2"
+  "mcap-ros2-support>=0.5,<1"
+  "numpy>=1.26,<3"
+)
+
+# Large DDS samples need socket buffers above the kernel's default cap (see STACK_NOTES).
+# Best effort: containers often forbid it.
+if [[ "$(id -u)" == "0" ]] && command -v sysctl >/dev/null 2>&1; then
+  sysctl -q -w net.core.rmem_max=67108864 net.core.wmem_max=67108864 >/dev/null 2>&1 || true
+fi
+
+if [[ ! -x "$venv/bin/python" ]]; then
+  python3 -m venv "$venv"
+fi
+
+stamp="$venv/.peers-stamp"
+want="$(printf '%s\n' "${requirements[@]}" | sha256sum | cut -d' ' -f1)"
+if [[ ! -f "$stamp" || "$(cat "$stamp")" != "$want" ]]; then
+  "$venv/bin/python" -m pip install --quiet --disable-pip-version-check "${requirements[@]}"
+  printf '%s\n' "$want" >"$stamp"
+fi
+
+echo "$venv/bin/python"
