@@ -316,6 +316,13 @@ impl<'a> PointCloud2View<'a> {
         Ok(Self { meta, data })
     }
 
+    /// A view of `data` that the caller has already validated against `meta` (transports
+    /// validate every cloud on receipt). An inconsistent pair makes iterators panic on a
+    /// bounds check, never read out of bounds.
+    pub fn trusted(meta: &'a PointCloud2, data: &'a [u8]) -> Self {
+        Self { meta, data }
+    }
+
     pub fn header(&self) -> &'a Header {
         &self.meta.header
     }

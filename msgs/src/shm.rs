@@ -60,7 +60,9 @@ pub struct ShmHeader {
     /// [`kind::CDR`] or [`kind::CLOUD`].
     pub kind: u32,
     pub _pad: u32,
-    /// Publisher-local sequence number, starting at 1.
+    /// Identifies the publisher (process and port), so subscribers can drop duplicates.
+    pub publisher_id: u64,
+    /// Publisher-local sequence number, starting at 1; a retried send repeats it.
     pub seq: u64,
     /// Wall-clock nanoseconds when the sample was handed to iceoryx2.
     pub publish_ns: i64,
@@ -98,6 +100,19 @@ impl std::fmt::Display for ShmMetaError {
 }
 
 impl std::error::Error for ShmMetaError {}
+
+impl Default for ShmHeader {
+    fn default() -> Self {
+        Self {
+            kind: kind::CDR,
+            _pad: 0,
+            publisher_id: 0,
+            seq: 0,
+            publish_ns: 0,
+            cloud: ShmCloudMeta::EMPTY,
+        }
+    }
+}
 
 const EMPTY_FIELD: ShmPointField = ShmPointField {
     name: [0; SHM_MAX_FIELD_NAME],

@@ -24,8 +24,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from cyclonedds.core import Policy, Qos, ReadCondition, SampleState, ViewState, InstanceState
-from cyclonedds.core import WaitSet
+from cyclonedds.core import InstanceState, Policy, Qos, ReadCondition, SampleState, ViewState, WaitSet
 from cyclonedds.domain import Domain, DomainParticipant
 from cyclonedds.idl import IdlStruct
 from cyclonedds.idl import types

@@ -1,0 +1,548 @@
+//! iceoryx2 transport: zero-copy shared memory between processes on one host.
+//!
+//! Each topic is an iceoryx2 publish-subscribe service of `[u8]` slices with a
+//! [`ShmHeader`] user header, plus an event service that wakes subscribers. A
+//! PointCloud2's point bytes are the slice itself (filled in place by the publisher, read
+//! in place by subscribers); other messages travel as CDR in the slice.
+//!
+//! Subscribers block on an iceoryx2 `WaitSet` attached to the topic's listener. On start
+//! the context removes the stale resources of nodes whose process died.
+
+use super::{
+    check_message, note_copy, Body, CreateError, Event, Malformed, PublishError, RecvError, Sample,
+    SampleInfo,
+};
+use crate::clock::wall_ns;
+use crate::qos::{Durability, Qos};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher as IoxPublisher;
+use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample as IoxSample;
+use std::cell::Cell;
+use std::collections::HashMap;
+use std::collections::VecDeque;
+use std::marker::PhantomData;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+use tjy_msgs::shm::{kind, ShmCloudMeta, ShmHeader};
+use tjy_msgs::{PointCloud2, PointCloud2View, RosMessage};
+
+type Svc = ipc::Service;
+
+/// Service limits. They are fixed (not per QoS) because every participant of a service
+/// must agree on them; the QoS depth maps onto the subscriber's buffer within them.
+const MAX_PUBLISHERS: usize = 8;
+const MAX_SUBSCRIBERS: usize = 16;
+const MAX_BUFFER: usize = 16;
+const HISTORY: usize = 16;
+const MAX_BORROWED: usize = 4;
+/// Slices start at this size and grow by powers of two as bigger messages come.
+const INITIAL_SLICE: usize = 64 * 1024;
+static NEXT_PUBLISHER: AtomicU64 = AtomicU64::new(1);
+
+/// How long a reliable publisher keeps retrying a subscriber whose buffer stays full.
+const RELIABLE_RETRY_LIMIT: Duration = Duration::from_secs(10);
+
+/// Per-process iceoryx2 state: one iceoryx2 node (they are cheap, but one per tjy
+/// node keeps ownership simple).
+pub struct ShmContext {
+    node: Node<Svc>,
+}
+
+impl std::fmt::Debug for ShmContext {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("ShmContext")
+    }
+}
+
+fn iox_err(topic: &str, e: impl std::fmt::Debug) -> CreateError {
+    CreateError::Iceoryx2 {
+        topic: topic.into(),
+        why: format!("{e:?}"),
+    }
+}
+
+/// The iceoryx2 configuration for a tjy "shm domain": all files it creates carry the
+/// prefix `tjy_<domain>_`, so graphs (and tests) with different domains never meet.
+fn config_for(domain: &str) -> Result<Config, CreateError> {
+    let mut cfg = Config::default();
+    let prefix = format!("tjy_{domain}_");
+    cfg.global.prefix = FileName::new(prefix.as_bytes()).map_err(|e| iox_err(domain, e))?;
+    Ok(cfg)
+}
+
+impl ShmContext {
+    pub fn new(node_name: &str, domain: &str) -> Result<Self, CreateError> {
+        set_log_level_from_env_or(LogLevel::Error);
+        let cfg = config_for(domain)?;
+        let cleaned = cleanup_stale(&cfg);
+        if cleaned > 0 {
+            tracing::info!(
+                domain,
+                cleaned,
+                "removed stale iceoryx2 resources of dead processes"
+            );
+        }
+        let name = NodeName::new(node_name).map_err(|e| iox_err(node_name, e))?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .config(&cfg)
+            // Signals are the application's business (tjy launch supervises processes).
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<Svc>()
+            .map_err(|e| iox_err(node_name, e))?;
+        Ok(Self { node })
+    }
+
+    fn services(
+        &self,
+        topic: &str,
+        qos: &Qos,
+    ) -> Result<
+        (
+            iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], ShmHeader>,
+            iceoryx2::service::port_factory::event::PortFactory<Svc>,
+        ),
+        CreateError,
+    > {
+        let base = format!("tjy{topic}");
+        let name: ServiceName = base.as_str().try_into().map_err(|e| iox_err(topic, e))?;
+        let ps = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<[u8]>()
+            .user_header::<ShmHeader>()
+            .max_publishers(MAX_PUBLISHERS)
+            .max_subscribers(MAX_SUBSCRIBERS)
+            .subscriber_max_buffer_size(MAX_BUFFER)
+            .subscriber_max_borrowed_samples(MAX_BORROWED)
+            .history_size(HISTORY)
+            // Reliable topics never overwrite unread samples (the publisher waits instead);
+            // best-effort ones let the newest win. All participants of a topic must agree.
+            .enable_safe_overflow(!qos.is_reliable())
+            .open_or_create()
+            .map_err(|e| CreateError::Iceoryx2 {
+                topic: topic.into(),
+                why: format!(
+                    "{e:?} (do all participants use the same reliability for this topic?)"
+                ),
+            })?;
+        let ev_name: ServiceName = format!("{base}/_event")
+            .as_str()
+            .try_into()
+            .map_err(|e| iox_err(topic, e))?;
+        let ev = self
+            .node
+            .service_builder(&ev_name)
+            .event()
+            .max_notifiers(MAX_PUBLISHERS)
+            .max_listeners(MAX_SUBSCRIBERS)
+            .open_or_create()
+            .map_err(|e| iox_err(topic, e))?;
+        Ok((ps, ev))
+    }
+
+    pub fn publisher(&self, topic: &str, qos: &Qos) -> Result<ShmPublisher, CreateError> {
+        let (ps, ev) = self.services(topic, qos)?;
+        let publisher = ps
+            .publisher_builder()
+            .initial_max_slice_len(INITIAL_SLICE)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(if qos.is_reliable() {
+                BackpressureStrategy::RetryUntilDelivered
+            } else {
+                BackpressureStrategy::DiscardData
+            })
+            .create()
+            .map_err(|e| iox_err(topic, e))?;
+        let notifier = ev
+            .notifier_builder()
+            .create()
+            .map_err(|e| iox_err(topic, e))?;
+        // Unique per process and publisher; collisions across processes would need the
+        // same pid, which cannot coexist.
+        let publisher_id =
+            (u64::from(std::process::id()) << 32) | NEXT_PUBLISHER.fetch_add(1, Ordering::Relaxed);
+        Ok(ShmPublisher {
+            publisher,
+            notifier,
+            topic: topic.into(),
+            seq: Cell::new(0),
+            ps,
+            publisher_id,
+            reliable: qos.is_reliable(),
+        })
+    }
+
+    pub fn subscriber<T: RosMessage>(
+        &self,
+        topic: &str,
+        qos: &Qos,
+    ) -> Result<ShmSubscriber<T>, CreateError> {
+        let (ps, ev) = self.services(topic, qos)?;
+        let subscriber = ps
+            .subscriber_builder()
+            .buffer_size(MAX_BUFFER)
+            .create()
+            .map_err(|e| iox_err(topic, e))?;
+        let listener = ev
+            .listener_builder()
+            .create()
+            .map_err(|e| iox_err(topic, e))?;
+        let waitset = WaitSetBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<Svc>()
+            .map_err(|e| iox_err(topic, e))?;
+        Ok(ShmSubscriber {
+            subscriber,
+            listener,
+            waitset,
+            topic: topic.into(),
+            // Samples published before the subscriber joined are the service history:
+            // volatile subscribers skip it, transient-local ones take its last `depth`.
+            joined_ns: wall_ns(),
+            history_depth: if qos.durability == Durability::TransientLocal {
+                qos.depth.max(1)
+            } else {
+                0
+            },
+            pending: VecDeque::new(),
+            last_seq: HashMap::new(),
+            _t: PhantomData,
+        })
+    }
+}
+
+/// Remove resources of iceoryx2 nodes whose process died; returns how many nodes.
+fn cleanup_stale(cfg: &Config) -> usize {
+    let mut cleaned = 0;
+    let _ = Node::<Svc>::list(cfg, |state| {
+        if let NodeState::Dead(view) = state {
+            if view.try_remove_stale_resources().is_ok() {
+                cleaned += 1;
+            }
+        }
+        CallbackProgression::Continue
+    });
+    cleaned
+}
+
+pub struct ShmPublisher {
+    publisher: IoxPublisher<Svc, [u8], ShmHeader>,
+    notifier: Notifier<Svc>,
+    topic: String,
+    seq: Cell<u64>,
+    ps: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], ShmHeader>,
+    publisher_id: u64,
+    reliable: bool,
+}
+
+impl ShmPublisher {
+    fn perr(&self, e: impl std::fmt::Debug) -> PublishError {
+        PublishError::Iceoryx2 {
+            topic: self.topic.clone(),
+            why: format!("{e:?}"),
+        }
+    }
+
+    fn next_seq(&self) -> u64 {
+        let s = self.seq.get() + 1;
+        self.seq.set(s);
+        s
+    }
+
+    /// Loan `len` bytes, let `fill` write them and the header, send, wake subscribers.
+    ///
+    /// Reliable topics: iceoryx2 0.10 can report a sample delivered to fewer subscribers
+    /// than are connected when a subscriber's buffer was full (its blocking send gives up
+    /// in a race with the subscriber returning samples). So a reliable send that reached
+    /// fewer subscribers than are connected is repeated, with the same sequence number
+    /// (subscribers drop what they already have), until all have it or
+    /// `RELIABLE_RETRY_LIMIT` passes. `fill` runs again for each repeat.
+    fn send_with(
+        &self,
+        len: usize,
+        header: impl Fn(&mut ShmHeader),
+        mut fill: impl FnMut(&mut [u8]),
+    ) -> Result<(), PublishError> {
+        let seq = self.next_seq();
+        let started = Instant::now();
+        let mut backoff = Duration::from_micros(20);
+        loop {
+            let expected = self.subscriber_count();
+            let sample = self
+                .publisher
+                .loan_slice_uninit(len)
+                .map_err(|e| self.perr(e))?;
+            // Zeroing is a memset of fresh memory, not a copy of payload; it keeps `fill` safe.
+            let mut sample = sample.write_from_fn(|_| 0u8);
+            fill(sample.payload_mut());
+            let h = sample.user_header_mut();
+            header(h);
+            h.publisher_id = self.publisher_id;
+            h.seq = seq;
+            h.publish_ns = wall_ns();
+            let delivered = sample.send().map_err(|e| self.perr(e))?;
+            self.notifier.notify().map_err(|e| self.perr(e))?;
+            if !self.reliable || delivered >= expected {
+                return Ok(());
+            }
+            if started.elapsed() > RELIABLE_RETRY_LIMIT {
+                tracing::warn!(topic = %self.topic, seq, delivered, expected,
+                    "reliable sample not delivered to every subscriber within {RELIABLE_RETRY_LIMIT:?}");
+                return Ok(());
+            }
+            std::thread::sleep(backoff);
+            backoff = (backoff * 2).min(Duration::from_millis(5));
+        }
+    }
+
+    pub fn publish<T: RosMessage>(&self, msg: &T) -> Result<(), PublishError> {
+        if let Some(cloud) = (msg as &dyn std::any::Any).downcast_ref::<PointCloud2>() {
+            if let Ok(meta) = ShmCloudMeta::from_cloud(cloud) {
+                // An owned cloud must be copied into shared memory once; clouds built with
+                // `publish_cloud_with` skip even that.
+                note_copy(cloud.data.len());
+                return self.send_with(
+                    cloud.data.len(),
+                    |h| {
+                        h.kind = kind::CLOUD;
+                        h.cloud = meta;
+                    },
+                    |buf| buf.copy_from_slice(&cloud.data),
+                );
+            }
+            // Metadata too large for the fixed header: fall through to CDR.
+        }
+        let bytes = msg.to_cdr();
+        note_copy(bytes.len()); // serialisation
+        note_copy(bytes.len()); // into the loan
+        self.send_with(
+            bytes.len(),
+            |h| h.kind = kind::CDR,
+            |buf| buf.copy_from_slice(&bytes),
+        )
+    }
+
+    pub fn publish_cloud_with(
+        &self,
+        meta: &PointCloud2,
+        len: usize,
+        fill: impl FnMut(&mut [u8]),
+    ) -> Result<(), PublishError> {
+        let m = ShmCloudMeta::from_cloud(meta).map_err(|e| PublishError::Iceoryx2 {
+            topic: self.topic.clone(),
+            why: e.to_string(),
+        })?;
+        self.send_with(
+            len,
+            |h| {
+                h.kind = kind::CLOUD;
+                h.cloud = m;
+            },
+            fill,
+        )
+    }
+
+    pub fn subscriber_count(&self) -> usize {
+        self.ps.dynamic_config().number_of_subscribers()
+    }
+}
+
+/// A PointCloud2 still in the publisher's shared memory.
+pub struct ShmCloudSample {
+    sample: IoxSample<Svc, [u8], ShmHeader>,
+    meta: PointCloud2,
+}
+
+impl ShmCloudSample {
+    pub fn view(&self) -> PointCloud2View<'_> {
+        PointCloud2View::trusted(&self.meta, self.sample.payload())
+    }
+
+    pub fn to_owned_cloud(&self) -> PointCloud2 {
+        note_copy(self.sample.payload().len());
+        PointCloud2 {
+            data: self.sample.payload().to_vec(),
+            ..self.meta.clone()
+        }
+    }
+}
+
+pub struct ShmSubscriber<T: RosMessage> {
+    subscriber: IoxSubscriber<Svc, [u8], ShmHeader>,
+    listener: Listener<Svc>,
+    waitset: WaitSet<Svc>,
+    topic: String,
+    joined_ns: i64,
+    history_depth: usize,
+    /// History taken out of shared memory (owned, so it does not hold iceoryx2 loans).
+    pending: VecDeque<Event<T>>,
+    /// Newest sequence number seen per publisher (drops repeats of retried sends).
+    last_seq: HashMap<u64, u64>,
+    _t: PhantomData<T>,
+}
+
+impl<T: RosMessage> ShmSubscriber<T> {
+    fn rerr(&self, e: impl std::fmt::Debug) -> RecvError {
+        RecvError::Iceoryx2 {
+            topic: self.topic.clone(),
+            why: format!("{e:?}"),
+        }
+    }
+
+    fn malformed(&self, why: String) -> Event<T> {
+        Event::Malformed(Malformed {
+            topic: self.topic.clone(),
+            type_name: T::DESCRIPTOR.ros_name(),
+            why,
+        })
+    }
+
+    fn convert(&self, sample: IoxSample<Svc, [u8], ShmHeader>) -> Event<T> {
+        let h = *sample.user_header();
+        let info = SampleInfo {
+            seq: h.seq,
+            received_ns: wall_ns(),
+        };
+        match h.kind {
+            kind::CLOUD if std::any::TypeId::of::<T>() == std::any::TypeId::of::<PointCloud2>() => {
+                let meta = match h.cloud.to_meta_cloud() {
+                    Ok(m) => m,
+                    Err(e) => return self.malformed(e.to_string()),
+                };
+                let c = &meta;
+                if let Err(e) = tjy_msgs::pointcloud::validate_layout(
+                    c.height,
+                    c.width,
+                    &c.fields,
+                    c.is_bigendian,
+                    c.point_step,
+                    c.row_step,
+                    sample.payload().len(),
+                ) {
+                    return self.malformed(e.to_string());
+                }
+                let body: Body<PointCloud2> =
+                    Body::ShmCloud(Box::new(ShmCloudSample { sample, meta }));
+                match super::cast_box::<Body<PointCloud2>, Body<T>>(body) {
+                    Ok(body) => Event::Message(Sample { body, info }),
+                    Err(_) => self.malformed("internal: cloud body for a non-cloud type".into()),
+                }
+            }
+            kind::CDR => {
+                note_copy(sample.payload().len()); // deserialisation
+                match T::from_cdr(sample.payload()) {
+                    Ok(m) => match check_message(&self.topic, &m) {
+                        Ok(()) => Event::Message(Sample {
+                            body: Body::Owned(m),
+                            info,
+                        }),
+                        Err(e) => Event::Malformed(e),
+                    },
+                    Err(e) => self.malformed(e.to_string()),
+                }
+            }
+            other => self.malformed(format!(
+                "sample kind {other} cannot be read as {}",
+                T::DESCRIPTOR.name
+            )),
+        }
+    }
+
+    pub fn next_event(&mut self, timeout: Duration) -> Result<Option<Event<T>>, RecvError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            while let Some(sample) = self.subscriber.receive().map_err(|e| self.rerr(e))? {
+                let h = sample.user_header();
+                let (publisher_id, seq, history) =
+                    (h.publisher_id, h.seq, h.publish_ns < self.joined_ns);
+                let last = self.last_seq.entry(publisher_id).or_insert(0);
+                if seq <= *last {
+                    continue; // a repeat of a retried reliable send
+                }
+                *last = seq;
+                if history {
+                    if self.history_depth > 0 {
+                        let ev = match self.convert(sample) {
+                            Event::Message(s) => {
+                                let info = s.info;
+                                Event::Message(Sample {
+                                    body: Body::Owned(s.into_owned()),
+                                    info,
+                                })
+                            }
+                            m => m,
+                        };
+                        self.pending.push_back(ev);
+                        while self.pending.len() > self.history_depth {
+                            self.pending.pop_front();
+                        }
+                    }
+                    continue;
+                }
+                if let Some(first) = self.pending.pop_front() {
+                    let live = self.convert(sample);
+                    self.pending.push_back(live);
+                    return Ok(Some(first));
+                }
+                return Ok(Some(self.convert(sample)));
+            }
+            if let Some(first) = self.pending.pop_front() {
+                return Ok(Some(first));
+            }
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Ok(None);
+            }
+            let guard = self
+                .waitset
+                .attach_notification(&self.listener)
+                .map_err(|e| self.rerr(e))?;
+            let listener = &self.listener;
+            self.waitset
+                .wait_and_process_once_with_timeout(
+                    |id| {
+                        if id.has_event_from(&guard) {
+                            // Drain the wake-ups; the samples are read above.
+                            let _ = listener.try_wait(|_| {});
+                        }
+                        CallbackProgression::Continue
+                    },
+                    left,
+                )
+                .map_err(|e| self.rerr(e))?;
+            drop(guard);
+        }
+    }
+}
+
+/// Remove every file of a tjy shm domain (tests and `tjy` tools use this to leave no
+/// state behind). Files live in /dev/shm and iceoryx2's root path under the domain prefix.
+pub fn remove_domain_files(domain: &str) {
+    let prefix = format!("tjy_{domain}_");
+    let roots = [
+        std::path::PathBuf::from("/dev/shm"),
+        std::env::temp_dir().join("iceoryx2"),
+    ];
+    for root in roots {
+        remove_prefixed(&root, &prefix);
+    }
+}
+
+fn remove_prefixed(dir: &std::path::Path, prefix: &str) {
+    let Ok(rd) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in rd.flatten() {
+        let p = e.path();
+        let name = e.file_name().to_string_lossy().into_owned();
+        if p.is_dir() {
+            remove_prefixed(&p, prefix);
+        } else if name.starts_with(prefix) {
+            let _ = std::fs::remove_file(&p);
+        }
+    }
+}
