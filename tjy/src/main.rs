@@ -1,1 +1,48 @@
-fn main() {}
+//! `tjy`: the tjyroad command line.
+
+mod bench;
+mod topic;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+use tjy_graph::Backend;
+
+#[derive(Parser, Debug)]
+#[command(name = "tjy", version, about = "tjyroad: road digitisation as a ROS 2 node graph")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Publish, echo and inspect topics.
+    #[command(subcommand)]
+    Topic(topic::TopicCommand),
+    /// Benchmarks.
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+}
+
+/// Parse a transport name for clap.
+pub fn parse_backend(s: &str) -> Result<Backend, String> {
+    s.parse()
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Topic(c) => topic::run(c),
+        Command::Bench(c) => bench::run(c),
+    };
+    if let Err(e) = result {
+        eprintln!("tjy: error: {e:#}");
+        std::process::exit(1);
+    }
+}

@@ -75,6 +75,7 @@ impl GraphContextBuilder {
     }
 
     pub fn build(self) -> GraphContext {
+        crate::alloc::tune_for_large_messages();
         GraphContext {
             inner: Arc::new(Inner {
                 default_backend: self.default_backend,

@@ -320,6 +320,20 @@ impl DdsContext {
     }
 }
 
+/// DDS time (seconds and 1/2^32 fractions) to Unix nanoseconds.
+fn timestamp_ns(t: rustdds::Timestamp) -> i64 {
+    let ticks = t.to_ticks();
+    let secs = (ticks >> 32) as i64;
+    let frac = (ticks & 0xffff_ffff) as i64;
+    secs * 1_000_000_000 + ((frac * 1_000_000_000) >> 32)
+}
+
+fn ns_timestamp(ns: i64) -> rustdds::Timestamp {
+    let secs = (ns / 1_000_000_000) as u64;
+    let frac = (((ns % 1_000_000_000) as u64) << 32) / 1_000_000_000;
+    rustdds::Timestamp::from_ticks((secs << 32) | frac)
+}
+
 // ---- Serialisation adapters ----------------------------------------------------------------
 
 /// A sample already encoded as a CDR body (RustDDS adds the encapsulation header).
@@ -416,13 +430,14 @@ impl DdsPublisher {
     }
 
     pub fn publish<T: RosMessage>(&self, msg: &T) -> Result<(), PublishError> {
+        let sent = ns_timestamp(wall_ns());
         let body = msg.to_cdr_body();
         note_copy(body.len()); // serialisation
         match &self.chunk_writer {
-            Some(cw) if body.len() > self.chunk_bytes => self.publish_chunked(cw, &body),
+            Some(cw) if body.len() > self.chunk_bytes => self.publish_chunked(cw, &body, sent),
             _ => self
                 .writer
-                .write(Encoded(Bytes::from(body)), None)
+                .write(Encoded(Bytes::from(body)), Some(sent))
                 .map_err(|e| self.werr(e)),
         }
     }
@@ -431,6 +446,7 @@ impl DdsPublisher {
         &self,
         cw: &DataWriter<Encoded, PassThrough>,
         body: &[u8],
+        sent: rustdds::Timestamp,
     ) -> Result<(), PublishError> {
         let seq = {
             let mut s = self.seq.lock().unwrap_or_else(|e| e.into_inner());
@@ -448,7 +464,7 @@ impl DdsPublisher {
             tjy_msgs::Cdr::encode(&(count as u32), &mut w);
             tjy_msgs::Cdr::encode(&(body.len() as u64), &mut w);
             w.write_byte_seq(piece);
-            cw.write(Encoded(Bytes::from(w.into_inner())), None)
+            cw.write(Encoded(Bytes::from(w.into_inner())), Some(sent))
                 .map_err(|e| self.werr(e))?;
         }
         Ok(())
@@ -532,13 +548,14 @@ impl<T: RosMessage> DdsSubscriber<T> {
         })
     }
 
-    fn finish(&self, decoded: Result<T, CdrError>, seq: u64) -> Event<T> {
+    fn finish(&self, decoded: Result<T, CdrError>, seq: u64, sent_ns: i64) -> Event<T> {
         match decoded {
             Ok(m) => match check_message(&self.topic, &m) {
                 Ok(()) => Event::Message(Sample {
                     body: Body::Owned(m),
                     info: SampleInfo {
                         seq,
+                        sent_ns,
                         received_ns: wall_ns(),
                     },
                 }),
@@ -552,6 +569,7 @@ impl<T: RosMessage> DdsSubscriber<T> {
     fn on_chunk(
         &mut self,
         writer: GUID,
+        sent_ns: i64,
         chunk: Result<MessageChunk, CdrError>,
     ) -> Option<Event<T>> {
         let c = match chunk {
@@ -621,7 +639,7 @@ impl<T: RosMessage> DdsSubscriber<T> {
                 if decoded.is_ok() {
                     note_copy(p.total); // deserialisation of the reassembled body
                 }
-                return Some(self.finish(decoded, c.message_id & 0xffff_ffff));
+                return Some(self.finish(decoded, c.message_id & 0xffff_ffff, sent_ns));
             }
         }
         evicted.map(|why| self.malformed(why))
@@ -629,7 +647,8 @@ impl<T: RosMessage> DdsSubscriber<T> {
 
     fn try_take(&mut self) -> Result<Option<Event<T>>, RecvError> {
         if let Some(s) = self.reader.take_next_sample().map_err(|e| self.rerr(e))? {
-            return Ok(Some(self.finish(s.into_value().0, 0)));
+            let sent_ns = s.sample_info().source_timestamp().map_or(0, timestamp_ns);
+            return Ok(Some(self.finish(s.into_value().0, 0, sent_ns)));
         }
         loop {
             let Some(r) = self.chunk_reader.as_mut() else {
@@ -643,7 +662,8 @@ impl<T: RosMessage> DdsSubscriber<T> {
                 return Ok(None);
             };
             let writer = s.sample_info().writer_guid();
-            if let Some(ev) = self.on_chunk(writer, s.into_value().0) {
+            let sent_ns = s.sample_info().source_timestamp().map_or(0, timestamp_ns);
+            if let Some(ev) = self.on_chunk(writer, sent_ns, s.into_value().0) {
                 return Ok(Some(ev));
             }
         }

@@ -21,7 +21,7 @@ use tjy_msgs::RosMessage;
 const RELIABLE_BLOCK_LIMIT: Duration = Duration::from_secs(10);
 
 struct Queue<T> {
-    items: Mutex<VecDeque<(u64, Arc<T>)>>,
+    items: Mutex<VecDeque<(u64, i64, Arc<T>)>>,
     cond: Condvar,
     depth: usize,
     reliable: bool,
@@ -29,7 +29,7 @@ struct Queue<T> {
 
 struct TopicState<T> {
     subs: Vec<Weak<Queue<T>>>,
-    history: VecDeque<(u64, Arc<T>)>,
+    history: VecDeque<(u64, i64, Arc<T>)>,
     history_depth: usize,
     next_seq: u64,
 }
@@ -143,12 +143,13 @@ pub struct InprocPublisher<T> {
 
 impl<T: RosMessage> InprocPublisher<T> {
     pub fn publish(&self, msg: Arc<T>) -> Result<(), PublishError> {
+        let sent_ns = wall_ns();
         let (seq, queues) = {
             let mut st = self.state.lock().unwrap_or_else(|e| e.into_inner());
             let seq = st.next_seq;
             st.next_seq += 1;
             if st.history_depth > 0 {
-                st.history.push_back((seq, msg.clone()));
+                st.history.push_back((seq, sent_ns, msg.clone()));
                 while st.history.len() > st.history_depth {
                     st.history.pop_front();
                 }
@@ -181,7 +182,7 @@ impl<T: RosMessage> InprocPublisher<T> {
                     items.pop_front();
                 }
             }
-            items.push_back((seq, msg.clone()));
+            items.push_back((seq, sent_ns, msg.clone()));
             q.cond.notify_all();
         }
         Ok(())
@@ -203,12 +204,13 @@ impl<T: RosMessage> InprocSubscriber<T> {
         let deadline = Instant::now() + timeout;
         let mut items = self.queue.items.lock().unwrap_or_else(|e| e.into_inner());
         loop {
-            if let Some((seq, msg)) = items.pop_front() {
+            if let Some((seq, sent_ns, msg)) = items.pop_front() {
                 // Wake a reliable publisher waiting for room.
                 self.queue.cond.notify_all();
                 drop(items);
                 let info = SampleInfo {
                     seq,
+                    sent_ns,
                     received_ns: wall_ns(),
                 };
                 return Some(match check_message(&self.topic, &*msg) {

@@ -129,7 +129,8 @@ pub(crate) fn note_copy(bytes: usize) {
     PAYLOAD_COPY_BYTES.fetch_add(bytes as u64, Ordering::Relaxed);
 }
 
-/// (copies, bytes copied) of message payloads in this process so far.
+/// (copy operations, bytes copied) of message payloads in this process so far. Divide
+/// the bytes by a message's size to get whole-payload copies per message.
 pub fn payload_copies() -> (u64, u64) {
     (
         PAYLOAD_COPIES.load(Ordering::Relaxed),
@@ -158,6 +159,11 @@ pub(crate) fn cast_box<A: Any, B: Any>(a: A) -> Result<B, A> {
 pub struct SampleInfo {
     /// Publisher's sequence number, when the transport carries one.
     pub seq: u64,
+    /// Wall-clock nanoseconds when the publisher handed the sample to the transport
+    /// (iceoryx2: just before send; DDS: before encoding, as the source timestamp;
+    /// in-process: at publish). 0 when the peer did not say (a non-tjy DDS writer
+    /// without source timestamp).
+    pub sent_ns: i64,
     /// Wall-clock nanoseconds when this process got the sample.
     pub received_ns: i64,
 }

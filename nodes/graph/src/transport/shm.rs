@@ -405,6 +405,7 @@ impl<T: RosMessage> ShmSubscriber<T> {
         let h = *sample.user_header();
         let info = SampleInfo {
             seq: h.seq,
+            sent_ns: h.publish_ns,
             received_ns: wall_ns(),
         };
         match h.kind {
