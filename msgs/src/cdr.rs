@@ -56,11 +56,7 @@ pub struct CdrError {
 
 impl CdrError {
     pub fn new(kind: CdrErrorKind, offset: usize) -> Self {
-        Self {
-            kind,
-            offset,
-            path: Vec::new(),
-        }
+        Self { kind, offset, path: Vec::new() }
     }
 
     /// Prepend a field name; used while an error bubbles out of nested decoders.
@@ -84,21 +80,14 @@ impl CdrError {
 
 impl fmt::Display for CdrError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let at = if self.path.is_empty() {
-            "message".to_string()
-        } else {
-            self.path_string()
-        };
+        let at = if self.path.is_empty() { "message".to_string() } else { self.path_string() };
         write!(f, "CDR decode error in {at} at byte {}: ", self.offset)?;
         match &self.kind {
             CdrErrorKind::Truncated { needed, remaining } => {
                 write!(f, "truncated: needed {needed} bytes, {remaining} remain")
             }
             CdrErrorKind::BadHeader { found } => {
-                write!(
-                    f,
-                    "bad encapsulation header {found:02x?}, expected 00 01 00 00 (CDR_LE)"
-                )
+                write!(f, "bad encapsulation header {found:02x?}, expected 00 01 00 00 (CDR_LE)")
             }
             CdrErrorKind::BigEndianUnsupported => {
                 write!(f, "big-endian CDR (CDR_BE) is not supported")
@@ -110,10 +99,7 @@ impl fmt::Display for CdrError {
                 write!(f, "bool byte {value} is neither 0 nor 1")
             }
             CdrErrorKind::SequenceTooLong { count, remaining } => {
-                write!(
-                    f,
-                    "sequence of {count} elements cannot fit in the {remaining} remaining bytes"
-                )
+                write!(f, "sequence of {count} elements cannot fit in the {remaining} remaining bytes")
             }
             CdrErrorKind::TrailingBytes { count } => {
                 write!(f, "{count} trailing bytes after the message")
@@ -144,10 +130,7 @@ impl CdrWriter {
 
     /// Only the body: DDS writes the encapsulation header itself.
     pub fn body_only(capacity: usize) -> Self {
-        Self {
-            buf: Vec::with_capacity(capacity),
-            origin: 0,
-        }
+        Self { buf: Vec::with_capacity(capacity), origin: 0 }
     }
 
     /// Reuse an existing allocation (cleared first) for a buffer with header.
@@ -216,22 +199,12 @@ impl<'a> CdrReader<'a> {
     /// A buffer that starts with the encapsulation header, which is checked.
     pub fn with_header(buf: &'a [u8]) -> Result<Self, CdrError> {
         if buf.len() < 4 {
-            return Err(CdrError::new(
-                CdrErrorKind::Truncated {
-                    needed: 4,
-                    remaining: buf.len(),
-                },
-                0,
-            ));
+            return Err(CdrError::new(CdrErrorKind::Truncated { needed: 4, remaining: buf.len() }, 0));
         }
         let found = [buf[0], buf[1], buf[2], buf[3]];
         // The last two bytes are options (XCDR padding hints); only the kind matters.
         match [found[0], found[1]] {
-            [0x00, 0x01] => Ok(Self {
-                buf,
-                pos: 4,
-                origin: 4,
-            }),
+            [0x00, 0x01] => Ok(Self { buf, pos: 4, origin: 4 }),
             [0x00, 0x00] => Err(CdrError::new(CdrErrorKind::BigEndianUnsupported, 0)),
             _ => Err(CdrError::new(CdrErrorKind::BadHeader { found }, 0)),
         }
@@ -239,11 +212,7 @@ impl<'a> CdrReader<'a> {
 
     /// A body without header (what DDS hands a deserializer).
     pub fn body_only(buf: &'a [u8]) -> Self {
-        Self {
-            buf,
-            pos: 0,
-            origin: 0,
-        }
+        Self { buf, pos: 0, origin: 0 }
     }
 
     pub fn position(&self) -> usize {
@@ -275,10 +244,7 @@ impl<'a> CdrReader<'a> {
     #[inline]
     pub fn take(&mut self, n: usize) -> Result<&'a [u8], CdrError> {
         if n > self.remaining() {
-            return Err(self.error(CdrErrorKind::Truncated {
-                needed: n,
-                remaining: self.remaining(),
-            }));
+            return Err(self.error(CdrErrorKind::Truncated { needed: n, remaining: self.remaining() }));
         }
         let s = &self.buf[self.pos..self.pos + n];
         self.pos += n;
@@ -319,9 +285,7 @@ impl<'a> CdrReader<'a> {
     pub fn read_seq_len(&mut self, min_elem_bytes: usize) -> Result<usize, CdrError> {
         let count = self.read_u32()?;
         let remaining = self.remaining();
-        if (count as usize).saturating_mul(min_elem_bytes.max(1)) > remaining
-            && !(min_elem_bytes == 0 && count == 0)
-        {
+        if (count as usize).saturating_mul(min_elem_bytes.max(1)) > remaining && !(min_elem_bytes == 0 && count == 0) {
             return Err(self.error(CdrErrorKind::SequenceTooLong { count, remaining }));
         }
         Ok(count as usize)
@@ -531,29 +495,19 @@ mod tests {
     fn huge_sequence_count_is_rejected_not_allocated() {
         let b = [0, 1, 0, 0, 0xff, 0xff, 0xff, 0x7f, 1, 2];
         let e = from_slice::<Vec<u32>>(&b).unwrap_err();
-        assert!(
-            matches!(e.kind, CdrErrorKind::SequenceTooLong { .. }),
-            "{e}"
-        );
+        assert!(matches!(e.kind, CdrErrorKind::SequenceTooLong { .. }), "{e}");
     }
 
     #[test]
     fn bad_header_and_big_endian_are_named() {
         assert!(matches!(
-            from_slice::<u32>(&[0, 0, 0, 0, 1, 0, 0, 0])
-                .unwrap_err()
-                .kind,
+            from_slice::<u32>(&[0, 0, 0, 0, 1, 0, 0, 0]).unwrap_err().kind,
             CdrErrorKind::BigEndianUnsupported
         ));
         assert!(matches!(
-            from_slice::<u32>(&[7, 7, 0, 0, 1, 0, 0, 0])
-                .unwrap_err()
-                .kind,
+            from_slice::<u32>(&[7, 7, 0, 0, 1, 0, 0, 0]).unwrap_err().kind,
             CdrErrorKind::BadHeader { .. }
         ));
-        assert!(matches!(
-            from_slice::<u32>(&[0, 1]).unwrap_err().kind,
-            CdrErrorKind::Truncated { .. }
-        ));
+        assert!(matches!(from_slice::<u32>(&[0, 1]).unwrap_err().kind, CdrErrorKind::Truncated { .. }));
     }
 }

@@ -17,13 +17,13 @@ pub use message::{MsgDescriptor, RosMessage};
 pub use pointcloud::{CloudLayout, FieldIter, FieldValue, PointCloud2View, PointCloudError};
 pub use types::builtin_interfaces::{Duration, Time};
 pub use types::geometry_msgs::{
-    Point, Pose, PoseStamped, PoseWithCovariance, Quaternion, Transform, TransformStamped, Twist,
-    TwistWithCovariance, Vector3,
+    Point, Pose, PoseStamped, PoseWithCovariance, Quaternion, Transform, TransformStamped, Twist, TwistWithCovariance,
+    Vector3,
 };
 pub use types::nav_msgs::Odometry;
 pub use types::sensor_msgs::{
-    CameraInfo, CompressedImage, Image, Imu, LaserScan, NavSatFix, NavSatStatus, PointCloud2,
-    PointField, RegionOfInterest,
+    CameraInfo, CompressedImage, Image, Imu, LaserScan, NavSatFix, NavSatStatus, PointCloud2, PointField,
+    RegionOfInterest,
 };
 pub use types::shape_msgs::{Mesh, MeshTriangle};
 pub use types::std_msgs::{ColorRGBA, Header};

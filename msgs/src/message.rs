@@ -15,8 +15,7 @@ pub struct MsgDescriptor {
 }
 
 /// The separator line between definitions in a concatenated `ros2msg` schema.
-pub const SCHEMA_SEPARATOR: &str =
-    "================================================================================";
+pub const SCHEMA_SEPARATOR: &str = "================================================================================";
 
 impl MsgDescriptor {
     /// `sensor_msgs/msg/PointCloud2`: the name rosbag2 writes in `metadata.yaml` and MCAP
@@ -61,9 +60,7 @@ impl MsgDescriptor {
 }
 
 /// A ROS 2 message type.
-pub trait RosMessage:
-    Cdr + Clone + std::fmt::Debug + Default + PartialEq + Send + Sync + 'static
-{
+pub trait RosMessage: Cdr + Clone + std::fmt::Debug + Default + PartialEq + Send + Sync + 'static {
     const DESCRIPTOR: &'static MsgDescriptor;
 
     /// Encode with the encapsulation header.

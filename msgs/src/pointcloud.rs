@@ -59,14 +59,12 @@ pub enum PointCloudError {
 impl fmt::Display for PointCloudError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            Self::DataLength { expected, actual, row_step, height } => write!(
-                f,
-                "PointCloud2 data length {actual} != row_step {row_step} * height {height} = {expected}"
-            ),
-            Self::RowStepTooSmall { row_step, point_step, width } => write!(
-                f,
-                "PointCloud2 row_step {row_step} < point_step {point_step} * width {width}"
-            ),
+            Self::DataLength { expected, actual, row_step, height } => {
+                write!(f, "PointCloud2 data length {actual} != row_step {row_step} * height {height} = {expected}")
+            }
+            Self::RowStepTooSmall { row_step, point_step, width } => {
+                write!(f, "PointCloud2 row_step {row_step} < point_step {point_step} * width {width}")
+            }
             Self::FieldPastPointStep { field, offset, end, point_step } => write!(
                 f,
                 "PointCloud2 field '{field}' at offset {offset} ends at byte {end}, past point_step {point_step}"
@@ -79,10 +77,9 @@ impl fmt::Display for PointCloudError {
             Self::BigEndianUnsupported => write!(f, "PointCloud2 is_bigendian=true is not supported"),
             Self::ZeroPointStep => write!(f, "PointCloud2 point_step is 0 but the cloud has points"),
             Self::FieldMissing { field } => write!(f, "PointCloud2 has no field '{field}'"),
-            Self::FieldType { field, datatype, expected } => write!(
-                f,
-                "PointCloud2 field '{field}' has datatype {datatype}, cannot be read as {expected}"
-            ),
+            Self::FieldType { field, datatype, expected } => {
+                write!(f, "PointCloud2 field '{field}' has datatype {datatype}, cannot be read as {expected}")
+            }
         }
     }
 }
@@ -104,15 +101,10 @@ pub fn validate_layout(
     }
     for (i, fd) in fields.iter().enumerate() {
         let Some(size) = PointField::datatype_size(fd.datatype) else {
-            return Err(PointCloudError::UnknownDatatype {
-                field: fd.name.clone(),
-                datatype: fd.datatype,
-            });
+            return Err(PointCloudError::UnknownDatatype { field: fd.name.clone(), datatype: fd.datatype });
         };
         if fd.count == 0 {
-            return Err(PointCloudError::ZeroCount {
-                field: fd.name.clone(),
-            });
+            return Err(PointCloudError::ZeroCount { field: fd.name.clone() });
         }
         let end = u64::from(fd.offset) + u64::from(size) * u64::from(fd.count);
         if end > u64::from(point_step) {
@@ -124,29 +116,18 @@ pub fn validate_layout(
             });
         }
         if fields[..i].iter().any(|o| o.name == fd.name) {
-            return Err(PointCloudError::DuplicateField {
-                field: fd.name.clone(),
-            });
+            return Err(PointCloudError::DuplicateField { field: fd.name.clone() });
         }
     }
     if point_step == 0 && u64::from(width) * u64::from(height) > 0 {
         return Err(PointCloudError::ZeroPointStep);
     }
     if u64::from(row_step) < u64::from(point_step) * u64::from(width) {
-        return Err(PointCloudError::RowStepTooSmall {
-            row_step,
-            point_step,
-            width,
-        });
+        return Err(PointCloudError::RowStepTooSmall { row_step, point_step, width });
     }
     let expected = u64::from(row_step) * u64::from(height);
     if expected != data_len as u64 {
-        return Err(PointCloudError::DataLength {
-            expected,
-            actual: data_len,
-            row_step,
-            height,
-        });
+        return Err(PointCloudError::DataLength { expected, actual: data_len, row_step, height });
     }
     Ok(())
 }
@@ -168,8 +149,7 @@ impl CloudLayout {
     pub fn with(mut self, name: &str, datatype: u8, count: u32) -> Self {
         let size = PointField::datatype_size(datatype).unwrap_or(1);
         let offset = self.point_step.div_ceil(size) * size;
-        self.fields
-            .push(PointField::new(name, offset, datatype, count));
+        self.fields.push(PointField::new(name, offset, datatype, count));
         self.point_step = offset + size * count;
         self
     }
@@ -191,10 +171,7 @@ impl CloudLayout {
     }
 
     pub fn offset_of(&self, name: &str) -> Option<u32> {
-        self.fields
-            .iter()
-            .find(|f| f.name == name)
-            .map(|f| f.offset)
+        self.fields.iter().find(|f| f.name == name).map(|f| f.offset)
     }
 
     /// An unorganised cloud (`height` 1) of `n` zeroed points with this layout.
@@ -349,15 +326,9 @@ impl<'a> PointCloud2View<'a> {
 
     /// Iterate one field read as exactly `T` (its datatype must match).
     pub fn iter<T: FieldValue>(&self, name: &str) -> Result<FieldIter<'a, T>, PointCloudError> {
-        let f = self
-            .field(name)
-            .ok_or_else(|| PointCloudError::FieldMissing { field: name.into() })?;
+        let f = self.field(name).ok_or_else(|| PointCloudError::FieldMissing { field: name.into() })?;
         if f.datatype != T::DATATYPE {
-            return Err(PointCloudError::FieldType {
-                field: name.into(),
-                datatype: f.datatype,
-                expected: T::NAME,
-            });
+            return Err(PointCloudError::FieldType { field: name.into(), datatype: f.datatype, expected: T::NAME });
         }
         Ok(FieldIter {
             data: self.data,
@@ -371,9 +342,7 @@ impl<'a> PointCloud2View<'a> {
 
     /// Iterate one field of any numeric type, converted to f64.
     pub fn iter_f64(&self, name: &str) -> Result<impl Iterator<Item = f64> + 'a, PointCloudError> {
-        let f = self
-            .field(name)
-            .ok_or_else(|| PointCloudError::FieldMissing { field: name.into() })?;
+        let f = self.field(name).ok_or_else(|| PointCloudError::FieldMissing { field: name.into() })?;
         let (dt, off, at, data) = (f.datatype, f.offset as usize, self.offsets(), self.data);
         Ok((0..self.len()).map(move |i| read_as_f64(dt, &data[at.start(i) + off..])))
     }
@@ -386,11 +355,7 @@ impl<'a> PointCloud2View<'a> {
         let (tx, ty, tz) = (fx.datatype, fy.datatype, fz.datatype);
         Ok((0..self.len()).map(move |i| {
             let p = &data[at.start(i)..];
-            [
-                read_as_f64(tx, &p[ox..]),
-                read_as_f64(ty, &p[oy..]),
-                read_as_f64(tz, &p[oz..]),
-            ]
+            [read_as_f64(tx, &p[ox..]), read_as_f64(ty, &p[oy..]), read_as_f64(tz, &p[oz..])]
         }))
     }
 
@@ -421,9 +386,7 @@ impl<'a> PointCloud2View<'a> {
         let f = self
             .field("rgb")
             .or_else(|| self.field("rgba"))
-            .ok_or_else(|| PointCloudError::FieldMissing {
-                field: "rgb".into(),
-            })?;
+            .ok_or_else(|| PointCloudError::FieldMissing { field: "rgb".into() })?;
         if PointField::datatype_size(f.datatype) != Some(4) {
             return Err(PointCloudError::FieldType {
                 field: f.name.clone(),
@@ -439,14 +402,10 @@ impl<'a> PointCloud2View<'a> {
     }
 
     fn require(&self, name: &str) -> Result<&'a PointField, PointCloudError> {
-        self.field(name)
-            .ok_or_else(|| PointCloudError::FieldMissing { field: name.into() })
+        self.field(name).ok_or_else(|| PointCloudError::FieldMissing { field: name.into() })
     }
 
-    fn triple<T: FieldValue>(
-        &self,
-        names: [&str; 3],
-    ) -> Result<impl Iterator<Item = [T; 3]> + 'a, PointCloudError> {
+    fn triple<T: FieldValue>(&self, names: [&str; 3]) -> Result<impl Iterator<Item = [T; 3]> + 'a, PointCloudError> {
         let a = self.iter::<T>(names[0])?;
         let b = self.iter::<T>(names[1])?;
         let c = self.iter::<T>(names[2])?;
@@ -508,61 +467,36 @@ mod tests {
     use super::*;
 
     fn cloud() -> PointCloud2 {
-        PointCloud2::from_xyzi(
-            Header::new(5, "map"),
-            &[[1.0, 2.0, 3.0, 0.5], [4.0, 5.0, 6.0, 0.25]],
-        )
+        PointCloud2::from_xyzi(Header::new(5, "map"), &[[1.0, 2.0, 3.0, 0.5], [4.0, 5.0, 6.0, 0.25]])
     }
 
     #[test]
     fn views_read_fields_in_place() {
         let c = cloud();
         let v = c.view().unwrap();
-        assert_eq!(
-            v.xyz().unwrap().collect::<Vec<_>>(),
-            vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]
-        );
+        assert_eq!(v.xyz().unwrap().collect::<Vec<_>>(), vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]);
         assert_eq!(v.intensity().unwrap().collect::<Vec<_>>(), vec![0.5, 0.25]);
         assert_eq!(v.xyz_f64().unwrap().nth(1), Some([4.0, 5.0, 6.0]));
-        assert!(matches!(
-            v.labels(),
-            Err(PointCloudError::FieldMissing { .. })
-        ));
-        assert!(matches!(
-            v.iter::<f64>("x"),
-            Err(PointCloudError::FieldType { .. })
-        ));
+        assert!(matches!(v.labels(), Err(PointCloudError::FieldMissing { .. })));
+        assert!(matches!(v.iter::<f64>("x"), Err(PointCloudError::FieldType { .. })));
     }
 
     #[test]
     fn row_padding_is_honoured() {
-        let mut c = CloudLayout::new()
-            .with("x", PointField::FLOAT32, 1)
-            .zeroed_cloud(Header::default(), 2);
+        let mut c = CloudLayout::new().with("x", PointField::FLOAT32, 1).zeroed_cloud(Header::default(), 2);
         c.height = 2;
         c.width = 1;
         c.row_step = 8; // 4 bytes of padding per row
-        c.data = [1.0f32, 9.0, 2.0, 9.0]
-            .iter()
-            .flat_map(|v| v.to_le_bytes())
-            .collect();
+        c.data = [1.0f32, 9.0, 2.0, 9.0].iter().flat_map(|v| v.to_le_bytes()).collect();
         let v = c.view().unwrap();
-        assert_eq!(
-            v.iter::<f32>("x").unwrap().collect::<Vec<_>>(),
-            vec![1.0, 2.0]
-        );
+        assert_eq!(v.iter::<f32>("x").unwrap().collect::<Vec<_>>(), vec![1.0, 2.0]);
     }
 
     #[test]
     fn rgb_unpacks_pcl_layout() {
-        let mut c = CloudLayout::new()
-            .with("rgb", PointField::FLOAT32, 1)
-            .zeroed_cloud(Header::default(), 1);
+        let mut c = CloudLayout::new().with("rgb", PointField::FLOAT32, 1).zeroed_cloud(Header::default(), 1);
         c.data.copy_from_slice(&0x00_11_22_33u32.to_le_bytes());
-        assert_eq!(
-            c.view().unwrap().rgb().unwrap().next(),
-            Some([0x11, 0x22, 0x33])
-        );
+        assert_eq!(c.view().unwrap().rgb().unwrap().next(), Some([0x11, 0x22, 0x33]));
     }
 
     #[test]
@@ -570,47 +504,26 @@ mod tests {
         let base = cloud();
         let mut c = base.clone();
         c.data.pop();
-        assert!(matches!(
-            c.validate(),
-            Err(PointCloudError::DataLength { .. })
-        ));
+        assert!(matches!(c.validate(), Err(PointCloudError::DataLength { .. })));
         let mut c = base.clone();
         c.row_step = 16;
         c.data.truncate(16);
-        assert!(matches!(
-            c.validate(),
-            Err(PointCloudError::RowStepTooSmall { .. })
-        ));
+        assert!(matches!(c.validate(), Err(PointCloudError::RowStepTooSmall { .. })));
         let mut c = base.clone();
         c.fields[3].offset = 13;
-        assert!(matches!(
-            c.validate(),
-            Err(PointCloudError::FieldPastPointStep { .. })
-        ));
+        assert!(matches!(c.validate(), Err(PointCloudError::FieldPastPointStep { .. })));
         let mut c = base.clone();
         c.fields[1].datatype = 9;
-        assert!(matches!(
-            c.validate(),
-            Err(PointCloudError::UnknownDatatype { .. })
-        ));
+        assert!(matches!(c.validate(), Err(PointCloudError::UnknownDatatype { .. })));
         let mut c = base.clone();
         c.fields[1].count = 0;
-        assert!(matches!(
-            c.validate(),
-            Err(PointCloudError::ZeroCount { .. })
-        ));
+        assert!(matches!(c.validate(), Err(PointCloudError::ZeroCount { .. })));
         let mut c = base.clone();
         c.fields[1].name = "x".into();
-        assert!(matches!(
-            c.validate(),
-            Err(PointCloudError::DuplicateField { .. })
-        ));
+        assert!(matches!(c.validate(), Err(PointCloudError::DuplicateField { .. })));
         let mut c = base.clone();
         c.is_bigendian = true;
-        assert!(matches!(
-            c.validate(),
-            Err(PointCloudError::BigEndianUnsupported)
-        ));
+        assert!(matches!(c.validate(), Err(PointCloudError::BigEndianUnsupported)));
         let mut c = base.clone();
         c.point_step = 0;
         c.fields.clear();

@@ -56,19 +56,13 @@ impl Random for bool {
 impl Random for String {
     fn random(rng: &mut Rng) -> Self {
         let n = rng.random_range(0..18);
-        (0..n)
-            .map(|_| char::from(rng.random_range(b'a'..=b'z')))
-            .collect()
+        (0..n).map(|_| char::from(rng.random_range(b'a'..=b'z'))).collect()
     }
 }
 
 impl<T: Random> Random for Vec<T> {
     fn random(rng: &mut Rng) -> Self {
-        let n = if rng.random_range(0..4) == 0 {
-            0
-        } else {
-            rng.random_range(1..6)
-        };
+        let n = if rng.random_range(0..4) == 0 { 0 } else { rng.random_range(1..6) };
         (0..n).map(|_| T::random(rng)).collect()
     }
 }

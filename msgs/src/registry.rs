@@ -109,14 +109,7 @@ mod tests {
     fn schema_lists_each_dependency_once_depth_first() {
         let s = PointCloud2::DESCRIPTOR.schema_text();
         let msgs: Vec<&str> = s.lines().filter(|l| l.starts_with("MSG: ")).collect();
-        assert_eq!(
-            msgs,
-            [
-                "MSG: std_msgs/Header",
-                "MSG: builtin_interfaces/Time",
-                "MSG: sensor_msgs/PointField"
-            ]
-        );
+        assert_eq!(msgs, ["MSG: std_msgs/Header", "MSG: builtin_interfaces/Time", "MSG: sensor_msgs/PointField"]);
         assert!(s.starts_with("std_msgs/Header header\n"));
     }
 }

@@ -82,18 +82,9 @@ pub enum ShmMetaError {
 impl std::fmt::Display for ShmMetaError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            Self::TooManyFields { count } => write!(
-                f,
-                "{count} fields, shared-memory header holds {SHM_MAX_FIELDS}"
-            ),
-            Self::FieldNameTooLong { name } => write!(
-                f,
-                "field name '{name}' longer than {SHM_MAX_FIELD_NAME} bytes"
-            ),
-            Self::FrameIdTooLong { len } => write!(
-                f,
-                "frame_id of {len} bytes, header holds {SHM_MAX_FRAME_ID}"
-            ),
+            Self::TooManyFields { count } => write!(f, "{count} fields, shared-memory header holds {SHM_MAX_FIELDS}"),
+            Self::FieldNameTooLong { name } => write!(f, "field name '{name}' longer than {SHM_MAX_FIELD_NAME} bytes"),
+            Self::FrameIdTooLong { len } => write!(f, "frame_id of {len} bytes, header holds {SHM_MAX_FRAME_ID}"),
             Self::NotUtf8 { what } => write!(f, "{what} in shared-memory header is not UTF-8"),
         }
     }
@@ -103,25 +94,12 @@ impl std::error::Error for ShmMetaError {}
 
 impl Default for ShmHeader {
     fn default() -> Self {
-        Self {
-            kind: kind::CDR,
-            _pad: 0,
-            publisher_id: 0,
-            seq: 0,
-            publish_ns: 0,
-            cloud: ShmCloudMeta::EMPTY,
-        }
+        Self { kind: kind::CDR, _pad: 0, publisher_id: 0, seq: 0, publish_ns: 0, cloud: ShmCloudMeta::EMPTY }
     }
 }
 
-const EMPTY_FIELD: ShmPointField = ShmPointField {
-    name: [0; SHM_MAX_FIELD_NAME],
-    name_len: 0,
-    offset: 0,
-    count: 0,
-    datatype: 0,
-    _pad: [0; 3],
-};
+const EMPTY_FIELD: ShmPointField =
+    ShmPointField { name: [0; SHM_MAX_FIELD_NAME], name_len: 0, offset: 0, count: 0, datatype: 0, _pad: [0; 3] };
 
 impl ShmCloudMeta {
     pub const EMPTY: Self = Self {
@@ -144,9 +122,7 @@ impl ShmCloudMeta {
     pub fn from_cloud(cloud: &PointCloud2) -> Result<Self, ShmMetaError> {
         let mut m = Self::EMPTY;
         if cloud.fields.len() > SHM_MAX_FIELDS {
-            return Err(ShmMetaError::TooManyFields {
-                count: cloud.fields.len(),
-            });
+            return Err(ShmMetaError::TooManyFields { count: cloud.fields.len() });
         }
         let frame = cloud.header.frame_id.as_bytes();
         if frame.len() > SHM_MAX_FRAME_ID {
@@ -157,9 +133,7 @@ impl ShmCloudMeta {
         for (dst, f) in m.fields.iter_mut().zip(&cloud.fields) {
             let n = f.name.as_bytes();
             if n.len() > SHM_MAX_FIELD_NAME {
-                return Err(ShmMetaError::FieldNameTooLong {
-                    name: f.name.clone(),
-                });
+                return Err(ShmMetaError::FieldNameTooLong { name: f.name.clone() });
             }
             dst.name[..n.len()].copy_from_slice(n);
             dst.name_len = n.len() as u32;
@@ -194,18 +168,12 @@ impl ShmCloudMeta {
         let mut fields = Vec::with_capacity(nf);
         for f in &self.fields[..nf] {
             let nlen = (f.name_len as usize).min(SHM_MAX_FIELD_NAME);
-            let name = std::str::from_utf8(&f.name[..nlen])
-                .map_err(|_| ShmMetaError::NotUtf8 { what: "field name" })?;
+            let name =
+                std::str::from_utf8(&f.name[..nlen]).map_err(|_| ShmMetaError::NotUtf8 { what: "field name" })?;
             fields.push(PointField::new(name, f.offset, f.datatype, f.count));
         }
         Ok(PointCloud2 {
-            header: Header {
-                stamp: Time {
-                    sec: self.stamp_sec,
-                    nanosec: self.stamp_nanosec,
-                },
-                frame_id,
-            },
+            header: Header { stamp: Time { sec: self.stamp_sec, nanosec: self.stamp_nanosec }, frame_id },
             height: self.height,
             width: self.width,
             fields,
@@ -239,15 +207,9 @@ mod tests {
     #[test]
     fn oversized_metadata_is_refused_by_name() {
         let mut c = CloudLayout::xyzi().zeroed_cloud(Header::new(0, "x".repeat(200)), 1);
-        assert!(matches!(
-            ShmCloudMeta::from_cloud(&c),
-            Err(ShmMetaError::FrameIdTooLong { len: 200 })
-        ));
+        assert!(matches!(ShmCloudMeta::from_cloud(&c), Err(ShmMetaError::FrameIdTooLong { len: 200 })));
         c.header.frame_id = "map".into();
         c.fields[0].name = "n".repeat(40);
-        assert!(matches!(
-            ShmCloudMeta::from_cloud(&c),
-            Err(ShmMetaError::FieldNameTooLong { .. })
-        ));
+        assert!(matches!(ShmCloudMeta::from_cloud(&c), Err(ShmMetaError::FieldNameTooLong { .. })));
     }
 }

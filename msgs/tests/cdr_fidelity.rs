@@ -67,7 +67,8 @@ fn rosbags_reencodes_our_bytes_identically() {
     for e in registry::all() {
         for _ in 0..25 {
             let bytes = (e.random_cdr)(&mut rng);
-            writeln!(f, "{}", serde_json::json!({"type": e.descriptor.ros_name(), "cdr_hex": hex(&bytes)})).expect("write");
+            writeln!(f, "{}", serde_json::json!({"type": e.descriptor.ros_name(), "cdr_hex": hex(&bytes)}))
+                .expect("write");
             n += 1;
         }
     }
@@ -80,8 +81,9 @@ fn rosbags_reencodes_our_bytes_identically() {
         .arg(&defs)
         .output()
         .expect("run rosbags peer");
-    let report: serde_json::Value = serde_json::from_slice(&out.stdout)
-        .unwrap_or_else(|e| panic!("peer output ({e}): {} {}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr)));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!("peer output ({e}): {} {}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
+    });
     assert_eq!(report["checked"], n, "{report}");
     assert_eq!(report["mismatches"].as_array().map(Vec::len), Some(0), "{report:#}");
     std::fs::remove_dir_all(&dir).ok();
@@ -112,7 +114,11 @@ fn we_reencode_rosbags_bytes_identically() {
         let e = registry::by_name(ty).unwrap_or_else(|| panic!("unknown type {ty}"));
         match (e.reencode)(&bytes) {
             Ok(again) if again == bytes => {}
-            Ok(again) => failures.push(format!("line {i} {ty}: re-encoded {} bytes differ from {} bytes", again.len(), bytes.len())),
+            Ok(again) => failures.push(format!(
+                "line {i} {ty}: re-encoded {} bytes differ from {} bytes",
+                again.len(),
+                bytes.len()
+            )),
             Err(err) => failures.push(format!("line {i} {ty}: {err}")),
         }
         checked += 1;
@@ -148,7 +154,9 @@ fn msg_texts_match_jazzy_field_for_field() {
             .as_array()
             .expect("array")
             .iter()
-            .map(|f| (f["name"].as_str().unwrap_or("").to_string(), f["type"].as_str().unwrap_or("").replace("/msg/", "/")))
+            .map(|f| {
+                (f["name"].as_str().unwrap_or("").to_string(), f["type"].as_str().unwrap_or("").replace("/msg/", "/"))
+            })
             .collect();
         let ours = our_fields(d.text);
         if ours != theirs {

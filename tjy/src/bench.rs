@@ -86,7 +86,14 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 }
 
 /// Receive up to `expect` clouds; report latencies (send to receive) and copies.
-fn subscribe(ctx: &GraphContext, topic: &str, expect: u64, timeout: f64, depth: usize, announce: bool) -> Result<serde_json::Value> {
+fn subscribe(
+    ctx: &GraphContext,
+    topic: &str,
+    expect: u64,
+    timeout: f64,
+    depth: usize,
+    announce: bool,
+) -> Result<serde_json::Value> {
     let node = ctx.node("tjy_bench_sub").build()?;
     let mut sub = node.subscriber::<PointCloud2>(topic, Qos::reliable(depth))?;
     if announce {
@@ -112,7 +119,9 @@ fn subscribe(ctx: &GraphContext, topic: &str, expect: u64, timeout: f64, depth: 
         let now = s.info.received_ns;
         let v = s.view();
         // Touch the payload where it lies, so a lazy mapping cannot hide a cost.
-        checksum = checksum.wrapping_add(u64::from(v.data.first().copied().unwrap_or(0)) + u64::from(v.data.last().copied().unwrap_or(0)));
+        checksum = checksum.wrapping_add(
+            u64::from(v.data.first().copied().unwrap_or(0)) + u64::from(v.data.last().copied().unwrap_or(0)),
+        );
         let sent = if s.info.sent_ns > 0 { s.info.sent_ns } else { v.header().stamp.as_nanos() };
         lat_us.push((now - sent) as f64 / 1e3);
         if first_ns == 0 {
@@ -139,9 +148,8 @@ fn transport(a: TransportArgs) -> Result<()> {
     if a.backend == Backend::Inproc {
         let (c, t, d) = (ctx.clone(), topic.clone(), a.depth);
         let (tx, rx) = std::sync::mpsc::channel();
-        inproc_sub = Some(std::thread::spawn(move || {
-            subscribe_ready(&c, &t, count, timeout, d, tx).map_err(|e| e.to_string())
-        }));
+        inproc_sub =
+            Some(std::thread::spawn(move || subscribe_ready(&c, &t, count, timeout, d, tx).map_err(|e| e.to_string())));
         rx.recv().context("in-process subscriber did not start")?;
     } else {
         let mut c = Command::new(std::env::current_exe()?)
@@ -206,7 +214,8 @@ fn transport(a: TransportArgs) -> Result<()> {
     };
     tjy_graph::transport::shm::remove_domain_files(&domain);
 
-    let mut lat: Vec<f64> = sub["lat_us"].as_array().map(|v| v.iter().filter_map(|x| x.as_f64()).collect()).unwrap_or_default();
+    let mut lat: Vec<f64> =
+        sub["lat_us"].as_array().map(|v| v.iter().filter_map(|x| x.as_f64()).collect()).unwrap_or_default();
     lat.sort_by(f64::total_cmp);
     let delivered = lat.len() as u64;
     let last_ns = sub["last_ns"].as_i64().unwrap_or(start_ns);
@@ -267,9 +276,12 @@ fn cdr(a: CdrArgs) -> Result<()> {
     enc.sort_by(f64::total_cmp);
     dec.sort_by(f64::total_cmp);
     let (e, d) = (percentile(&enc, 0.5), percentile(&dec, 0.5));
-    println!("{}", json!({"points": a.points, "bytes": bytes, "iterations": a.iterations,
+    println!(
+        "{}",
+        json!({"points": a.points, "bytes": bytes, "iterations": a.iterations,
         "encode_ms": e * 1e3, "decode_ms": d * 1e3,
         "encode_gb_s": bytes as f64 / e / 1e9, "decode_gb_s": bytes as f64 / d / 1e9,
-        "encode_plus_decode_gb_s": bytes as f64 / (e + d) / 1e9}));
+        "encode_plus_decode_gb_s": bytes as f64 / (e + d) / 1e9})
+    );
     Ok(())
 }

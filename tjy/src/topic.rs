@@ -170,15 +170,28 @@ impl EchoJson for Odometry {
 
 impl EchoJson for TFMessage {
     fn echo_json(&self) -> serde_json::Value {
-        let t: Vec<_> = self.transforms.iter().map(|t| json!({"parent": t.header.frame_id, "child": t.child_frame_id,
-            "stamp_ns": stamp_ns(&t.header)})).collect();
+        let t: Vec<_> = self
+            .transforms
+            .iter()
+            .map(|t| {
+                json!({"parent": t.header.frame_id, "child": t.child_frame_id,
+            "stamp_ns": stamp_ns(&t.header)})
+            })
+            .collect();
         json!({"type": "tf2_msgs/msg/TFMessage", "transforms": t})
     }
 }
 
 fn cloud_json(v: &tjy_msgs::PointCloud2View<'_>) -> serde_json::Value {
-    let fields: Vec<_> = v.meta.fields.iter().map(|f| json!({"name": f.name, "offset": f.offset,
-        "datatype": f.datatype, "count": f.count})).collect();
+    let fields: Vec<_> = v
+        .meta
+        .fields
+        .iter()
+        .map(|f| {
+            json!({"name": f.name, "offset": f.offset,
+        "datatype": f.datatype, "count": f.count})
+        })
+        .collect();
     json!({"type": "sensor_msgs/msg/PointCloud2", "stamp_ns": stamp_ns(v.header()), "frame_id": v.header().frame_id,
         "width": v.meta.width, "height": v.meta.height, "point_step": v.meta.point_step, "row_step": v.meta.row_step,
         "is_dense": v.meta.is_dense, "fields": fields, "data_sha256": hex(&Sha256::digest(v.data))})

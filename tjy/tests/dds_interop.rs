@@ -33,7 +33,8 @@ fn peer() -> Command {
 
 /// The peer's deterministic cloud `i` (see cyclone_peer.py).
 fn cloud(i: u32, n: usize) -> PointCloud2 {
-    let mut c = CloudLayout::xyzi().zeroed_cloud(Header { stamp: Time { sec: 1000 + i as i32, nanosec: i * 7 }, frame_id: "map".into() }, n);
+    let mut c = CloudLayout::xyzi()
+        .zeroed_cloud(Header { stamp: Time { sec: 1000 + i as i32, nanosec: i * 7 }, frame_id: "map".into() }, n);
     for (j, b) in c.data.iter_mut().enumerate() {
         *b = ((j as u64 * 31 + u64::from(i)) % 251) as u8;
     }
@@ -92,10 +93,25 @@ fn context(chunk_bytes: usize) -> GraphContext {
 }
 
 /// Publish `msgs` to a Cyclone subscriber; return what it printed.
-fn to_cyclone<T: tjy_msgs::RosMessage>(ctx: &GraphContext, kind: &str, name: &str, msgs: Vec<T>) -> Vec<serde_json::Value> {
+fn to_cyclone<T: tjy_msgs::RosMessage>(
+    ctx: &GraphContext,
+    kind: &str,
+    name: &str,
+    msgs: Vec<T>,
+) -> Vec<serde_json::Value> {
     let t = topic(name);
     let child = peer()
-        .args(["sub", "--type", kind, "--topic", &format!("rt{t}"), "--count", &msgs.len().to_string(), "--timeout", "40"])
+        .args([
+            "sub",
+            "--type",
+            kind,
+            "--topic",
+            &format!("rt{t}"),
+            "--count",
+            &msgs.len().to_string(),
+            "--timeout",
+            "40",
+        ])
         .stdout(Stdio::piped())
         .spawn()
         .expect("start cyclone subscriber");
@@ -143,7 +159,12 @@ fn cyclone_receives_our_navsatfix() {
 }
 
 /// Subscribe, let Cyclone publish `count` samples, return (ours decoded, theirs printed).
-fn from_cyclone<T: tjy_msgs::RosMessage>(kind: &str, name: &str, count: usize, points: usize) -> (Vec<T>, Vec<serde_json::Value>) {
+fn from_cyclone<T: tjy_msgs::RosMessage>(
+    kind: &str,
+    name: &str,
+    count: usize,
+    points: usize,
+) -> (Vec<T>, Vec<serde_json::Value>) {
     let ctx = context(DdsConfig::default().chunk_bytes);
     let t = topic(name);
     let node = ctx.node("interop_sub").build().expect("node");

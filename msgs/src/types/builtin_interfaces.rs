@@ -21,10 +21,7 @@ ros_message! {
 impl Time {
     /// From nanoseconds since the epoch (negative times floor to the earlier second).
     pub fn from_nanos(ns: i64) -> Self {
-        Self {
-            sec: ns.div_euclid(1_000_000_000) as i32,
-            nanosec: ns.rem_euclid(1_000_000_000) as u32,
-        }
+        Self { sec: ns.div_euclid(1_000_000_000) as i32, nanosec: ns.rem_euclid(1_000_000_000) as u32 }
     }
 
     pub fn as_nanos(&self) -> i64 {
@@ -34,10 +31,7 @@ impl Time {
 
 impl Duration {
     pub fn from_nanos(ns: i64) -> Self {
-        Self {
-            sec: ns.div_euclid(1_000_000_000) as i32,
-            nanosec: ns.rem_euclid(1_000_000_000) as u32,
-        }
+        Self { sec: ns.div_euclid(1_000_000_000) as i32, nanosec: ns.rem_euclid(1_000_000_000) as u32 }
     }
 
     pub fn as_nanos(&self) -> i64 {

@@ -24,12 +24,7 @@ impl PointField {
     pub const FLOAT64: u8 = 8;
 
     pub fn new(name: impl Into<String>, offset: u32, datatype: u8, count: u32) -> Self {
-        Self {
-            name: name.into(),
-            offset,
-            datatype,
-            count,
-        }
+        Self { name: name.into(), offset, datatype, count }
     }
 
     /// Size in bytes of one element of `datatype`, or `None` for an unknown datatype.

@@ -20,9 +20,6 @@ ros_message! {
 
 impl Header {
     pub fn new(stamp_ns: i64, frame_id: impl Into<String>) -> Self {
-        Self {
-            stamp: Time::from_nanos(stamp_ns),
-            frame_id: frame_id.into(),
-        }
+        Self { stamp: Time::from_nanos(stamp_ns), frame_id: frame_id.into() }
     }
 }

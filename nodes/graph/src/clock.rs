@@ -22,10 +22,7 @@ impl Clock for SystemClock {
 /// Nanoseconds since the Unix epoch. Transport code uses it for latency stamps; node
 /// logic must use its injected [`Clock`] instead.
 pub fn wall_ns() -> i64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as i64)
-        .unwrap_or(0)
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as i64).unwrap_or(0)
 }
 
 /// A clock set by hand (tests) or by `/clock` messages (bag replay).
@@ -36,9 +33,7 @@ pub struct ManualClock {
 
 impl ManualClock {
     pub fn new(start_ns: i64) -> Arc<Self> {
-        Arc::new(Self {
-            ns: AtomicI64::new(start_ns),
-        })
+        Arc::new(Self { ns: AtomicI64::new(start_ns) })
     }
 
     pub fn set_ns(&self, ns: i64) {

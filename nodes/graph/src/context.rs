@@ -27,11 +27,7 @@ pub struct GraphContext {
 
 impl std::fmt::Debug for GraphContext {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "GraphContext(default {}, shm domain {})",
-            self.inner.default_backend, self.inner.shm_domain
-        )
+        write!(f, "GraphContext(default {}, shm domain {})", self.inner.default_backend, self.inner.shm_domain)
     }
 }
 
@@ -93,10 +89,7 @@ impl GraphContextBuilder {
 impl GraphContext {
     pub fn builder() -> GraphContextBuilder {
         let mut dds_config = DdsConfig::default();
-        if let Some(d) = std::env::var("ROS_DOMAIN_ID")
-            .ok()
-            .and_then(|v| v.parse().ok())
-        {
+        if let Some(d) = std::env::var("ROS_DOMAIN_ID").ok().and_then(|v| v.parse().ok()) {
             dds_config.domain_id = d;
         }
         GraphContextBuilder {
@@ -118,11 +111,7 @@ impl GraphContext {
     }
 
     pub fn backend_for(&self, topic: &str) -> Backend {
-        self.inner
-            .topic_backends
-            .get(topic)
-            .copied()
-            .unwrap_or(self.inner.default_backend)
+        self.inner.topic_backends.get(topic).copied().unwrap_or(self.inner.default_backend)
     }
 
     pub fn default_backend(&self) -> Backend {
@@ -145,9 +134,7 @@ impl GraphContext {
     pub fn dds(&self) -> Result<&DdsContext, CreateError> {
         self.inner
             .dds
-            .get_or_init(|| {
-                DdsContext::new(self.inner.dds_config.clone()).map_err(|e| e.to_string())
-            })
+            .get_or_init(|| DdsContext::new(self.inner.dds_config.clone()).map_err(|e| e.to_string()))
             .as_ref()
             .map_err(|e| CreateError::Dds(e.clone()))
     }

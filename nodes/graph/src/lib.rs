@@ -17,6 +17,6 @@ pub use node::{Node, NodeBuilder};
 pub use params::{ParamError, Params};
 pub use qos::{Durability, Qos, Reliability};
 pub use transport::{
-    payload_copies, Backend, CreateError, DdsConfig, Event, Malformed, PublishError, Publisher,
-    RecvError, Sample, SampleInfo, Subscriber, SubscriberStats,
+    payload_copies, Backend, CreateError, DdsConfig, Event, Malformed, PublishError, Publisher, RecvError, Sample,
+    SampleInfo, Subscriber, SubscriberStats,
 };

@@ -6,9 +6,7 @@ use crate::context::GraphContext;
 use crate::params::{ParamError, Params};
 use crate::qos::Qos;
 use crate::transport::shm::ShmContext;
-use crate::transport::{
-    Backend, CreateError, PubInner, Publisher, SubInner, Subscriber, SubscriberStats,
-};
+use crate::transport::{Backend, CreateError, PubInner, Publisher, SubInner, Subscriber, SubscriberStats};
 use serde::de::DeserializeOwned;
 use std::cell::OnceCell;
 use std::collections::HashMap;
@@ -39,11 +37,7 @@ impl NodeBuilder {
     }
 
     pub fn namespace(mut self, ns: &str) -> Self {
-        self.namespace = if ns.starts_with('/') {
-            ns.to_string()
-        } else {
-            format!("/{ns}")
-        };
+        self.namespace = if ns.starts_with('/') { ns.to_string() } else { format!("/{ns}") };
         self
     }
 
@@ -64,10 +58,7 @@ impl NodeBuilder {
     }
 
     pub fn build(self) -> Result<Node, CreateError> {
-        validate_name_token(&self.name).map_err(|why| CreateError::TopicName {
-            topic: self.name.clone(),
-            why,
-        })?;
+        validate_name_token(&self.name).map_err(|why| CreateError::TopicName { topic: self.name.clone(), why })?;
         let mut node = Node {
             clock: self.clock.unwrap_or_else(|| self.ctx.clock()),
             span: tracing::info_span!("node", name = %self.name, ns = %self.namespace),
@@ -116,13 +107,8 @@ fn validate_name_token(s: &str) -> Result<(), String> {
     if s.starts_with(|c: char| c.is_ascii_digit()) {
         return Err("must not start with a digit".into());
     }
-    if let Some(c) = s
-        .chars()
-        .find(|c| !(c.is_ascii_alphanumeric() || *c == '_'))
-    {
-        return Err(format!(
-            "character '{c}' is not allowed (letters, digits, '_')"
-        ));
+    if let Some(c) = s.chars().find(|c| !(c.is_ascii_alphanumeric() || *c == '_')) {
+        return Err(format!("character '{c}' is not allowed (letters, digits, '_')"));
     }
     Ok(())
 }
@@ -175,10 +161,7 @@ impl Node {
     }
 
     fn resolve_raw(&self, topic: &str) -> Result<String, CreateError> {
-        let bad = |why: String| CreateError::TopicName {
-            topic: topic.into(),
-            why,
-        };
+        let bad = |why: String| CreateError::TopicName { topic: topic.into(), why };
         let full = if let Some(rest) = topic.strip_prefix("~/") {
             format!("{}/{}/{rest}", self.namespace, self.name)
         } else if topic.starts_with('/') {
@@ -218,44 +201,28 @@ impl Node {
         Ok(self.ros.get_or_init(|| n))
     }
 
-    pub fn publisher<T: RosMessage>(
-        &self,
-        topic: &str,
-        qos: Qos,
-    ) -> Result<Publisher<T>, CreateError> {
+    pub fn publisher<T: RosMessage>(&self, topic: &str, qos: Qos) -> Result<Publisher<T>, CreateError> {
         let topic = self.resolve(topic)?;
         let backend = self.ctx.backend_for(&topic);
         let inner = match backend {
             Backend::Inproc => PubInner::Inproc(self.ctx.inproc().publisher::<T>(&topic, &qos)?),
             Backend::Iceoryx2 => PubInner::Shm(self.shm()?.publisher(&topic, &qos)?),
-            Backend::Dds => {
-                PubInner::Dds(self.ctx.dds()?.publisher::<T>(self.ros()?, &topic, &qos)?)
-            }
+            Backend::Dds => PubInner::Dds(self.ctx.dds()?.publisher::<T>(self.ros()?, &topic, &qos)?),
         };
         tracing::debug!(parent: &self.span, %topic, %backend, ty = T::DESCRIPTOR.name, "publisher");
         Ok(Publisher { inner, topic })
     }
 
-    pub fn subscriber<T: RosMessage>(
-        &self,
-        topic: &str,
-        qos: Qos,
-    ) -> Result<Subscriber<T>, CreateError> {
+    pub fn subscriber<T: RosMessage>(&self, topic: &str, qos: Qos) -> Result<Subscriber<T>, CreateError> {
         let topic = self.resolve(topic)?;
         let backend = self.ctx.backend_for(&topic);
         let inner = match backend {
             Backend::Inproc => SubInner::Inproc(self.ctx.inproc().subscriber::<T>(&topic, &qos)?),
             Backend::Iceoryx2 => SubInner::Shm(self.shm()?.subscriber::<T>(&topic, &qos)?),
-            Backend::Dds => {
-                SubInner::Dds(self.ctx.dds()?.subscriber::<T>(self.ros()?, &topic, &qos)?)
-            }
+            Backend::Dds => SubInner::Dds(self.ctx.dds()?.subscriber::<T>(self.ros()?, &topic, &qos)?),
         };
         tracing::debug!(parent: &self.span, %topic, %backend, ty = T::DESCRIPTOR.name, "subscriber");
-        Ok(Subscriber {
-            inner,
-            topic,
-            stats: SubscriberStats::default(),
-        })
+        Ok(Subscriber { inner, topic, stats: SubscriberStats::default() })
     }
 }
 
@@ -267,12 +234,7 @@ mod tests {
     #[test]
     fn topic_names_resolve_like_ros() {
         let ctx = GraphContext::with_backend(Backend::Inproc);
-        let n = ctx
-            .node("ingest")
-            .namespace("/ips2")
-            .remap("/ips2/scan/left", "/scanner/left")
-            .build()
-            .unwrap();
+        let n = ctx.node("ingest").namespace("/ips2").remap("/ips2/scan/left", "/scanner/left").build().unwrap();
         assert_eq!(n.resolve("cloud").unwrap(), "/ips2/cloud");
         assert_eq!(n.resolve("/lidar/cloud").unwrap(), "/lidar/cloud");
         assert_eq!(n.resolve("~/status").unwrap(), "/ips2/ingest/status");

@@ -32,29 +32,17 @@ pub struct Qos {
 impl Qos {
     /// `rmw_qos_profile_sensor_data`: best effort, volatile, depth 5.
     pub const fn sensor_data() -> Self {
-        Self {
-            reliability: Reliability::BestEffort,
-            durability: Durability::Volatile,
-            depth: 5,
-        }
+        Self { reliability: Reliability::BestEffort, durability: Durability::Volatile, depth: 5 }
     }
 
     /// The ROS 2 default: reliable, volatile, keep last `depth`.
     pub const fn reliable(depth: usize) -> Self {
-        Self {
-            reliability: Reliability::Reliable,
-            durability: Durability::Volatile,
-            depth,
-        }
+        Self { reliability: Reliability::Reliable, durability: Durability::Volatile, depth }
     }
 
     /// Reliable + transient local, for maps, meshes and static transforms.
     pub const fn transient_local(depth: usize) -> Self {
-        Self {
-            reliability: Reliability::Reliable,
-            durability: Durability::TransientLocal,
-            depth,
-        }
+        Self { reliability: Reliability::Reliable, durability: Durability::TransientLocal, depth }
     }
 
     pub fn is_reliable(&self) -> bool {

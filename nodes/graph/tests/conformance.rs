@@ -19,20 +19,18 @@ static NEXT: AtomicU32 = AtomicU32::new(0);
 fn context(backend: Backend, test: &str) -> (GraphContext, String) {
     let n = NEXT.fetch_add(1, Ordering::SeqCst);
     let domain = format!("c{}_{}_{}", std::process::id(), n, test);
-    let ctx = GraphContext::builder()
-        .backend(backend)
-        .shm_domain(&domain)
-        .build();
-    (
-        ctx,
-        format!("/conformance/{test}_{n}_{}", std::process::id()),
-    )
+    let ctx = GraphContext::builder().backend(backend).shm_domain(&domain).build();
+    (ctx, format!("/conformance/{test}_{n}_{}", std::process::id()))
+}
+
+/// Remove the test's shared-memory files (its nodes are gone by now).
+fn cleanup(ctx: &GraphContext) {
+    tjy_graph::transport::shm::remove_domain_files(ctx.shm_domain());
 }
 
 /// Cloud `i` of `n` points with deterministic, index-dependent bytes.
 fn cloud(i: u32, n: usize) -> PointCloud2 {
-    let mut c =
-        CloudLayout::xyzi().zeroed_cloud(Header::new(i64::from(i) * 1_000_000_000 + 7, "map"), n);
+    let mut c = CloudLayout::xyzi().zeroed_cloud(Header::new(i64::from(i) * 1_000_000_000 + 7, "map"), n);
     for (j, b) in c.data.iter_mut().enumerate() {
         *b = ((j as u64 * 31 + u64::from(i)) % 251) as u8;
     }
@@ -51,9 +49,7 @@ fn receive(
     let (ctx, name, topic) = (ctx.clone(), name.to_string(), topic.to_string());
     thread::spawn(move || {
         let node = ctx.node(&name).build().expect("node");
-        let mut sub = node
-            .subscriber::<PointCloud2>(&topic, qos)
-            .expect("subscriber");
+        let mut sub = node.subscriber::<PointCloud2>(&topic, qos).expect("subscriber");
         ready.send(()).ok();
         let mut got = Vec::new();
         while got.len() < count {
@@ -63,10 +59,7 @@ fn receive(
             let v = s.view();
             let i = v.header().stamp.sec;
             let expect = cloud(i as u32, v.len());
-            got.push((
-                i,
-                v.data == expect.data.as_slice() && v.meta.fields == expect.fields,
-            ));
+            got.push((i, v.data == expect.data.as_slice() && v.meta.fields == expect.fields));
         }
         got
     })
@@ -85,15 +78,14 @@ fn order_and_no_loss(backend: Backend) {
     let h = receive(&ctx, "sub", &topic, Qos::reliable(10), 200, tx);
     rx.recv().ok();
     let node = ctx.node("pub").build().expect("node");
-    let p = node
-        .publisher::<PointCloud2>(&topic, Qos::reliable(10))
-        .expect("publisher");
+    let p = node.publisher::<PointCloud2>(&topic, Qos::reliable(10)).expect("publisher");
     assert!(p.wait_for_subscribers(1, WAIT), "subscriber matched");
     for i in 0..200 {
         p.publish(cloud(i, 1000)).expect("publish");
     }
     let got = h.join().expect("subscriber thread");
     expect_in_order(&got, 0..200);
+    cleanup(&ctx);
 }
 
 fn large_payloads(backend: Backend) {
@@ -103,39 +95,26 @@ fn large_payloads(backend: Backend) {
     let h = receive(&ctx, "sub", &topic, Qos::reliable(4), sizes.len(), tx);
     rx.recv().ok();
     let node = ctx.node("pub").build().expect("node");
-    let p = node
-        .publisher::<PointCloud2>(&topic, Qos::reliable(4))
-        .expect("publisher");
+    let p = node.publisher::<PointCloud2>(&topic, Qos::reliable(4)).expect("publisher");
     assert!(p.wait_for_subscribers(1, WAIT));
     for (i, n) in sizes.iter().enumerate() {
         p.publish(cloud(i as u32, *n)).expect("publish");
     }
     let got = h.join().expect("subscriber thread");
     expect_in_order(&got, 0..sizes.len() as i32);
+    cleanup(&ctx);
 }
 
 fn several_subscribers(backend: Backend) {
     let (ctx, topic) = context(backend, "multi");
     let (tx, rx) = std::sync::mpsc::channel();
-    let hs: Vec<_> = (0..3)
-        .map(|k| {
-            receive(
-                &ctx,
-                &format!("sub{k}"),
-                &topic,
-                Qos::reliable(10),
-                50,
-                tx.clone(),
-            )
-        })
-        .collect();
+    let hs: Vec<_> =
+        (0..3).map(|k| receive(&ctx, &format!("sub{k}"), &topic, Qos::reliable(10), 50, tx.clone())).collect();
     for _ in 0..3 {
         rx.recv().ok();
     }
     let node = ctx.node("pub").build().expect("node");
-    let p = node
-        .publisher::<PointCloud2>(&topic, Qos::reliable(10))
-        .expect("publisher");
+    let p = node.publisher::<PointCloud2>(&topic, Qos::reliable(10)).expect("publisher");
     assert!(p.wait_for_subscribers(3, WAIT));
     for i in 0..50 {
         p.publish(cloud(i, 5000)).expect("publish");
@@ -143,14 +122,13 @@ fn several_subscribers(backend: Backend) {
     for h in hs {
         expect_in_order(&h.join().expect("subscriber thread"), 0..50);
     }
+    cleanup(&ctx);
 }
 
 fn late_joiner_transient_local(backend: Backend) {
     let (ctx, topic) = context(backend, "latched");
     let node = ctx.node("pub").build().expect("node");
-    let p = node
-        .publisher::<PointCloud2>(&topic, Qos::transient_local(3))
-        .expect("publisher");
+    let p = node.publisher::<PointCloud2>(&topic, Qos::transient_local(3)).expect("publisher");
     for i in 0..5 {
         p.publish(cloud(i, 100)).expect("publish");
     }
@@ -162,14 +140,13 @@ fn late_joiner_transient_local(backend: Backend) {
     thread::sleep(Duration::from_millis(500));
     p.publish(cloud(5, 100)).expect("publish");
     expect_in_order(&h.join().expect("subscriber thread"), [2, 3, 4, 5]);
+    cleanup(&ctx);
 }
 
 fn late_joiner_volatile(backend: Backend) {
     let (ctx, topic) = context(backend, "volatile");
     let node = ctx.node("pub").build().expect("node");
-    let p = node
-        .publisher::<PointCloud2>(&topic, Qos::reliable(10))
-        .expect("publisher");
+    let p = node.publisher::<PointCloud2>(&topic, Qos::reliable(10)).expect("publisher");
     for i in 0..5 {
         p.publish(cloud(i, 100)).expect("publish");
     }
@@ -182,6 +159,7 @@ fn late_joiner_volatile(backend: Backend) {
         p.publish(cloud(i, 100)).expect("publish");
     }
     expect_in_order(&h.join().expect("subscriber thread"), 5..8);
+    cleanup(&ctx);
 }
 
 fn publisher_restart(backend: Backend) {
@@ -191,9 +169,7 @@ fn publisher_restart(backend: Backend) {
     rx.recv().ok();
     for round in 0..2u32 {
         let node = ctx.node(&format!("pub{round}")).build().expect("node");
-        let p = node
-            .publisher::<PointCloud2>(&topic, Qos::reliable(10))
-            .expect("publisher");
+        let p = node.publisher::<PointCloud2>(&topic, Qos::reliable(10)).expect("publisher");
         assert!(p.wait_for_subscribers(1, WAIT));
         for i in 0..5 {
             p.publish(cloud(round * 5 + i, 1000)).expect("publish");
@@ -202,6 +178,7 @@ fn publisher_restart(backend: Backend) {
         thread::sleep(Duration::from_millis(500));
     }
     expect_in_order(&h.join().expect("subscriber thread"), 0..10);
+    cleanup(&ctx);
 }
 
 fn malformed_cloud_is_counted_and_skipped(backend: Backend) {
@@ -211,16 +188,12 @@ fn malformed_cloud_is_counted_and_skipped(backend: Backend) {
     let t2 = topic.clone();
     let h = thread::spawn(move || {
         let node = c2.node("sub").build().expect("node");
-        let mut sub = node
-            .subscriber::<PointCloud2>(&t2, Qos::reliable(10))
-            .expect("subscriber");
+        let mut sub = node.subscriber::<PointCloud2>(&t2, Qos::reliable(10)).expect("subscriber");
         tx.send(()).ok();
         let mut events = Vec::new();
         while events.len() < 3 {
             match sub.next_event(WAIT).expect("recv") {
-                Some(Event::Message(s)) => {
-                    events.push(format!("ok {}", s.view().header().stamp.sec))
-                }
+                Some(Event::Message(s)) => events.push(format!("ok {}", s.view().header().stamp.sec)),
                 Some(Event::Malformed(m)) => events.push(format!("bad {}", m.why)),
                 None => break,
             }
@@ -229,9 +202,7 @@ fn malformed_cloud_is_counted_and_skipped(backend: Backend) {
     });
     rx.recv().ok();
     let node = ctx.node("pub").build().expect("node");
-    let p = node
-        .publisher::<PointCloud2>(&topic, Qos::reliable(10))
-        .expect("publisher");
+    let p = node.publisher::<PointCloud2>(&topic, Qos::reliable(10)).expect("publisher");
     assert!(p.wait_for_subscribers(1, WAIT));
     p.publish(cloud(1, 10)).expect("publish");
     let mut bad = cloud(2, 10);
@@ -241,12 +212,10 @@ fn malformed_cloud_is_counted_and_skipped(backend: Backend) {
     let (events, stats) = h.join().expect("subscriber thread");
     assert_eq!(events.len(), 3, "{events:?}");
     assert_eq!(events[0], "ok 1");
-    assert!(
-        events[1].starts_with("bad ") && events[1].contains("data length"),
-        "{events:?}"
-    );
+    assert!(events[1].starts_with("bad ") && events[1].contains("data length"), "{events:?}");
     assert_eq!(events[2], "ok 3");
     assert_eq!((stats.received, stats.malformed), (2, 1));
+    cleanup(&ctx);
 }
 
 macro_rules! suite {

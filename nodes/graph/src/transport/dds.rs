@@ -17,17 +17,14 @@
 //! a graph that must deliver big clouds to non-tjy ROS nodes).
 
 use super::{
-    check_message, note_copy, Body, CreateError, Event, Malformed, PublishError, RecvError, Sample,
-    SampleInfo,
+    check_message, note_copy, Body, CreateError, Event, Malformed, PublishError, RecvError, Sample, SampleInfo,
 };
 use crate::clock::wall_ns;
 use crate::qos::{Durability as QDurability, Qos, Reliability as QReliability};
 use ros2_client::{MessageTypeName, Name, NodeName, NodeOptions};
 use rustdds::bytes::Bytes;
 use rustdds::mio1::{Events, Interest, Poll, Token};
-use rustdds::no_key::{
-    DataReader, DataWriter, Decode, DefaultDecoder, DeserializerAdapter, SerializerAdapter,
-};
+use rustdds::no_key::{DataReader, DataWriter, Decode, DefaultDecoder, DeserializerAdapter, SerializerAdapter};
 use rustdds::policy::{Durability, History, Reliability};
 use rustdds::{
     DataWriterStatus, DomainParticipant, DomainParticipantBuilder, QosPolicies, QosPolicyBuilder,
@@ -57,12 +54,7 @@ pub struct DdsConfig {
 
 impl Default for DdsConfig {
     fn default() -> Self {
-        Self {
-            domain_id: 0,
-            socket_buffer_bytes: 64 << 20,
-            chunk_bytes: 60_000,
-            max_message_bytes: 1 << 30,
-        }
+        Self { domain_id: 0, socket_buffer_bytes: 64 << 20, chunk_bytes: 60_000, max_message_bytes: 1 << 30 }
     }
 }
 
@@ -84,19 +76,12 @@ impl std::fmt::Debug for DdsContext {
 }
 
 fn read_sysctl(name: &str) -> Option<usize> {
-    std::fs::read_to_string(format!("/proc/sys/net/core/{name}"))
-        .ok()?
-        .trim()
-        .parse()
-        .ok()
+    std::fs::read_to_string(format!("/proc/sys/net/core/{name}")).ok()?.trim().parse().ok()
 }
 
 /// Warn when the kernel will silently cap our socket buffers below what was asked.
 fn check_socket_caps(wanted: usize) {
-    for (key, sysctl) in [
-        ("rmem_max", "net.core.rmem_max"),
-        ("wmem_max", "net.core.wmem_max"),
-    ] {
+    for (key, sysctl) in [("rmem_max", "net.core.rmem_max"), ("wmem_max", "net.core.wmem_max")] {
         if let Some(cap) = read_sysctl(key) {
             if cap < wanted {
                 tracing::warn!(
@@ -114,14 +99,10 @@ fn dds_err(e: impl std::fmt::Debug) -> CreateError {
 
 fn to_dds_qos(q: &Qos, depth: usize) -> QosPolicies {
     QosPolicyBuilder::new()
-        .history(History::KeepLast {
-            depth: depth.clamp(1, i32::MAX as usize) as i32,
-        })
+        .history(History::KeepLast { depth: depth.clamp(1, i32::MAX as usize) as i32 })
         .reliability(match q.reliability {
             QReliability::BestEffort => Reliability::BestEffort,
-            QReliability::Reliable => Reliability::Reliable {
-                max_blocking_time: rustdds::Duration::from_millis(100),
-            },
+            QReliability::Reliable => Reliability::Reliable { max_blocking_time: rustdds::Duration::from_millis(100) },
         })
         .durability(match q.durability {
             QDurability::Volatile => Durability::Volatile,
@@ -138,9 +119,7 @@ fn reader_qos(q: &Qos, base: QosPolicies) -> QosPolicies {
     if q.is_reliable() && q.durability == QDurability::Volatile {
         QosPolicies::builder()
             .history(History::KeepAll)
-            .reliability(Reliability::Reliable {
-                max_blocking_time: rustdds::Duration::from_millis(100),
-            })
+            .reliability(Reliability::Reliable { max_blocking_time: rustdds::Duration::from_millis(100) })
             .durability(Durability::Volatile)
             .build()
     } else {
@@ -166,14 +145,7 @@ impl DdsContext {
         let qos = QosPolicyBuilder::new().build();
         let publisher = dp.create_publisher(&qos).map_err(dds_err)?;
         let subscriber = dp.create_subscriber(&qos).map_err(dds_err)?;
-        Ok(Self {
-            ros,
-            dp,
-            publisher,
-            subscriber,
-            config,
-            next_writer_id: Arc::new(Mutex::new(0)),
-        })
+        Ok(Self { ros, dp, publisher, subscriber, config, next_writer_id: Arc::new(Mutex::new(0)) })
     }
 
     pub fn config(&self) -> &DdsConfig {
@@ -190,9 +162,7 @@ impl DdsContext {
             topic: format!("{namespace}/{name}"),
             why: format!("node name: {e:?}"),
         })?;
-        self.ros
-            .new_node(nn, NodeOptions::new().enable_rosout(false))
-            .map_err(dds_err)
+        self.ros.new_node(nn, NodeOptions::new().enable_rosout(false)).map_err(dds_err)
     }
 
     fn topic(
@@ -203,16 +173,10 @@ impl DdsContext {
         type_name: &str,
         qos: &QosPolicies,
     ) -> Result<rustdds::Topic, CreateError> {
-        let name = Name::parse(topic).map_err(|e| CreateError::TopicName {
-            topic: topic.into(),
-            why: format!("{e:?}"),
-        })?;
-        node.create_topic(
-            &name,
-            MessageTypeName::new(package, type_name),
-            &ros2_client::QosProfile::from(qos),
-        )
-        .map_err(dds_err)
+        let name =
+            Name::parse(topic).map_err(|e| CreateError::TopicName { topic: topic.into(), why: format!("{e:?}") })?;
+        node.create_topic(&name, MessageTypeName::new(package, type_name), &ros2_client::QosProfile::from(qos))
+            .map_err(dds_err)
     }
 
     pub fn publisher<T: RosMessage>(
@@ -224,32 +188,16 @@ impl DdsContext {
         let d = T::DESCRIPTOR;
         let dq = to_dds_qos(qos, qos.depth);
         let t = self.topic(node, topic, d.package, d.name, &dq)?;
-        let writer = self
-            .publisher
-            .create_datawriter_no_key::<Encoded, PassThrough>(&t, Some(dq))
-            .map_err(dds_err)?;
+        let writer = self.publisher.create_datawriter_no_key::<Encoded, PassThrough>(&t, Some(dq)).map_err(dds_err)?;
         let chunk_writer = if self.config.chunk_bytes > 0 {
             let cq = to_dds_qos(qos, chunk_depth(qos, self.config.chunk_bytes));
-            let ct = self.topic(
-                node,
-                &format!("{topic}/_chunks"),
-                "tjy_msgs",
-                "MessageChunk",
-                &cq,
-            )?;
-            Some(
-                self.publisher
-                    .create_datawriter_no_key::<Encoded, PassThrough>(&ct, Some(cq))
-                    .map_err(dds_err)?,
-            )
+            let ct = self.topic(node, &format!("{topic}/_chunks"), "tjy_msgs", "MessageChunk", &cq)?;
+            Some(self.publisher.create_datawriter_no_key::<Encoded, PassThrough>(&ct, Some(cq)).map_err(dds_err)?)
         } else {
             None
         };
         let writer_id = {
-            let mut n = self
-                .next_writer_id
-                .lock()
-                .unwrap_or_else(|e| e.into_inner());
+            let mut n = self.next_writer_id.lock().unwrap_or_else(|e| e.into_inner());
             *n += 1;
             *n
         };
@@ -275,34 +223,19 @@ impl DdsContext {
         let dq = to_dds_qos(qos, qos.depth);
         let t = self.topic(node, topic, d.package, d.name, &dq)?;
         let dq = reader_qos(qos, dq);
-        let mut reader = self
-            .subscriber
-            .create_datareader_no_key::<Decoded<T>, TjyAdapter<T>>(&t, Some(dq))
-            .map_err(dds_err)?;
+        let mut reader =
+            self.subscriber.create_datareader_no_key::<Decoded<T>, TjyAdapter<T>>(&t, Some(dq)).map_err(dds_err)?;
         let poll = Poll::new().map_err(dds_err)?;
-        poll.registry()
-            .register(&mut reader, Token(0), Interest::READABLE)
-            .map_err(dds_err)?;
+        poll.registry().register(&mut reader, Token(0), Interest::READABLE).map_err(dds_err)?;
         let chunk_reader = if self.config.chunk_bytes > 0 {
             let cq = to_dds_qos(qos, chunk_depth(qos, self.config.chunk_bytes));
-            let ct = self.topic(
-                node,
-                &format!("{topic}/_chunks"),
-                "tjy_msgs",
-                "MessageChunk",
-                &cq,
-            )?;
+            let ct = self.topic(node, &format!("{topic}/_chunks"), "tjy_msgs", "MessageChunk", &cq)?;
             let cq = reader_qos(qos, cq);
             let mut r = self
                 .subscriber
-                .create_datareader_no_key::<Decoded<MessageChunk>, TjyAdapter<MessageChunk>>(
-                    &ct,
-                    Some(cq),
-                )
+                .create_datareader_no_key::<Decoded<MessageChunk>, TjyAdapter<MessageChunk>>(&ct, Some(cq))
                 .map_err(dds_err)?;
-            poll.registry()
-                .register(&mut r, Token(1), Interest::READABLE)
-                .map_err(dds_err)?;
+            poll.registry().register(&mut r, Token(1), Interest::READABLE).map_err(dds_err)?;
             Some(r)
         } else {
             None
@@ -362,10 +295,7 @@ pub struct Decoded<T>(pub Result<T, CdrError>);
 
 pub struct TjyAdapter<T>(PhantomData<T>);
 
-const ENCODINGS: [RepresentationIdentifier; 2] = [
-    RepresentationIdentifier::CDR_LE,
-    RepresentationIdentifier::CDR_BE,
-];
+const ENCODINGS: [RepresentationIdentifier; 2] = [RepresentationIdentifier::CDR_LE, RepresentationIdentifier::CDR_BE];
 
 impl<T: RosMessage> DeserializerAdapter<Decoded<T>> for TjyAdapter<T> {
     type Error = CdrError;
@@ -393,11 +323,7 @@ impl<T: RosMessage> DefaultDecoder<Decoded<T>> for TjyAdapter<T> {
 
 impl<'de, T: RosMessage> Decode<'de, Decoded<T>> for TjyDecoder<T> {
     type Error = CdrError;
-    fn decode_bytes(
-        self,
-        input: &'de [u8],
-        encoding: RepresentationIdentifier,
-    ) -> Result<Decoded<T>, CdrError> {
+    fn decode_bytes(self, input: &'de [u8], encoding: RepresentationIdentifier) -> Result<Decoded<T>, CdrError> {
         note_copy(input.len()); // deserialisation out of the DDS receive buffer
                                 // Never fail here: a failure would be swallowed by the DDS stack; we want to count it.
         Ok(Decoded(if encoding == RepresentationIdentifier::CDR_BE {
@@ -423,10 +349,7 @@ pub struct DdsPublisher {
 
 impl DdsPublisher {
     fn werr(&self, e: impl std::fmt::Debug) -> PublishError {
-        PublishError::Dds {
-            topic: self.topic.clone(),
-            why: format!("{e:?}"),
-        }
+        PublishError::Dds { topic: self.topic.clone(), why: format!("{e:?}") }
     }
 
     pub fn publish<T: RosMessage>(&self, msg: &T) -> Result<(), PublishError> {
@@ -435,10 +358,24 @@ impl DdsPublisher {
         note_copy(body.len()); // serialisation
         match &self.chunk_writer {
             Some(cw) if body.len() > self.chunk_bytes => self.publish_chunked(cw, &body, sent),
-            _ => self
-                .writer
-                .write(Encoded(Bytes::from(body)), Some(sent))
-                .map_err(|e| self.werr(e)),
+            _ => self.write(&self.writer, Encoded(Bytes::from(body)), sent),
+        }
+    }
+
+    /// Write one sample; while a reliable writer's send window is full (readers have not
+    /// acknowledged enough yet), keep waiting instead of dropping: back-pressure, bounded
+    /// by `WRITE_BLOCK_LIMIT` so a dead reader cannot stall a node forever.
+    fn write(&self, w: &DataWriter<Encoded, PassThrough>, data: Encoded, sent: rustdds::Timestamp) -> Result<(), PublishError> {
+        let started = Instant::now();
+        let mut data = data;
+        loop {
+            match w.write(data, Some(sent)) {
+                Ok(()) => return Ok(()),
+                Err(rustdds::dds::result::WriteError::WouldBlock { data: back }) if started.elapsed() < WRITE_BLOCK_LIMIT => {
+                    data = back;
+                }
+                Err(e) => return Err(self.werr(e)),
+            }
         }
     }
 
@@ -464,8 +401,7 @@ impl DdsPublisher {
             tjy_msgs::Cdr::encode(&(count as u32), &mut w);
             tjy_msgs::Cdr::encode(&(body.len() as u64), &mut w);
             w.write_byte_seq(piece);
-            cw.write(Encoded(Bytes::from(w.into_inner())), Some(sent))
-                .map_err(|e| self.werr(e))?;
+            self.write(cw, Encoded(Bytes::from(w.into_inner())), sent)?;
         }
         Ok(())
     }
@@ -476,9 +412,7 @@ impl DdsPublisher {
         let drain = |w: &DataWriter<Encoded, PassThrough>, count: &mut i32| {
             while let Some(status) = w.try_recv_status() {
                 match status {
-                    DataWriterStatus::PublicationMatched { current, .. } => {
-                        *count = current.count()
-                    }
+                    DataWriterStatus::PublicationMatched { current, .. } => *count = current.count(),
                     other => tracing::debug!(topic = %self.topic, ?other, "DDS writer status"),
                 }
             }
@@ -517,6 +451,9 @@ struct Partial {
     started: Instant,
 }
 
+/// How long a reliable write waits for a full send window before it fails.
+const WRITE_BLOCK_LIMIT: Duration = Duration::from_secs(10);
+
 /// At most this many messages may be half-received per subscriber; older ones are
 /// reported as lost.
 const MAX_PARTIALS: usize = 4;
@@ -534,18 +471,11 @@ pub struct DdsSubscriber<T: RosMessage> {
 
 impl<T: RosMessage> DdsSubscriber<T> {
     fn rerr(&self, e: impl std::fmt::Debug) -> RecvError {
-        RecvError::Dds {
-            topic: self.topic.clone(),
-            why: format!("{e:?}"),
-        }
+        RecvError::Dds { topic: self.topic.clone(), why: format!("{e:?}") }
     }
 
     fn malformed(&self, why: String) -> Event<T> {
-        Event::Malformed(Malformed {
-            topic: self.topic.clone(),
-            type_name: T::DESCRIPTOR.ros_name(),
-            why,
-        })
+        Event::Malformed(Malformed { topic: self.topic.clone(), type_name: T::DESCRIPTOR.ros_name(), why })
     }
 
     fn finish(&self, decoded: Result<T, CdrError>, seq: u64, sent_ns: i64) -> Event<T> {
@@ -553,11 +483,7 @@ impl<T: RosMessage> DdsSubscriber<T> {
             Ok(m) => match check_message(&self.topic, &m) {
                 Ok(()) => Event::Message(Sample {
                     body: Body::Owned(m),
-                    info: SampleInfo {
-                        seq,
-                        sent_ns,
-                        received_ns: wall_ns(),
-                    },
+                    info: SampleInfo { seq, sent_ns, received_ns: wall_ns() },
                 }),
                 Err(e) => Event::Malformed(e),
             },
@@ -566,12 +492,7 @@ impl<T: RosMessage> DdsSubscriber<T> {
     }
 
     /// Add one chunk; returns an event when it completes a message or is bad.
-    fn on_chunk(
-        &mut self,
-        writer: GUID,
-        sent_ns: i64,
-        chunk: Result<MessageChunk, CdrError>,
-    ) -> Option<Event<T>> {
+    fn on_chunk(&mut self, writer: GUID, sent_ns: i64, chunk: Result<MessageChunk, CdrError>) -> Option<Event<T>> {
         let c = match chunk {
             Ok(c) => c,
             Err(e) => return Some(self.malformed(format!("chunk: {e}"))),
@@ -585,31 +506,17 @@ impl<T: RosMessage> DdsSubscriber<T> {
             )));
         }
         // All chunks but the last have the same length; the last one ends the message.
-        let offset = if c.index + 1 == c.count {
-            total - len
-        } else {
-            c.index as usize * len
-        };
+        let offset = if c.index + 1 == c.count { total - len } else { c.index as usize * len };
         if offset + len > total {
-            return Some(self.malformed(format!(
-                "chunk {} of message {:#x} runs past its end",
-                c.index, c.message_id
-            )));
+            return Some(self.malformed(format!("chunk {} of message {:#x} runs past its end", c.index, c.message_id)));
         }
         let key = (writer, c.message_id);
         let mut evicted = None;
         if !self.partials.contains_key(&key) && self.partials.len() >= MAX_PARTIALS {
-            if let Some(oldest) = self
-                .partials
-                .iter()
-                .min_by_key(|(_, p)| p.started)
-                .map(|(k, _)| *k)
-            {
+            if let Some(oldest) = self.partials.iter().min_by_key(|(_, p)| p.started).map(|(k, _)| *k) {
                 if let Some(p) = self.partials.remove(&oldest) {
-                    evicted = Some(format!(
-                        "message {:#x} lost: {} of {} chunks arrived",
-                        oldest.1, p.received, p.count
-                    ));
+                    evicted =
+                        Some(format!("message {:#x} lost: {} of {} chunks arrived", oldest.1, p.received, p.count));
                 }
             }
         }
@@ -622,10 +529,7 @@ impl<T: RosMessage> DdsSubscriber<T> {
             started: Instant::now(),
         });
         if p.count != c.count || p.total != total {
-            return Some(self.malformed(format!(
-                "chunks of message {:#x} disagree on its size",
-                c.message_id
-            )));
+            return Some(self.malformed(format!("chunks of message {:#x} disagree on its size", c.message_id)));
         }
         if !p.have[c.index as usize] {
             p.have[c.index as usize] = true;
@@ -654,10 +558,9 @@ impl<T: RosMessage> DdsSubscriber<T> {
             let Some(r) = self.chunk_reader.as_mut() else {
                 return Ok(None);
             };
-            let Some(s) = r.take_next_sample().map_err(|e| RecvError::Dds {
-                topic: self.topic.clone(),
-                why: format!("{e:?}"),
-            })?
+            let Some(s) = r
+                .take_next_sample()
+                .map_err(|e| RecvError::Dds { topic: self.topic.clone(), why: format!("{e:?}") })?
             else {
                 return Ok(None);
             };

@@ -57,11 +57,7 @@ impl InprocBus {
         Self::default()
     }
 
-    fn topic_state<T: RosMessage>(
-        &self,
-        topic: &str,
-        qos: &Qos,
-    ) -> Result<Arc<Mutex<TopicState<T>>>, CreateError> {
+    fn topic_state<T: RosMessage>(&self, topic: &str, qos: &Qos) -> Result<Arc<Mutex<TopicState<T>>>, CreateError> {
         let mut topics = self.topics.lock().unwrap_or_else(|e| e.into_inner());
         let entry = topics.entry(topic.to_string()).or_insert_with(|| Topic {
             type_id: TypeId::of::<T>(),
@@ -80,15 +76,13 @@ impl InprocBus {
                 requested: T::DESCRIPTOR.ros_name(),
             });
         }
-        let state = entry
-            .state
-            .downcast_ref::<Arc<Mutex<TopicState<T>>>>()
-            .cloned()
-            .ok_or_else(|| CreateError::TypeMismatch {
+        let state = entry.state.downcast_ref::<Arc<Mutex<TopicState<T>>>>().cloned().ok_or_else(|| {
+            CreateError::TypeMismatch {
                 topic: topic.into(),
                 existing: entry.type_name.clone(),
                 requested: T::DESCRIPTOR.ros_name(),
-            })?;
+            }
+        })?;
         if qos.durability == Durability::TransientLocal {
             let mut st = state.lock().unwrap_or_else(|e| e.into_inner());
             st.history_depth = st.history_depth.max(qos.depth);
@@ -96,22 +90,11 @@ impl InprocBus {
         Ok(state)
     }
 
-    pub fn publisher<T: RosMessage>(
-        &self,
-        topic: &str,
-        qos: &Qos,
-    ) -> Result<InprocPublisher<T>, CreateError> {
-        Ok(InprocPublisher {
-            state: self.topic_state::<T>(topic, qos)?,
-            topic: topic.into(),
-        })
+    pub fn publisher<T: RosMessage>(&self, topic: &str, qos: &Qos) -> Result<InprocPublisher<T>, CreateError> {
+        Ok(InprocPublisher { state: self.topic_state::<T>(topic, qos)?, topic: topic.into() })
     }
 
-    pub fn subscriber<T: RosMessage>(
-        &self,
-        topic: &str,
-        qos: &Qos,
-    ) -> Result<InprocSubscriber<T>, CreateError> {
+    pub fn subscriber<T: RosMessage>(&self, topic: &str, qos: &Qos) -> Result<InprocSubscriber<T>, CreateError> {
         let state = self.topic_state::<T>(topic, qos)?;
         let queue = Arc::new(Queue {
             items: Mutex::new(VecDeque::new()),
@@ -129,10 +112,7 @@ impl InprocBus {
             st.subs.retain(|w| w.strong_count() > 0);
             st.subs.push(Arc::downgrade(&queue));
         }
-        Ok(InprocSubscriber {
-            queue,
-            topic: topic.into(),
-        })
+        Ok(InprocSubscriber { queue, topic: topic.into() })
     }
 }
 
@@ -155,10 +135,7 @@ impl<T: RosMessage> InprocPublisher<T> {
                 }
             }
             st.subs.retain(|w| w.strong_count() > 0);
-            (
-                seq,
-                st.subs.iter().filter_map(Weak::upgrade).collect::<Vec<_>>(),
-            )
+            (seq, st.subs.iter().filter_map(Weak::upgrade).collect::<Vec<_>>())
         };
         for q in queues {
             let mut items = q.items.lock().unwrap_or_else(|e| e.into_inner());
@@ -171,11 +148,7 @@ impl<T: RosMessage> InprocPublisher<T> {
                         items.pop_front();
                         break;
                     }
-                    items = q
-                        .cond
-                        .wait_timeout(items, left)
-                        .unwrap_or_else(|e| e.into_inner())
-                        .0;
+                    items = q.cond.wait_timeout(items, left).unwrap_or_else(|e| e.into_inner()).0;
                 }
             } else {
                 while items.len() >= q.depth {
@@ -208,16 +181,9 @@ impl<T: RosMessage> InprocSubscriber<T> {
                 // Wake a reliable publisher waiting for room.
                 self.queue.cond.notify_all();
                 drop(items);
-                let info = SampleInfo {
-                    seq,
-                    sent_ns,
-                    received_ns: wall_ns(),
-                };
+                let info = SampleInfo { seq, sent_ns, received_ns: wall_ns() };
                 return Some(match check_message(&self.topic, &*msg) {
-                    Ok(()) => Event::Message(Sample {
-                        body: Body::Shared(msg),
-                        info,
-                    }),
+                    Ok(()) => Event::Message(Sample { body: Body::Shared(msg), info }),
                     Err(m) => Event::Malformed(m),
                 });
             }
@@ -225,12 +191,7 @@ impl<T: RosMessage> InprocSubscriber<T> {
             if left.is_zero() {
                 return None;
             }
-            items = self
-                .queue
-                .cond
-                .wait_timeout(items, left)
-                .unwrap_or_else(|e| e.into_inner())
-                .0;
+            items = self.queue.cond.wait_timeout(items, left).unwrap_or_else(|e| e.into_inner()).0;
         }
     }
 }

@@ -36,9 +36,7 @@ impl std::str::FromStr for Backend {
             "dds" => Ok(Self::Dds),
             "iceoryx2" | "shm" => Ok(Self::Iceoryx2),
             "inproc" => Ok(Self::Inproc),
-            other => Err(format!(
-                "unknown transport '{other}' (expected dds, iceoryx2 or inproc)"
-            )),
+            other => Err(format!("unknown transport '{other}' (expected dds, iceoryx2 or inproc)")),
         }
     }
 }
@@ -63,11 +61,7 @@ pub enum CreateError {
     #[error("iceoryx2 topic {topic}: {why}")]
     Iceoryx2 { topic: String, why: String },
     #[error("topic {topic} carries {existing}, not {requested}")]
-    TypeMismatch {
-        topic: String,
-        existing: String,
-        requested: String,
-    },
+    TypeMismatch { topic: String, existing: String, requested: String },
 }
 
 /// Errors publishing.
@@ -78,11 +72,7 @@ pub enum PublishError {
     #[error("iceoryx2 publish on {topic}: {why}")]
     Iceoryx2 { topic: String, why: String },
     #[error("message on {topic} is {size} bytes, the limit is {limit}")]
-    TooLarge {
-        topic: String,
-        size: usize,
-        limit: usize,
-    },
+    TooLarge { topic: String, size: usize, limit: usize },
 }
 
 /// Errors receiving (the transport itself failed; malformed messages are not errors).
@@ -132,10 +122,7 @@ pub(crate) fn note_copy(bytes: usize) {
 /// (copy operations, bytes copied) of message payloads in this process so far. Divide
 /// the bytes by a message's size to get whole-payload copies per message.
 pub fn payload_copies() -> (u64, u64) {
-    (
-        PAYLOAD_COPIES.load(Ordering::Relaxed),
-        PAYLOAD_COPY_BYTES.load(Ordering::Relaxed),
-    )
+    (PAYLOAD_COPIES.load(Ordering::Relaxed), PAYLOAD_COPY_BYTES.load(Ordering::Relaxed))
 }
 
 /// Reassure the type system that a value of type `A` is a `B` (same `TypeId`), without
@@ -325,19 +312,12 @@ impl Publisher<PointCloud2> {
     /// buffer of `meta.row_step * meta.height` bytes). Over iceoryx2 the buffer is the
     /// shared-memory sample itself: no copy, no serialisation. `meta.data` is ignored.
     /// `fill` may run more than once (a reliable iceoryx2 send that must be repeated).
-    pub fn publish_cloud_with(
-        &self,
-        meta: &PointCloud2,
-        mut fill: impl FnMut(&mut [u8]),
-    ) -> Result<(), PublishError> {
+    pub fn publish_cloud_with(&self, meta: &PointCloud2, mut fill: impl FnMut(&mut [u8])) -> Result<(), PublishError> {
         let len = meta.row_step as usize * meta.height as usize;
         match &self.inner {
             PubInner::Shm(p) => p.publish_cloud_with(meta, len, fill),
             _ => {
-                let mut cloud = PointCloud2 {
-                    data: vec![0; len],
-                    ..meta.clone()
-                };
+                let mut cloud = PointCloud2 { data: vec![0; len], ..meta.clone() };
                 fill(&mut cloud.data);
                 self.publish(cloud)
             }

@@ -9,8 +9,7 @@
 //! the context removes the stale resources of nodes whose process died.
 
 use super::{
-    check_message, note_copy, Body, CreateError, Event, Malformed, PublishError, RecvError, Sample,
-    SampleInfo,
+    check_message, note_copy, Body, CreateError, Event, Malformed, PublishError, RecvError, Sample, SampleInfo,
 };
 use crate::clock::wall_ns;
 use crate::qos::{Durability, Qos};
@@ -34,10 +33,10 @@ type Svc = ipc::Service;
 /// Service limits. They are fixed (not per QoS) because every participant of a service
 /// must agree on them; the QoS depth maps onto the subscriber's buffer within them.
 const MAX_PUBLISHERS: usize = 8;
-const MAX_SUBSCRIBERS: usize = 16;
-const MAX_BUFFER: usize = 16;
-const HISTORY: usize = 16;
-const MAX_BORROWED: usize = 4;
+const MAX_SUBSCRIBERS: usize = 8;
+const MAX_BUFFER: usize = 8;
+const HISTORY: usize = 8;
+const MAX_BORROWED: usize = 2;
 /// Slices start at this size and grow by powers of two as bigger messages come.
 const INITIAL_SLICE: usize = 64 * 1024;
 static NEXT_PUBLISHER: AtomicU64 = AtomicU64::new(1);
@@ -58,10 +57,7 @@ impl std::fmt::Debug for ShmContext {
 }
 
 fn iox_err(topic: &str, e: impl std::fmt::Debug) -> CreateError {
-    CreateError::Iceoryx2 {
-        topic: topic.into(),
-        why: format!("{e:?}"),
-    }
+    CreateError::Iceoryx2 { topic: topic.into(), why: format!("{e:?}") }
 }
 
 /// The iceoryx2 configuration for a tjy "shm domain": all files it creates carry the
@@ -79,11 +75,7 @@ impl ShmContext {
         let cfg = config_for(domain)?;
         let cleaned = cleanup_stale(&cfg);
         if cleaned > 0 {
-            tracing::info!(
-                domain,
-                cleaned,
-                "removed stale iceoryx2 resources of dead processes"
-            );
+            tracing::info!(domain, cleaned, "removed stale iceoryx2 resources of dead processes");
         }
         let name = NodeName::new(node_name).map_err(|e| iox_err(node_name, e))?;
         let node = NodeBuilder::new()
@@ -125,14 +117,9 @@ impl ShmContext {
             .open_or_create()
             .map_err(|e| CreateError::Iceoryx2 {
                 topic: topic.into(),
-                why: format!(
-                    "{e:?} (do all participants use the same reliability for this topic?)"
-                ),
+                why: format!("{e:?} (do all participants use the same reliability for this topic?)"),
             })?;
-        let ev_name: ServiceName = format!("{base}/_event")
-            .as_str()
-            .try_into()
-            .map_err(|e| iox_err(topic, e))?;
+        let ev_name: ServiceName = format!("{base}/_event").as_str().try_into().map_err(|e| iox_err(topic, e))?;
         let ev = self
             .node
             .service_builder(&ev_name)
@@ -157,14 +144,10 @@ impl ShmContext {
             })
             .create()
             .map_err(|e| iox_err(topic, e))?;
-        let notifier = ev
-            .notifier_builder()
-            .create()
-            .map_err(|e| iox_err(topic, e))?;
+        let notifier = ev.notifier_builder().create().map_err(|e| iox_err(topic, e))?;
         // Unique per process and publisher; collisions across processes would need the
         // same pid, which cannot coexist.
-        let publisher_id =
-            (u64::from(std::process::id()) << 32) | NEXT_PUBLISHER.fetch_add(1, Ordering::Relaxed);
+        let publisher_id = (u64::from(std::process::id()) << 32) | NEXT_PUBLISHER.fetch_add(1, Ordering::Relaxed);
         Ok(ShmPublisher {
             publisher,
             notifier,
@@ -176,21 +159,10 @@ impl ShmContext {
         })
     }
 
-    pub fn subscriber<T: RosMessage>(
-        &self,
-        topic: &str,
-        qos: &Qos,
-    ) -> Result<ShmSubscriber<T>, CreateError> {
+    pub fn subscriber<T: RosMessage>(&self, topic: &str, qos: &Qos) -> Result<ShmSubscriber<T>, CreateError> {
         let (ps, ev) = self.services(topic, qos)?;
-        let subscriber = ps
-            .subscriber_builder()
-            .buffer_size(MAX_BUFFER)
-            .create()
-            .map_err(|e| iox_err(topic, e))?;
-        let listener = ev
-            .listener_builder()
-            .create()
-            .map_err(|e| iox_err(topic, e))?;
+        let subscriber = ps.subscriber_builder().buffer_size(MAX_BUFFER).create().map_err(|e| iox_err(topic, e))?;
+        let listener = ev.listener_builder().create().map_err(|e| iox_err(topic, e))?;
         let waitset = WaitSetBuilder::new()
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Svc>()
@@ -203,11 +175,7 @@ impl ShmContext {
             // Samples published before the subscriber joined are the service history:
             // volatile subscribers skip it, transient-local ones take its last `depth`.
             joined_ns: wall_ns(),
-            history_depth: if qos.durability == Durability::TransientLocal {
-                qos.depth.max(1)
-            } else {
-                0
-            },
+            history_depth: if qos.durability == Durability::TransientLocal { qos.depth.max(1) } else { 0 },
             pending: VecDeque::new(),
             last_seq: HashMap::new(),
             _t: PhantomData,
@@ -241,10 +209,7 @@ pub struct ShmPublisher {
 
 impl ShmPublisher {
     fn perr(&self, e: impl std::fmt::Debug) -> PublishError {
-        PublishError::Iceoryx2 {
-            topic: self.topic.clone(),
-            why: format!("{e:?}"),
-        }
+        PublishError::Iceoryx2 { topic: self.topic.clone(), why: format!("{e:?}") }
     }
 
     fn next_seq(&self) -> u64 {
@@ -272,10 +237,7 @@ impl ShmPublisher {
         let mut backoff = Duration::from_micros(20);
         loop {
             let expected = self.subscriber_count();
-            let sample = self
-                .publisher
-                .loan_slice_uninit(len)
-                .map_err(|e| self.perr(e))?;
+            let sample = self.publisher.loan_slice_uninit(len).map_err(|e| self.perr(e))?;
             // Zeroing is a memset of fresh memory, not a copy of payload; it keeps `fill` safe.
             let mut sample = sample.write_from_fn(|_| 0u8);
             fill(sample.payload_mut());
@@ -319,11 +281,7 @@ impl ShmPublisher {
         let bytes = msg.to_cdr();
         note_copy(bytes.len()); // serialisation
         note_copy(bytes.len()); // into the loan
-        self.send_with(
-            bytes.len(),
-            |h| h.kind = kind::CDR,
-            |buf| buf.copy_from_slice(&bytes),
-        )
+        self.send_with(bytes.len(), |h| h.kind = kind::CDR, |buf| buf.copy_from_slice(&bytes))
     }
 
     pub fn publish_cloud_with(
@@ -332,10 +290,8 @@ impl ShmPublisher {
         len: usize,
         fill: impl FnMut(&mut [u8]),
     ) -> Result<(), PublishError> {
-        let m = ShmCloudMeta::from_cloud(meta).map_err(|e| PublishError::Iceoryx2 {
-            topic: self.topic.clone(),
-            why: e.to_string(),
-        })?;
+        let m = ShmCloudMeta::from_cloud(meta)
+            .map_err(|e| PublishError::Iceoryx2 { topic: self.topic.clone(), why: e.to_string() })?;
         self.send_with(
             len,
             |h| {
@@ -364,10 +320,7 @@ impl ShmCloudSample {
 
     pub fn to_owned_cloud(&self) -> PointCloud2 {
         note_copy(self.sample.payload().len());
-        PointCloud2 {
-            data: self.sample.payload().to_vec(),
-            ..self.meta.clone()
-        }
+        PointCloud2 { data: self.sample.payload().to_vec(), ..self.meta.clone() }
     }
 }
 
@@ -387,27 +340,16 @@ pub struct ShmSubscriber<T: RosMessage> {
 
 impl<T: RosMessage> ShmSubscriber<T> {
     fn rerr(&self, e: impl std::fmt::Debug) -> RecvError {
-        RecvError::Iceoryx2 {
-            topic: self.topic.clone(),
-            why: format!("{e:?}"),
-        }
+        RecvError::Iceoryx2 { topic: self.topic.clone(), why: format!("{e:?}") }
     }
 
     fn malformed(&self, why: String) -> Event<T> {
-        Event::Malformed(Malformed {
-            topic: self.topic.clone(),
-            type_name: T::DESCRIPTOR.ros_name(),
-            why,
-        })
+        Event::Malformed(Malformed { topic: self.topic.clone(), type_name: T::DESCRIPTOR.ros_name(), why })
     }
 
     fn convert(&self, sample: IoxSample<Svc, [u8], ShmHeader>) -> Event<T> {
         let h = *sample.user_header();
-        let info = SampleInfo {
-            seq: h.seq,
-            sent_ns: h.publish_ns,
-            received_ns: wall_ns(),
-        };
+        let info = SampleInfo { seq: h.seq, sent_ns: h.publish_ns, received_ns: wall_ns() };
         match h.kind {
             kind::CLOUD if std::any::TypeId::of::<T>() == std::any::TypeId::of::<PointCloud2>() => {
                 let meta = match h.cloud.to_meta_cloud() {
@@ -426,8 +368,7 @@ impl<T: RosMessage> ShmSubscriber<T> {
                 ) {
                     return self.malformed(e.to_string());
                 }
-                let body: Body<PointCloud2> =
-                    Body::ShmCloud(Box::new(ShmCloudSample { sample, meta }));
+                let body: Body<PointCloud2> = Body::ShmCloud(Box::new(ShmCloudSample { sample, meta }));
                 match super::cast_box::<Body<PointCloud2>, Body<T>>(body) {
                     Ok(body) => Event::Message(Sample { body, info }),
                     Err(_) => self.malformed("internal: cloud body for a non-cloud type".into()),
@@ -437,19 +378,13 @@ impl<T: RosMessage> ShmSubscriber<T> {
                 note_copy(sample.payload().len()); // deserialisation
                 match T::from_cdr(sample.payload()) {
                     Ok(m) => match check_message(&self.topic, &m) {
-                        Ok(()) => Event::Message(Sample {
-                            body: Body::Owned(m),
-                            info,
-                        }),
+                        Ok(()) => Event::Message(Sample { body: Body::Owned(m), info }),
                         Err(e) => Event::Malformed(e),
                     },
                     Err(e) => self.malformed(e.to_string()),
                 }
             }
-            other => self.malformed(format!(
-                "sample kind {other} cannot be read as {}",
-                T::DESCRIPTOR.name
-            )),
+            other => self.malformed(format!("sample kind {other} cannot be read as {}", T::DESCRIPTOR.name)),
         }
     }
 
@@ -458,8 +393,7 @@ impl<T: RosMessage> ShmSubscriber<T> {
         loop {
             while let Some(sample) = self.subscriber.receive().map_err(|e| self.rerr(e))? {
                 let h = sample.user_header();
-                let (publisher_id, seq, history) =
-                    (h.publisher_id, h.seq, h.publish_ns < self.joined_ns);
+                let (publisher_id, seq, history) = (h.publisher_id, h.seq, h.publish_ns < self.joined_ns);
                 let last = self.last_seq.entry(publisher_id).or_insert(0);
                 if seq <= *last {
                     continue; // a repeat of a retried reliable send
@@ -470,10 +404,7 @@ impl<T: RosMessage> ShmSubscriber<T> {
                         let ev = match self.convert(sample) {
                             Event::Message(s) => {
                                 let info = s.info;
-                                Event::Message(Sample {
-                                    body: Body::Owned(s.into_owned()),
-                                    info,
-                                })
+                                Event::Message(Sample { body: Body::Owned(s.into_owned()), info })
                             }
                             m => m,
                         };
@@ -498,10 +429,7 @@ impl<T: RosMessage> ShmSubscriber<T> {
             if left.is_zero() {
                 return Ok(None);
             }
-            let guard = self
-                .waitset
-                .attach_notification(&self.listener)
-                .map_err(|e| self.rerr(e))?;
+            let guard = self.waitset.attach_notification(&self.listener).map_err(|e| self.rerr(e))?;
             let listener = &self.listener;
             self.waitset
                 .wait_and_process_once_with_timeout(
@@ -524,10 +452,7 @@ impl<T: RosMessage> ShmSubscriber<T> {
 /// state behind). Files live in /dev/shm and iceoryx2's root path under the domain prefix.
 pub fn remove_domain_files(domain: &str) {
     let prefix = format!("tjy_{domain}_");
-    let roots = [
-        std::path::PathBuf::from("/dev/shm"),
-        std::env::temp_dir().join("iceoryx2"),
-    ];
+    let roots = [std::path::PathBuf::from("/dev/shm"), std::env::temp_dir().join("iceoryx2")];
     for root in roots {
         remove_prefixed(&root, &prefix);
     }
