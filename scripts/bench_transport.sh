@@ -12,6 +12,8 @@ for points in 10000 100000 1000000 4000000; do
   for backend in iceoryx2 inproc dds; do
     rate=100
     [[ "$backend" == dds ]] && rate=10
+    # DDS carries ~160-300 MB/s here: 64 MB clouds at 10 Hz would only measure the backlog.
+    [[ "$backend" == dds && "$points" == 4000000 ]] && rate=2
     "$tjy" bench transport --backend "$backend" --points "$points" --rate "$rate" --seconds "$seconds" --json 2>/dev/null \
       || echo "{\"backend\":\"$backend\",\"points\":$points,\"error\":\"run failed\"}"
   done

@@ -180,6 +180,14 @@ impl CdrWriter {
         self.buf.push(0);
     }
 
+    /// Append `n` zero bytes and hand them out to be written in place (a producer that
+    /// fills a large field directly in the encode buffer saves a copy).
+    pub fn zeroed(&mut self, n: usize) -> &mut [u8] {
+        let start = self.buf.len();
+        self.buf.resize(start + n, 0);
+        &mut self.buf[start..]
+    }
+
     /// `uint8[]`: the count then one block copy.
     pub fn write_byte_seq(&mut self, bytes: &[u8]) {
         self.write_u32(bytes.len() as u32);

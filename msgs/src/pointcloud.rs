@@ -4,6 +4,7 @@
 //! shared memory) and reads fields in place: iterating `x y z`, `intensity`, `rgb`,
 //! `label` or normals never copies the point data.
 
+use crate::cdr::{Cdr, CdrError, CdrReader, CdrWriter};
 use crate::types::sensor_msgs::{PointCloud2, PointField};
 use crate::types::std_msgs::Header;
 use std::fmt;
@@ -218,6 +219,49 @@ impl PointCloud2 {
         let mut c = CloudLayout::xyzi().zeroed_cloud(header, points.len());
         write_xyzi(&mut c.data, points.iter().copied());
         c
+    }
+}
+
+impl PointCloud2 {
+    /// Encode the CDR body of a cloud with the layout of `meta` (its own `data` is
+    /// ignored) whose `data_len` point bytes `fill` writes in place in the encode
+    /// buffer: the producer's points are never copied into the message.
+    pub fn encode_filled(meta: &PointCloud2, data_len: usize, w: &mut CdrWriter, fill: impl FnOnce(&mut [u8])) {
+        meta.header.encode(w);
+        meta.height.encode(w);
+        meta.width.encode(w);
+        meta.fields.encode(w);
+        meta.is_bigendian.encode(w);
+        meta.point_step.encode(w);
+        meta.row_step.encode(w);
+        w.write_u32(data_len as u32);
+        fill(w.zeroed(data_len));
+        meta.is_dense.encode(w);
+    }
+
+    /// Decode a CDR body (no encapsulation header) that this call owns, turning the
+    /// buffer itself into `data` (one in-place move of the point bytes instead of a new
+    /// allocation and copy).
+    pub fn from_cdr_body_vec(body: Vec<u8>) -> Result<Self, CdrError> {
+        let named = |e: CdrError| e.in_field("PointCloud2");
+        let mut r = CdrReader::body_only(&body);
+        let field = |e: CdrError, f: &str| named(e.in_field(f));
+        let header = Header::decode(&mut r).map_err(|e| field(e, "header"))?;
+        let height = u32::decode(&mut r).map_err(|e| field(e, "height"))?;
+        let width = u32::decode(&mut r).map_err(|e| field(e, "width"))?;
+        let fields = Vec::<PointField>::decode(&mut r).map_err(|e| field(e, "fields"))?;
+        let is_bigendian = bool::decode(&mut r).map_err(|e| field(e, "is_bigendian"))?;
+        let point_step = u32::decode(&mut r).map_err(|e| field(e, "point_step"))?;
+        let row_step = u32::decode(&mut r).map_err(|e| field(e, "row_step"))?;
+        let n = r.read_seq_len(1).map_err(|e| field(e, "data"))?;
+        let off = r.position();
+        r.take(n).map_err(|e| field(e, "data"))?;
+        let is_dense = bool::decode(&mut r).map_err(|e| field(e, "is_dense"))?;
+        r.finish().map_err(named)?;
+        let mut data = body;
+        data.truncate(off + n);
+        data.drain(..off);
+        Ok(Self { header, height, width, fields, is_bigendian, point_step, row_step, data, is_dense })
     }
 }
 
@@ -490,6 +534,20 @@ mod tests {
         c.data = [1.0f32, 9.0, 2.0, 9.0].iter().flat_map(|v| v.to_le_bytes()).collect();
         let v = c.view().unwrap();
         assert_eq!(v.iter::<f32>("x").unwrap().collect::<Vec<_>>(), vec![1.0, 2.0]);
+    }
+
+    #[test]
+    fn filled_encoding_and_owned_decoding_match_the_plain_codec() {
+        use crate::RosMessage;
+        let c = cloud();
+        let mut w = CdrWriter::body_only(0);
+        PointCloud2::encode_filled(&c, c.data.len(), &mut w, |b| b.copy_from_slice(&c.data));
+        let body = w.into_inner();
+        assert_eq!(body, c.to_cdr_body());
+        assert_eq!(PointCloud2::from_cdr_body_vec(body).unwrap(), c);
+        let mut cut = c.to_cdr_body();
+        cut.truncate(cut.len() - 9);
+        assert!(PointCloud2::from_cdr_body_vec(cut).unwrap_err().to_string().contains("PointCloud2.data"));
     }
 
     #[test]

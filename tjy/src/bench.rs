@@ -39,6 +39,11 @@ pub struct TransportArgs {
     /// History depth of the reliable QoS used.
     #[arg(long, default_value_t = 8)]
     pub depth: usize,
+    /// DDS: discover and send on every interface (the ROS 2 default) instead of
+    /// loopback only. Both processes of this benchmark are on this host, so by default
+    /// it runs as a single-host graph does with `ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`.
+    #[arg(long)]
+    pub dds_all_interfaces: bool,
 }
 
 #[derive(Args, Debug)]
@@ -53,6 +58,8 @@ pub struct SubArgs {
     pub timeout: f64,
     #[arg(long, default_value_t = 8)]
     pub depth: usize,
+    #[arg(long)]
+    pub dds_all_interfaces: bool,
 }
 
 #[derive(Args, Debug)]
@@ -69,12 +76,29 @@ pub fn run(c: BenchCommand) -> Result<()> {
     match c {
         BenchCommand::Transport(a) => transport(a),
         BenchCommand::TransportSub(a) => {
-            let r = subscribe(&GraphContext::with_backend(a.backend), &a.topic, a.expect, a.timeout, a.depth, true)?;
+            let r = subscribe(
+                &bench_context(a.backend, None, a.dds_all_interfaces),
+                &a.topic,
+                a.expect,
+                a.timeout,
+                a.depth,
+                true,
+            )?;
             println!("{r}");
             Ok(())
         }
         BenchCommand::Cdr(a) => cdr(a),
     }
+}
+
+fn bench_context(backend: Backend, shm_domain: Option<&str>, dds_all_interfaces: bool) -> GraphContext {
+    let mut b = GraphContext::builder().backend(backend);
+    if let Some(d) = shm_domain {
+        b = b.shm_domain(d);
+    }
+    let mut dds = b.dds_config().clone();
+    dds.localhost_only |= !dds_all_interfaces;
+    b.dds(dds).build()
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
@@ -139,7 +163,7 @@ fn transport(a: TransportArgs) -> Result<()> {
     let domain = format!("bench{pid}");
     let topic = format!("/tjy_bench/cloud_{pid}");
     let count = (a.rate * a.seconds).round().max(1.0) as u64;
-    let ctx = GraphContext::builder().backend(a.backend).shm_domain(&domain).build();
+    let ctx = bench_context(a.backend, Some(&domain), a.dds_all_interfaces);
     let timeout = a.seconds + 60.0;
 
     // The subscriber: another process, except in-process (which is the point of inproc).
@@ -155,6 +179,7 @@ fn transport(a: TransportArgs) -> Result<()> {
         let mut c = Command::new(std::env::current_exe()?)
             .args(["bench", "transport-sub", "--backend", &a.backend.to_string(), "--topic", &topic])
             .args(["--expect", &count.to_string(), "--timeout", &timeout.to_string(), "--depth", &a.depth.to_string()])
+            .args(if a.dds_all_interfaces { &["--dds-all-interfaces"][..] } else { &[][..] })
             .env("TJY_SHM_DOMAIN", &domain)
             .stdout(Stdio::piped())
             .spawn()
@@ -230,7 +255,8 @@ fn transport(a: TransportArgs) -> Result<()> {
     publish_us.sort_by(f64::total_cmp);
     let publish_p50 = percentile(&publish_us, 0.5);
     let out = json!({
-        "backend": a.backend.to_string(), "points": a.points, "bytes": bytes, "rate_hz": a.rate,
+        "backend": a.backend.to_string(),
+        "dds_interfaces": if a.backend != Backend::Dds { "n/a" } else if a.dds_all_interfaces { "all" } else { "loopback" }, "points": a.points, "bytes": bytes, "rate_hz": a.rate,
         "sent": sent, "delivered": delivered,
         "p50_us": percentile(&lat, 0.5), "p99_us": percentile(&lat, 0.99), "max_us": lat.last().copied().unwrap_or(f64::NAN),
         "throughput_mb_s": delivered as f64 * bytes as f64 / span_s / 1e6,

@@ -31,10 +31,9 @@ pub fn parse_backend(s: &str) -> Result<Backend, String> {
 
 fn main() {
     tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,ros2_client::distributions=error")),
-        )
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+            tracing_subscriber::EnvFilter::new("warn,ros2_client::distributions=error,rustdds::network=error")
+        }))
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();

@@ -53,6 +53,10 @@ impl GraphContextBuilder {
         self
     }
 
+    pub fn dds_config(&self) -> &DdsConfig {
+        &self.dds_config
+    }
+
     pub fn dds(mut self, cfg: DdsConfig) -> Self {
         self.dds_config = cfg;
         self

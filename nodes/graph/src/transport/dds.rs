@@ -50,11 +50,24 @@ pub struct DdsConfig {
     pub chunk_bytes: usize,
     /// Largest message a subscriber will reassemble (guards against corrupt totals).
     pub max_message_bytes: usize,
+    /// Talk over loopback only (ROS 2's `ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`, or the
+    /// older `ROS_LOCALHOST_ONLY=1`). Besides keeping the graph on this host, loopback's
+    /// 64 KiB MTU lets each chunk travel as one unfragmented datagram; over a 1500-byte
+    /// interface RustDDS splits every sample into 256-byte fragments.
+    pub localhost_only: bool,
 }
 
 impl Default for DdsConfig {
     fn default() -> Self {
-        Self { domain_id: 0, socket_buffer_bytes: 64 << 20, chunk_bytes: 60_000, max_message_bytes: 1 << 30 }
+        let localhost_only = std::env::var("ROS_AUTOMATIC_DISCOVERY_RANGE").is_ok_and(|v| v == "LOCALHOST")
+            || std::env::var("ROS_LOCALHOST_ONLY").is_ok_and(|v| v == "1");
+        Self {
+            domain_id: 0,
+            socket_buffer_bytes: 64 << 20,
+            chunk_bytes: 60_000,
+            max_message_bytes: 1 << 30,
+            localhost_only,
+        }
     }
 }
 
@@ -136,11 +149,13 @@ fn chunk_depth(q: &Qos, chunk_bytes: usize) -> usize {
 impl DdsContext {
     pub fn new(config: DdsConfig) -> Result<Self, CreateError> {
         check_socket_caps(config.socket_buffer_bytes);
-        let dp = DomainParticipantBuilder::new(config.domain_id)
+        let mut builder = DomainParticipantBuilder::new(config.domain_id)
             .socket_receive_buffer_size(config.socket_buffer_bytes)
-            .socket_send_buffer_size(config.socket_buffer_bytes)
-            .build()
-            .map_err(dds_err)?;
+            .socket_send_buffer_size(config.socket_buffer_bytes);
+        if config.localhost_only {
+            builder = builder.with_only_networks([std::net::Ipv4Addr::LOCALHOST]);
+        }
+        let dp = builder.build().map_err(dds_err)?;
         let ros = ros2_client::Context::from_domain_participant(dp.clone()).map_err(dds_err)?;
         let qos = QosPolicyBuilder::new().build();
         let publisher = dp.create_publisher(&qos).map_err(dds_err)?;
@@ -356,6 +371,24 @@ impl DdsPublisher {
         let sent = ns_timestamp(wall_ns());
         let body = msg.to_cdr_body();
         note_copy(body.len()); // serialisation
+        self.publish_body(body, sent)
+    }
+
+    /// A cloud whose points are written straight into the encode buffer (no
+    /// serialisation copy of the points).
+    pub fn publish_cloud_with(
+        &self,
+        meta: &tjy_msgs::PointCloud2,
+        len: usize,
+        fill: impl FnOnce(&mut [u8]),
+    ) -> Result<(), PublishError> {
+        let mut w = CdrWriter::body_only(len + 256 + meta.fields.len() * 32);
+        tjy_msgs::PointCloud2::encode_filled(meta, len, &mut w, fill);
+        // Stamped once the producer is done: what follows is the transport's work.
+        self.publish_body(w.into_inner(), ns_timestamp(wall_ns()))
+    }
+
+    fn publish_body(&self, body: Vec<u8>, sent: rustdds::Timestamp) -> Result<(), PublishError> {
         match &self.chunk_writer {
             Some(cw) if body.len() > self.chunk_bytes => self.publish_chunked(cw, &body, sent),
             _ => self.write(&self.writer, Encoded(Bytes::from(body)), sent),
@@ -365,13 +398,20 @@ impl DdsPublisher {
     /// Write one sample; while a reliable writer's send window is full (readers have not
     /// acknowledged enough yet), keep waiting instead of dropping: back-pressure, bounded
     /// by `WRITE_BLOCK_LIMIT` so a dead reader cannot stall a node forever.
-    fn write(&self, w: &DataWriter<Encoded, PassThrough>, data: Encoded, sent: rustdds::Timestamp) -> Result<(), PublishError> {
+    fn write(
+        &self,
+        w: &DataWriter<Encoded, PassThrough>,
+        data: Encoded,
+        sent: rustdds::Timestamp,
+    ) -> Result<(), PublishError> {
         let started = Instant::now();
         let mut data = data;
         loop {
             match w.write(data, Some(sent)) {
                 Ok(()) => return Ok(()),
-                Err(rustdds::dds::result::WriteError::WouldBlock { data: back }) if started.elapsed() < WRITE_BLOCK_LIMIT => {
+                Err(rustdds::dds::result::WriteError::WouldBlock { data: back })
+                    if started.elapsed() < WRITE_BLOCK_LIMIT =>
+                {
                     data = back;
                 }
                 Err(e) => return Err(self.werr(e)),
@@ -539,10 +579,17 @@ impl<T: RosMessage> DdsSubscriber<T> {
         if p.received == p.count {
             if let Some(p) = self.partials.remove(&key) {
                 note_copy(p.total); // reassembly
-                let decoded = T::from_cdr_body(&p.buf);
-                if decoded.is_ok() {
-                    note_copy(p.total); // deserialisation of the reassembled body
-                }
+                note_copy(p.total); // deserialisation (a new buffer, or the in-place move below)
+                let decoded = if std::any::TypeId::of::<T>() == std::any::TypeId::of::<tjy_msgs::PointCloud2>() {
+                    // The reassembly buffer becomes the cloud's `data`.
+                    match tjy_msgs::PointCloud2::from_cdr_body_vec(p.buf) {
+                        Ok(c) => super::cast_box::<tjy_msgs::PointCloud2, T>(c)
+                            .map_err(|_| CdrError::new(CdrErrorKind::Invalid("internal: type mix-up".into()), 0)),
+                        Err(e) => Err(e),
+                    }
+                } else {
+                    T::from_cdr_body(&p.buf)
+                };
                 return Some(self.finish(decoded, c.message_id & 0xffff_ffff, sent_ns));
             }
         }

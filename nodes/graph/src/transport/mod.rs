@@ -316,7 +316,8 @@ impl Publisher<PointCloud2> {
         let len = meta.row_step as usize * meta.height as usize;
         match &self.inner {
             PubInner::Shm(p) => p.publish_cloud_with(meta, len, fill),
-            _ => {
+            PubInner::Dds(p) => p.publish_cloud_with(meta, len, fill),
+            PubInner::Inproc(_) => {
                 let mut cloud = PointCloud2 { data: vec![0; len], ..meta.clone() };
                 fill(&mut cloud.data);
                 self.publish(cloud)
