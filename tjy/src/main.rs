@@ -1,5 +1,6 @@
 //! `tjy`: the tjyroad command line.
 
+mod bag;
 mod bench;
 mod topic;
 
@@ -22,6 +23,9 @@ enum Command {
     /// Benchmarks.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// MCAP bags.
+    #[command(subcommand)]
+    Bag(bag::BagCommand),
 }
 
 /// Parse a transport name for clap.
@@ -40,6 +44,7 @@ fn main() {
     let result = match cli.command {
         Command::Topic(c) => topic::run(c),
         Command::Bench(c) => bench::run(c),
+        Command::Bag(c) => bag::run(c),
     };
     if let Err(e) = result {
         eprintln!("tjy: error: {e:#}");

@@ -4,6 +4,7 @@
 //! or in-process `Arc` hand-off, chosen per graph or per topic by the [`GraphContext`].
 
 pub mod alloc;
+pub mod bag;
 pub mod clock;
 pub mod context;
 pub mod node;

@@ -1,0 +1,5 @@
+//! MCAP bags (profile `ros2`, `ros2msg` schemas, `cdr` messages), as rosbag2 writes them.
+
+pub mod read;
+
+pub use read::{info, scan_file, BagError, BagInfo, BagMessage, Damage, TopicInfo};
