@@ -1,14 +1,197 @@
 //! `tjy bag`: inspect MCAP bags.
 
-use anyhow::Result;
+use crate::parse_backend;
+use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+use tjy_graph::bag::{BagCompression, BagOptions, BagWriter};
+use tjy_graph::clock::wall_ns;
+use tjy_graph::{Backend, GraphContext, Qos};
+use tjy_msgs::{MsgDescriptor, RosMessage};
 
 #[derive(Subcommand, Debug)]
 pub enum BagCommand {
     /// Topics, types, counts, time span, size and compression of a bag (a `.mcap` file or
     /// a rosbag2 folder); damaged bags report what is damaged and what was recovered.
     Info(InfoArgs),
+    /// Record topics into a new bag folder (MCAP, profile ros2, + metadata.yaml) until
+    /// Ctrl-C, SIGTERM or --duration.
+    Record(RecordArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct RecordArgs {
+    pub outdir: PathBuf,
+    /// Topics, each optionally `TOPIC:pkg/msg/Type` (over DDS the type is discovered).
+    pub topics: Vec<String>,
+    #[arg(long, default_value = "dds", value_parser = parse_backend)]
+    pub transport: Backend,
+    #[arg(long, default_value = "zstd")]
+    pub compression: BagCompression,
+    /// Start a new file past this many MB.
+    #[arg(long, default_value_t = 0)]
+    pub split_size: u64,
+    /// Start a new file past this many seconds.
+    #[arg(long, default_value_t = 0.0)]
+    pub split_duration: f64,
+    /// Stop after this many seconds (default: until Ctrl-C / SIGTERM).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    #[arg(long, default_value = "reliable")]
+    pub qos: String,
+}
+
+static STOP: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    STOP.store(true, Ordering::SeqCst);
+}
+
+/// One recorded sample: topic, type, receive time, CDR with header.
+type Recorded = (String, &'static MsgDescriptor, u64, Vec<u8>);
+
+fn subscribe_loop<T: RosMessage>(
+    ctx: GraphContext,
+    topic: String,
+    qos: Qos,
+    tx: mpsc::Sender<Recorded>,
+    ready: mpsc::Sender<Result<(), String>>,
+) {
+    let node = match ctx.node(&format!("tjy_record_{}", topic.replace('/', "_").trim_start_matches('_'))).build() {
+        Ok(n) => n,
+        Err(e) => return drop(ready.send(Err(e.to_string()))),
+    };
+    let mut sub = match node.subscriber::<T>(&topic, qos) {
+        Ok(s) => s,
+        Err(e) => return drop(ready.send(Err(e.to_string()))),
+    };
+    let _ = ready.send(Ok(()));
+    while !STOP.load(Ordering::SeqCst) {
+        match sub.recv_timeout(Duration::from_millis(100)) {
+            Ok(Some(s)) => {
+                let t = wall_ns() as u64;
+                let cdr = s.into_owned().to_cdr();
+                if tx.send((topic.clone(), T::DESCRIPTOR, t, cdr)).is_err() {
+                    return;
+                }
+            }
+            Ok(None) => {}
+            Err(e) => {
+                tracing::error!("record {topic}: {e}");
+                return;
+            }
+        }
+    }
+}
+
+fn discover_type(ctx: &GraphContext, topic: &str) -> Result<String> {
+    let dds_name = format!("rt{topic}");
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while Instant::now() < deadline {
+        for t in ctx.dds()?.participant().discovered_topics() {
+            if t.topic_name() == &dds_name {
+                return Ok(t.type_name().clone());
+            }
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    bail!("type of {topic} not discovered within 5 s: give it as {topic}:pkg/msg/Type")
+}
+
+fn record(a: RecordArgs) -> Result<()> {
+    if a.topics.is_empty() {
+        bail!("name at least one topic to record");
+    }
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+    }
+    let qos = crate::topic::QosArgs { qos: a.qos.clone(), depth: 100 }.qos()?;
+    let ctx = GraphContext::with_backend(a.transport);
+    let opts = BagOptions {
+        compression: a.compression,
+        split_bytes: a.split_size << 20,
+        split_ns: (a.split_duration * 1e9) as u64,
+        ..BagOptions::default()
+    };
+    let mut writer = BagWriter::create(&a.outdir, opts)?;
+    let (tx, rx) = mpsc::channel::<Recorded>();
+    let mut handles = Vec::new();
+    for spec in &a.topics {
+        let (topic, ty) = match spec.split_once(':') {
+            Some((t, ty)) => (t.to_string(), ty.to_string()),
+            None if a.transport == Backend::Dds => (spec.clone(), discover_type(&ctx, spec)?),
+            None => bail!("give the type of {spec} as {spec}:pkg/msg/Type (only DDS discovers types)"),
+        };
+        let entry =
+            tjy_msgs::registry::by_name(&ty).with_context(|| format!("{topic}: type {ty} is not one tjy knows"))?;
+        let (c, t, tx2) = (ctx.clone(), topic.clone(), tx.clone());
+        let (rtx, rrx) = mpsc::channel();
+        macro_rules! spawn_typed {
+            ($($ty:ty),*) => {
+                match entry.descriptor.ros_name().as_str() {
+                    $(n if n == <$ty as RosMessage>::DESCRIPTOR.ros_name() => std::thread::spawn(move || subscribe_loop::<$ty>(c, t, qos, tx2, rtx)),)*
+                    other => bail!("{topic}: recording {other} is not supported yet"),
+                }
+            };
+        }
+        use tjy_msgs::*;
+        handles.push(spawn_typed!(
+            PointCloud2,
+            NavSatFix,
+            Imu,
+            Odometry,
+            LaserScan,
+            Image,
+            CompressedImage,
+            CameraInfo,
+            TFMessage,
+            MarkerArray,
+            PoseStamped,
+            Mesh,
+            MessageChunk
+        ));
+        rrx.recv().context("subscriber thread ended")?.map_err(anyhow::Error::msg)?;
+    }
+    drop(tx);
+    eprintln!("tjy bag record: recording {} topic(s) into {}", a.topics.len(), a.outdir.display());
+    let started = Instant::now();
+    let mut last_flush = Instant::now();
+    let mut count = 0u64;
+    loop {
+        if STOP.load(Ordering::SeqCst) || a.duration.is_some_and(|d| started.elapsed().as_secs_f64() >= d) {
+            break;
+        }
+        match rx.recv_timeout(Duration::from_millis(200)) {
+            Ok((topic, d, t, cdr)) => {
+                writer.write(&topic, d, t, &cdr)?;
+                count += 1;
+            }
+            Err(mpsc::RecvTimeoutError::Timeout) => {}
+            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+        }
+        // A chunk is closed at least every second of wall time, so a killed recorder
+        // loses no more than that.
+        if last_flush.elapsed() >= Duration::from_secs(1) {
+            writer.flush()?;
+            last_flush = Instant::now();
+        }
+    }
+    STOP.store(true, Ordering::SeqCst);
+    while let Ok((topic, d, t, cdr)) = rx.try_recv() {
+        writer.write(&topic, d, t, &cdr)?;
+        count += 1;
+    }
+    for h in handles {
+        let _ = h.join();
+    }
+    let dir = writer.finish()?;
+    eprintln!("tjy bag record: {count} messages in {}", dir.display());
+    Ok(())
 }
 
 #[derive(Args, Debug)]
@@ -23,6 +206,7 @@ pub struct InfoArgs {
 
 pub fn run(c: BagCommand) -> Result<()> {
     match c {
+        BagCommand::Record(a) => record(a),
         BagCommand::Info(a) => {
             let info = match tjy_graph::bag::info(&a.bag, a.scan) {
                 Ok(i) => i,

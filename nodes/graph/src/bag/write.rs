@@ -248,6 +248,20 @@ impl BagWriter {
         Ok(())
     }
 
+    /// Close the open chunk and push it to disk (a recorder calls this when idle, so a
+    /// crash cannot take more than the last moments with it).
+    pub fn flush(&mut self) -> Result<(), BagWriteError> {
+        if let Some(cur) = self.current.as_mut() {
+            if cur.chunk_opened_ns.is_some() {
+                cur.writer
+                    .flush()
+                    .map_err(|source| BagWriteError::Mcap { path: cur.path.display().to_string(), source })?;
+                cur.chunk_opened_ns = None;
+            }
+        }
+        Ok(())
+    }
+
     /// Close the last file and write `metadata.yaml`; returns the folder.
     pub fn finish(mut self) -> Result<PathBuf, BagWriteError> {
         self.close_file()?;

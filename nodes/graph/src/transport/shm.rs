@@ -48,6 +48,7 @@ const RELIABLE_RETRY_LIMIT: Duration = Duration::from_secs(10);
 /// node keeps ownership simple).
 pub struct ShmContext {
     node: Node<Svc>,
+    config: Config,
 }
 
 impl std::fmt::Debug for ShmContext {
@@ -85,7 +86,7 @@ impl ShmContext {
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Svc>()
             .map_err(|e| iox_err(node_name, e))?;
-        Ok(Self { node })
+        Ok(Self { node, config: cfg })
     }
 
     fn services(
@@ -137,11 +138,10 @@ impl ShmContext {
             .publisher_builder()
             .initial_max_slice_len(INITIAL_SLICE)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .backpressure_strategy(if qos.is_reliable() {
-                BackpressureStrategy::RetryUntilDelivered
-            } else {
-                BackpressureStrategy::DiscardData
-            })
+            // Never block inside iceoryx2: its blocking send waits forever on a subscriber
+            // that died with a full buffer, and can report delivery to fewer subscribers
+            // than are connected. Reliable topics retry in `send_with` instead.
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
             .create()
             .map_err(|e| iox_err(topic, e))?;
         let notifier = ev.notifier_builder().create().map_err(|e| iox_err(topic, e))?;
@@ -156,6 +156,7 @@ impl ShmContext {
             ps,
             publisher_id,
             reliable: qos.is_reliable(),
+            config: self.config.clone(),
         })
     }
 
@@ -205,6 +206,7 @@ pub struct ShmPublisher {
     ps: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], ShmHeader>,
     publisher_id: u64,
     reliable: bool,
+    config: Config,
 }
 
 impl ShmPublisher {
@@ -220,12 +222,11 @@ impl ShmPublisher {
 
     /// Loan `len` bytes, let `fill` write them and the header, send, wake subscribers.
     ///
-    /// Reliable topics: iceoryx2 0.10 can report a sample delivered to fewer subscribers
-    /// than are connected when a subscriber's buffer was full (its blocking send gives up
-    /// in a race with the subscriber returning samples). So a reliable send that reached
-    /// fewer subscribers than are connected is repeated, with the same sequence number
-    /// (subscribers drop what they already have), until all have it or
-    /// `RELIABLE_RETRY_LIMIT` passes. `fill` runs again for each repeat.
+    /// Reliable topics: a send that reached fewer subscribers than are connected (one had
+    /// a full buffer) is repeated, with the same sequence number (subscribers drop what
+    /// they already have), until all have it or `RELIABLE_RETRY_LIMIT` passes; while it
+    /// waits, subscribers of dead processes are cleaned up so they stop counting.
+    /// `fill` runs again for each repeat.
     fn send_with(
         &self,
         len: usize,
@@ -235,6 +236,7 @@ impl ShmPublisher {
         let seq = self.next_seq();
         let started = Instant::now();
         let mut backoff = Duration::from_micros(20);
+        let mut last_cleanup = Instant::now();
         loop {
             let expected = self.subscriber_count();
             let sample = self.publisher.loan_slice_uninit(len).map_err(|e| self.perr(e))?;
@@ -250,6 +252,10 @@ impl ShmPublisher {
             self.notifier.notify().map_err(|e| self.perr(e))?;
             if !self.reliable || delivered >= expected {
                 return Ok(());
+            }
+            if last_cleanup.elapsed() > Duration::from_millis(100) {
+                cleanup_stale(&self.config);
+                last_cleanup = Instant::now();
             }
             if started.elapsed() > RELIABLE_RETRY_LIMIT {
                 tracing::warn!(topic = %self.topic, seq, delivered, expected,

@@ -1,0 +1,79 @@
+//! `tjy bag record` stopped by SIGTERM writes a complete bag; killed by SIGKILL it
+//! leaves a file that `tjy bag info` reads up to its last complete chunk.
+
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+fn tjy() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_tjy"))
+}
+
+fn record(dir: &std::path::Path, topic: &str, domain: &str) -> Child {
+    tjy()
+        .args(["bag", "record"])
+        .arg(dir)
+        .arg(format!("{topic}:sensor_msgs/msg/PointCloud2"))
+        .args(["--transport", "iceoryx2"])
+        .env("TJY_SHM_DOMAIN", domain)
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("record")
+}
+
+fn publish(topic: &str, domain: &str, count: u32) -> Child {
+    tjy()
+        .args(["topic", "pub-test-cloud", topic, "--points", "2000", "--rate", "10", "--count", &count.to_string()])
+        .args(["--transport", "iceoryx2", "--wait", "10"])
+        .env("TJY_SHM_DOMAIN", domain)
+        .spawn()
+        .expect("publish")
+}
+
+fn info(dir: &std::path::Path) -> serde_json::Value {
+    let out = tjy().args(["bag", "info"]).arg(dir).arg("--json").output().expect("info");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).expect("json")
+}
+
+#[test]
+fn sigterm_finishes_the_bag() {
+    let dir = std::env::temp_dir().join(format!("tjy_rec_term_{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    let (topic, domain) = ("/rec/term", format!("recterm{}", std::process::id()));
+    let mut rec = record(&dir, topic, &domain);
+    std::thread::sleep(Duration::from_millis(700));
+    assert!(publish(topic, &domain, 15).wait().expect("pub").success());
+    std::thread::sleep(Duration::from_millis(500));
+    unsafe { libc::kill(rec.id() as i32, libc::SIGTERM) };
+    assert!(rec.wait().expect("wait").success());
+    assert!(dir.join("metadata.yaml").exists());
+    let i = info(&dir);
+    assert_eq!(i["message_count"], 15, "{i}");
+    assert_eq!(i["source"], "summary");
+    assert_eq!(i["topics"][0]["type"], "sensor_msgs/msg/PointCloud2");
+    tjy_graph::transport::shm::remove_domain_files(&domain);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn sigkill_leaves_a_readable_bag() {
+    let dir = std::env::temp_dir().join(format!("tjy_rec_kill_{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    let (topic, domain) = ("/rec/kill", format!("reckill{}", std::process::id()));
+    let mut rec = record(&dir, topic, &domain);
+    std::thread::sleep(Duration::from_millis(700));
+    let mut p = publish(topic, &domain, 40);
+    std::thread::sleep(Duration::from_millis(3000));
+    rec.kill().expect("SIGKILL");
+    rec.wait().ok();
+    p.wait().ok();
+    assert!(!dir.join("metadata.yaml").exists(), "a killed recorder cannot have finished");
+    let i = info(&dir);
+    let n = i["message_count"].as_u64().expect("count");
+    // About 30 clouds were published before the kill; chunks close every second.
+    assert!(n >= 10 && n <= 40, "{i}");
+    assert_eq!(i["source"], "scan");
+    assert_eq!(i["damaged"]["truncated"], true, "{i}");
+    tjy_graph::transport::shm::remove_domain_files(&domain);
+    std::fs::remove_dir_all(&dir).ok();
+}
