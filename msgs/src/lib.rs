@@ -21,6 +21,7 @@ pub use types::geometry_msgs::{
     Vector3,
 };
 pub use types::nav_msgs::Odometry;
+pub use types::rosgraph_msgs::Clock;
 pub use types::sensor_msgs::{
     CameraInfo, CompressedImage, Image, Imu, LaserScan, NavSatFix, NavSatStatus, PointCloud2, PointField,
     RegionOfInterest,

@@ -76,6 +76,7 @@ static ALL: &[TypeEntry] = entries![
     MeshFile,
     Marker,
     MarkerArray,
+    Clock,
     MessageChunk,
 ];
 

@@ -17,6 +17,8 @@ pub enum BagCommand {
     /// Topics, types, counts, time span, size and compression of a bag (a `.mcap` file or
     /// a rosbag2 folder); damaged bags report what is damaged and what was recovered.
     Info(InfoArgs),
+    /// Replay a bag: timing from log times, scheduled against the bag's start (no drift).
+    Play(PlayArgs),
     /// Record topics into a new bag folder (MCAP, profile ros2, + metadata.yaml) until
     /// Ctrl-C, SIGTERM or --duration.
     Record(RecordArgs),
@@ -42,6 +44,161 @@ pub struct RecordArgs {
     pub duration: Option<f64>,
     #[arg(long, default_value = "reliable")]
     pub qos: String,
+}
+
+#[derive(Args, Debug)]
+pub struct PlayArgs {
+    pub bag: PathBuf,
+    #[arg(long, default_value_t = 1.0)]
+    pub rate: f64,
+    #[arg(long = "loop")]
+    pub looped: bool,
+    /// Skip this many seconds from the bag's start.
+    #[arg(long, default_value_t = 0.0)]
+    pub start_offset: f64,
+    /// Play only this many seconds (after the offset).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Play only these topics.
+    #[arg(long, num_args = 1..)]
+    pub topics: Vec<String>,
+    /// Rename topics: FROM:=TO (repeatable).
+    #[arg(long, num_args = 1..)]
+    pub remap: Vec<String>,
+    /// Publish rosgraph_msgs/Clock on /clock with the bag's time.
+    #[arg(long)]
+    pub clock: bool,
+    #[arg(long, default_value = "dds", value_parser = parse_backend)]
+    pub transport: Backend,
+    /// Wait up to this many seconds for subscribers before starting.
+    #[arg(long, default_value_t = 1.0)]
+    pub wait: f64,
+}
+
+/// A type-erased publisher: decodes CDR bytes into the topic's type and publishes.
+type RawPublish = Box<dyn Fn(&[u8]) -> Result<()>>;
+
+fn typed_publisher<T: RosMessage>(node: &tjy_graph::Node, topic: &str) -> Result<RawPublish> {
+    let p = node.publisher::<T>(topic, Qos::reliable(100))?;
+    Ok(Box::new(move |cdr: &[u8]| {
+        let m = T::from_cdr(cdr).map_err(|e| anyhow::anyhow!("{e}"))?;
+        p.publish(m)?;
+        Ok(())
+    }))
+}
+
+fn play(a: PlayArgs) -> Result<()> {
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+    }
+    let files = tjy_graph::bag::read::bag_files(&a.bag)?;
+    let mut msgs = Vec::new();
+    let mut types = std::collections::BTreeMap::new();
+    for f in &files {
+        let scan = tjy_graph::bag::scan_file(f)?;
+        for r in &scan.damage.regions {
+            eprintln!("tjy bag play: damaged: {r}");
+        }
+        for (ch, m) in scan.messages.iter() {
+            if let Some((enc, schema)) = scan.topic_type(*ch) {
+                types.entry(m.topic.clone()).or_insert((enc.to_string(), schema.name.clone()));
+            }
+        }
+        msgs.extend(scan.messages.into_iter().map(|(_, m)| m));
+    }
+    if msgs.is_empty() {
+        bail!("{}: no readable messages", a.bag.display());
+    }
+    msgs.sort_by_key(|m| m.log_time_ns);
+    let remap: std::collections::HashMap<String, String> = a
+        .remap
+        .iter()
+        .map(|r| {
+            r.split_once(":=")
+                .map(|(f, t)| (f.to_string(), t.to_string()))
+                .with_context(|| format!("--remap {r}: expected FROM:=TO"))
+        })
+        .collect::<Result<_>>()?;
+    let ctx = GraphContext::with_backend(a.transport);
+    let node = ctx.node("tjy_bag_play").build()?;
+    let mut pubs: std::collections::HashMap<String, RawPublish> = std::collections::HashMap::new();
+    for (topic, (enc, ty)) in &types {
+        if !a.topics.is_empty() && !a.topics.contains(topic) {
+            continue;
+        }
+        if enc != "cdr" {
+            eprintln!("tjy bag play: skipping {topic}: message encoding {enc}, not cdr");
+            continue;
+        }
+        let Some(entry) = tjy_msgs::registry::by_name(ty) else {
+            eprintln!("tjy bag play: skipping {topic}: type {ty} is not one tjy publishes yet");
+            continue;
+        };
+        let out = remap.get(topic).cloned().unwrap_or_else(|| topic.clone());
+        macro_rules! typed {
+            ($($t:ty),*) => {
+                match entry.descriptor.ros_name().as_str() {
+                    $(n if n == <$t as RosMessage>::DESCRIPTOR.ros_name() => typed_publisher::<$t>(&node, &out)?,)*
+                    other => { eprintln!("tjy bag play: skipping {topic}: {other} not playable yet"); continue; }
+                }
+            };
+        }
+        use tjy_msgs::*;
+        let p = typed!(
+            PointCloud2,
+            NavSatFix,
+            Imu,
+            Odometry,
+            LaserScan,
+            Image,
+            CompressedImage,
+            CameraInfo,
+            TFMessage,
+            MarkerArray,
+            PoseStamped,
+            Mesh,
+            MessageChunk,
+            Clock
+        );
+        pubs.insert(topic.clone(), p);
+    }
+    let clock = if a.clock { Some(node.publisher::<tjy_msgs::Clock>("/clock", Qos::reliable(10))?) } else { None };
+    std::thread::sleep(Duration::from_secs_f64(a.wait));
+    let bag_start = msgs[0].log_time_ns;
+    let from = bag_start + (a.start_offset * 1e9) as u64;
+    let until = a.duration.map(|d| from + (d * 1e9) as u64);
+    let mut played = 0u64;
+    loop {
+        let start = Instant::now();
+        for m in msgs.iter().filter(|m| m.log_time_ns >= from && until.is_none_or(|u| m.log_time_ns <= u)) {
+            if STOP.load(Ordering::SeqCst) {
+                break;
+            }
+            let Some(p) = pubs.get(&m.topic) else { continue };
+            // Scheduled against the start of playback: no drift accumulates.
+            let due = Duration::from_secs_f64((m.log_time_ns - from) as f64 / 1e9 / a.rate.max(1e-9));
+            if let Some(w) = due.checked_sub(start.elapsed()) {
+                std::thread::sleep(w);
+            }
+            if let Some(c) = &clock {
+                c.publish(tjy_msgs::Clock { clock: tjy_msgs::Time::from_nanos(m.log_time_ns as i64) })?;
+            }
+            if let Err(e) = p(&m.data) {
+                eprintln!("tjy bag play: {}: {e}", m.topic);
+                continue;
+            }
+            played += 1;
+        }
+        if !a.looped || STOP.load(Ordering::SeqCst) {
+            break;
+        }
+    }
+    // Reliable writers must stay until the last samples are acknowledged.
+    std::thread::sleep(Duration::from_millis(500));
+    eprintln!("tjy bag play: {played} messages");
+    Ok(())
 }
 
 static STOP: AtomicBool = AtomicBool::new(false);
@@ -207,6 +364,7 @@ pub struct InfoArgs {
 pub fn run(c: BagCommand) -> Result<()> {
     match c {
         BagCommand::Record(a) => record(a),
+        BagCommand::Play(a) => play(a),
         BagCommand::Info(a) => {
             let info = match tjy_graph::bag::info(&a.bag, a.scan) {
                 Ok(i) => i,

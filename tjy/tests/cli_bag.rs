@@ -77,3 +77,47 @@ fn sigkill_leaves_a_readable_bag() {
     tjy_graph::transport::shm::remove_domain_files(&domain);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn play_replays_in_order_with_remap() {
+    use tjy_msgs::RosMessage;
+    let dir = std::env::temp_dir().join(format!("tjy_play_{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    let mut w = tjy_graph::bag::BagWriter::create(&dir, tjy_graph::bag::BagOptions::default()).expect("bag");
+    for i in 0..10u32 {
+        let t = 1_000_000_000u64 + u64::from(i) * 50_000_000;
+        let f = tjy_msgs::NavSatFix {
+            latitude: f64::from(i),
+            header: tjy_msgs::Header::new(t as i64, "gnss"),
+            ..Default::default()
+        };
+        w.write("/gnss", tjy_msgs::NavSatFix::DESCRIPTOR, t, &f.to_cdr()).expect("write");
+    }
+    w.finish().expect("finish");
+    let domain = format!("play{}", std::process::id());
+    let echo = tjy()
+        .args(["topic", "echo", "/gnss_remapped", "--type", "sensor_msgs/msg/NavSatFix", "--transport", "iceoryx2"])
+        .args(["--count", "10", "--timeout", "30"])
+        .env("TJY_SHM_DOMAIN", &domain)
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("echo");
+    std::thread::sleep(Duration::from_millis(500));
+    let st = tjy()
+        .args(["bag", "play"])
+        .arg(&dir)
+        .args(["--remap", "/gnss:=/gnss_remapped", "--transport", "iceoryx2", "--rate", "2", "--wait", "1"])
+        .env("TJY_SHM_DOMAIN", &domain)
+        .status()
+        .expect("play");
+    assert!(st.success());
+    let out = echo.wait_with_output().expect("echo");
+    assert!(out.status.success());
+    let lats: Vec<f64> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).expect("json")["latitude"].as_f64().expect("lat"))
+        .collect();
+    assert_eq!(lats, (0..10).map(f64::from).collect::<Vec<_>>());
+    tjy_graph::transport::shm::remove_domain_files(&domain);
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -3,6 +3,7 @@
 pub mod builtin_interfaces;
 pub mod geometry_msgs;
 pub mod nav_msgs;
+pub mod rosgraph_msgs;
 pub mod sensor_msgs;
 pub mod shape_msgs;
 pub mod std_msgs;
