@@ -12,6 +12,28 @@ use tjy_graph::clock::wall_ns;
 use tjy_graph::{Backend, GraphContext, Qos};
 use tjy_msgs::{MsgDescriptor, RosMessage};
 
+/// The message types `bag record` and `bag play` handle, as one list for both.
+macro_rules! known_types {
+    ($m:ident) => {
+        $m!(
+            PointCloud2,
+            NavSatFix,
+            Imu,
+            Odometry,
+            LaserScan,
+            Image,
+            CompressedImage,
+            CameraInfo,
+            TFMessage,
+            MarkerArray,
+            PoseStamped,
+            Mesh,
+            MessageChunk,
+            Clock
+        )
+    };
+}
+
 #[derive(Subcommand, Debug)]
 pub enum BagCommand {
     /// Topics, types, counts, time span, size and compression of a bag (a `.mcap` file or
@@ -88,11 +110,7 @@ fn typed_publisher<T: RosMessage>(node: &tjy_graph::Node, topic: &str) -> Result
 }
 
 fn play(a: PlayArgs) -> Result<()> {
-    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
-    unsafe {
-        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
-        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
-    }
+    install_stop_handler();
     let files = tjy_graph::bag::read::bag_files(&a.bag)?;
     let mut msgs = Vec::new();
     let mut types = std::collections::BTreeMap::new();
@@ -146,22 +164,7 @@ fn play(a: PlayArgs) -> Result<()> {
             };
         }
         use tjy_msgs::*;
-        let p = typed!(
-            PointCloud2,
-            NavSatFix,
-            Imu,
-            Odometry,
-            LaserScan,
-            Image,
-            CompressedImage,
-            CameraInfo,
-            TFMessage,
-            MarkerArray,
-            PoseStamped,
-            Mesh,
-            MessageChunk,
-            Clock
-        );
+        let p = known_types!(typed);
         pubs.insert(topic.clone(), p);
     }
     let clock = if a.clock { Some(node.publisher::<tjy_msgs::Clock>("/clock", Qos::reliable(10))?) } else { None };
@@ -199,6 +202,15 @@ fn play(a: PlayArgs) -> Result<()> {
     std::thread::sleep(Duration::from_millis(500));
     eprintln!("tjy bag play: {played} messages");
     Ok(())
+}
+
+/// Ctrl-C and SIGTERM set `STOP`, so recording and playback end cleanly.
+fn install_stop_handler() {
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+    }
 }
 
 static STOP: AtomicBool = AtomicBool::new(false);
@@ -262,11 +274,7 @@ fn record(a: RecordArgs) -> Result<()> {
     if a.topics.is_empty() {
         bail!("name at least one topic to record");
     }
-    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
-    unsafe {
-        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
-        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
-    }
+    install_stop_handler();
     let qos = crate::topic::QosArgs { qos: a.qos.clone(), depth: 100 }.qos()?;
     let ctx = GraphContext::with_backend(a.transport);
     let opts = BagOptions {
@@ -297,21 +305,7 @@ fn record(a: RecordArgs) -> Result<()> {
             };
         }
         use tjy_msgs::*;
-        handles.push(spawn_typed!(
-            PointCloud2,
-            NavSatFix,
-            Imu,
-            Odometry,
-            LaserScan,
-            Image,
-            CompressedImage,
-            CameraInfo,
-            TFMessage,
-            MarkerArray,
-            PoseStamped,
-            Mesh,
-            MessageChunk
-        ));
+        handles.push(known_types!(spawn_typed));
         rrx.recv().context("subscriber thread ended")?.map_err(anyhow::Error::msg)?;
     }
     drop(tx);

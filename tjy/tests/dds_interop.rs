@@ -13,16 +13,11 @@ use tjy_graph::{Backend, DdsConfig, GraphContext, Qos};
 use tjy_msgs::{CloudLayout, Header, NavSatFix, NavSatStatus, PointCloud2, Time};
 
 fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+    tjy_graph::testing::workspace_root()
 }
 
 fn python() -> PathBuf {
-    if let Ok(p) = std::env::var("TJY_PYTHON") {
-        return PathBuf::from(p);
-    }
-    let p = root().join(".venv/bin/python");
-    assert!(p.exists(), "no peer venv at {}: run scripts/test.sh (or scripts/setup_peers.sh)", p.display());
-    p
+    tjy_graph::testing::peer_python()
 }
 
 fn peer() -> Command {

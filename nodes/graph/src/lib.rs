@@ -10,6 +10,7 @@ pub mod context;
 pub mod node;
 pub mod params;
 pub mod qos;
+pub mod testing;
 pub mod transport;
 
 pub use clock::{Clock, ManualClock, SystemClock};

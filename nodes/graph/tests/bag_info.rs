@@ -21,12 +21,7 @@ fn mcaps(dir: &Path, out: &mut Vec<PathBuf>) {
 }
 
 fn python() -> PathBuf {
-    if let Ok(p) = std::env::var("TJY_PYTHON") {
-        return PathBuf::from(p);
-    }
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python");
-    assert!(p.exists(), "no peer venv at {}: run scripts/test.sh", p.display());
-    p
+    tjy_graph::testing::peer_python()
 }
 
 #[test]

@@ -7,12 +7,7 @@ use tjy_graph::bag::{info, BagCompression, BagOptions, BagWriter};
 use tjy_msgs::{Header, NavSatFix, PointCloud2, RosMessage, TFMessage, TransformStamped};
 
 fn python() -> PathBuf {
-    if let Ok(p) = std::env::var("TJY_PYTHON") {
-        return PathBuf::from(p);
-    }
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python");
-    assert!(p.exists(), "no peer venv at {}: run scripts/test.sh", p.display());
-    p
+    tjy_graph::testing::peer_python()
 }
 
 fn write_bag(compression: BagCompression, split_bytes: u64) -> PathBuf {
