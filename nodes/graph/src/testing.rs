@@ -18,3 +18,19 @@ pub fn peer_python() -> PathBuf {
     assert!(p.exists(), "no peer venv at {}: run ./scripts/test.sh (or scripts/setup_peers.sh)", p.display());
     p
 }
+
+/// The shared real data (`../shared/data` beside the checkout), or `$TJY_DATA`.
+/// Looks upward from the workspace, so a clone one level deeper still finds it.
+pub fn data_dir() -> PathBuf {
+    if let Ok(p) = std::env::var("TJY_DATA") {
+        return PathBuf::from(p);
+    }
+    let root = workspace_root();
+    for up in root.ancestors() {
+        let d = up.join("shared/data");
+        if d.join("README.md").exists() {
+            return d;
+        }
+    }
+    panic!("no shared/data above {}: set TJY_DATA to the data folder", root.display());
+}

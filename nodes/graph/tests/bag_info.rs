@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use tjy_graph::bag::info;
 
 fn data() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/bags")
+    tjy_graph::testing::data_dir().join("bags")
 }
 
 fn mcaps(dir: &Path, out: &mut Vec<PathBuf>) {
