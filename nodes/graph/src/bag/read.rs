@@ -366,9 +366,18 @@ fn info_from_summary(buf: &[u8]) -> Option<(Vec<TopicInfo>, u64, u64, u64, Strin
     ))
 }
 
+fn map_file(path: &Path) -> Result<memmap2::Mmap, BagError> {
+    let io = |source| BagError::Io { path: path.display().to_string(), source };
+    let f = std::fs::File::open(path).map_err(io)?;
+    // SAFETY: the map is read-only and lives only for this call's reads; a bag being
+    // truncated by another process meanwhile is the one hazard, as with any mmap reader
+    // (the mcap crate documents the same use).
+    unsafe { memmap2::Mmap::map(&f) }.map_err(io)
+}
+
 /// Scan one file into messages (used by `info` without summary, and by `play`).
 pub fn scan_file(path: &Path) -> Result<Scan, BagError> {
-    let buf = std::fs::read(path).map_err(|source| BagError::Io { path: path.display().to_string(), source })?;
+    let buf = map_file(path)?;
     Ok(Scan::file(&path.display().to_string(), &buf))
 }
 
@@ -391,7 +400,9 @@ pub fn info(path: &Path, verify: bool) -> Result<BagInfo, BagError> {
     let mut sources = Vec::new();
     let mut readable = false;
     for f in &files {
-        let buf = std::fs::read(f).map_err(|source| BagError::Io { path: f.display().to_string(), source })?;
+        // Mapped, not read: with a summary only the footer and summary pages are touched,
+        // so `info` stays instant on large bags.
+        let buf = map_file(f)?;
         bytes += buf.len() as u64;
         if let Some((ts, n, s, e, comp)) = if verify { None } else { info_from_summary(&buf) } {
             readable = true;
