@@ -100,7 +100,7 @@ impl std::fmt::Debug for Node {
     }
 }
 
-fn validate_name_token(s: &str) -> Result<(), String> {
+pub(crate) fn validate_name_token(s: &str) -> Result<(), String> {
     if s.is_empty() {
         return Err("empty".into());
     }
@@ -111,6 +111,26 @@ fn validate_name_token(s: &str) -> Result<(), String> {
         return Err(format!("character '{c}' is not allowed (letters, digits, '_')"));
     }
     Ok(())
+}
+
+/// ROS name resolution: `~/x` is private to the node, `/x` absolute, `x` relative to the
+/// namespace (`namespace` without trailing slash, "" for the root).
+pub(crate) fn resolve_topic_name(namespace: &str, node: &str, topic: &str) -> Result<String, CreateError> {
+    let bad = |why: String| CreateError::TopicName { topic: topic.into(), why };
+    let full = if let Some(rest) = topic.strip_prefix("~/") {
+        format!("{namespace}/{node}/{rest}")
+    } else if topic.starts_with('/') {
+        topic.to_string()
+    } else {
+        format!("{namespace}/{topic}")
+    };
+    if full.ends_with('/') || full.contains("//") {
+        return Err(bad("empty name token ('//' or trailing '/')".into()));
+    }
+    for tok in full.split('/').skip(1) {
+        validate_name_token(tok).map_err(|why| bad(format!("token '{tok}': {why}")))?;
+    }
+    Ok(full)
 }
 
 impl Node {
@@ -161,21 +181,7 @@ impl Node {
     }
 
     fn resolve_raw(&self, topic: &str) -> Result<String, CreateError> {
-        let bad = |why: String| CreateError::TopicName { topic: topic.into(), why };
-        let full = if let Some(rest) = topic.strip_prefix("~/") {
-            format!("{}/{}/{rest}", self.namespace, self.name)
-        } else if topic.starts_with('/') {
-            topic.to_string()
-        } else {
-            format!("{}/{topic}", self.namespace)
-        };
-        if full.ends_with('/') || full.contains("//") {
-            return Err(bad("empty name token ('//' or trailing '/')".into()));
-        }
-        for tok in full.split('/').skip(1) {
-            validate_name_token(tok).map_err(|why| bad(format!("token '{tok}': {why}")))?;
-        }
-        Ok(full)
+        resolve_topic_name(&self.namespace, &self.name, topic)
     }
 
     /// The fully qualified topic name after namespace resolution and remapping.

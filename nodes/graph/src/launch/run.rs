@@ -1,0 +1,450 @@
+//! Running a launch: one supervised child process per node (respawn with backoff, output
+//! prefixed with the node's name, children die with the launcher), or every node as a
+//! thread of this process. Shutdown is ordered: the bag player first, then the nodes in
+//! file order (producers before consumers, so consumers drain what was sent), the
+//! recorder last; whatever has not stopped by `shutdown_timeout_s` is killed.
+
+use super::nodes::NodeKind;
+use super::stop::Stop;
+use super::{Composition, Launch, ResolvedNode};
+use serde::Serialize;
+use std::io::{BufRead, BufReader};
+use std::os::unix::process::CommandExt;
+use std::path::Path;
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+/// What happened to one node (or the bag player / recorder) of a launch.
+#[derive(Debug, Clone, Serialize)]
+pub struct NodeReport {
+    pub name: String,
+    pub kind: String,
+    pub starts: u32,
+    /// Last exit: "ok", "exit code N", "signal N", "error: ...", "killed after timeout".
+    pub last_exit: String,
+    pub killed_at_shutdown: bool,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct LaunchReport {
+    pub file: String,
+    pub composition: String,
+    pub nodes: Vec<NodeReport>,
+    /// From the stop signal to the last node gone, in seconds (0 when nothing was stopped).
+    pub shutdown_s: f64,
+    /// Every node ended well (exit 0 or stopped in time).
+    pub ok: bool,
+}
+
+const MAX_BACKOFF_S: f64 = 30.0;
+/// A run this long resets the backoff.
+const STABLE_S: f64 = 10.0;
+
+struct Proc {
+    report: NodeReport,
+    cmd: Vec<String>,
+    respawn: bool,
+    first_delay: f64,
+    backoff: f64,
+    child: Option<Child>,
+    started: Instant,
+    restart_at: Option<Instant>,
+    done: bool,
+}
+
+fn describe(s: ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    match (s.code(), s.signal()) {
+        (Some(0), _) => "ok".into(),
+        (Some(c), _) => format!("exit code {c}"),
+        (None, Some(sig)) => format!("signal {sig}"),
+        _ => "unknown".into(),
+    }
+}
+
+/// Copy a child's stream to ours, each line prefixed with `[name]`.
+fn forward(name: &str, stream: impl std::io::Read + Send + 'static, to_stderr: bool) {
+    let prefix = format!("[{name}] ");
+    std::thread::spawn(move || {
+        for line in BufReader::new(stream).lines() {
+            let Ok(line) = line else { break };
+            if to_stderr {
+                eprintln!("{prefix}{line}");
+            } else {
+                println!("{prefix}{line}");
+            }
+        }
+    });
+}
+
+impl Proc {
+    fn spawn(&mut self) {
+        let mut c = Command::new(&self.cmd[0]);
+        c.args(&self.cmd[1..]).stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped());
+        // SAFETY: only async-signal-safe calls between fork and exec: the child gets
+        // SIGTERM when the launcher dies, so no node outlives its graph.
+        unsafe {
+            c.pre_exec(|| {
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                Ok(())
+            });
+        }
+        self.report.starts += 1;
+        self.started = Instant::now();
+        match c.spawn() {
+            Ok(mut ch) => {
+                if let Some(o) = ch.stdout.take() {
+                    forward(&self.report.name, o, false);
+                }
+                if let Some(e) = ch.stderr.take() {
+                    forward(&self.report.name, e, true);
+                }
+                tracing::info!(node = %self.report.name, pid = ch.id(), "started");
+                self.child = Some(ch);
+            }
+            Err(e) => {
+                self.report.last_exit = format!("error: cannot start {}: {e}", self.cmd[0]);
+                tracing::error!(node = %self.report.name, "{}", self.report.last_exit);
+                self.after_exit();
+            }
+        }
+    }
+
+    fn after_exit(&mut self) {
+        self.child = None;
+        if self.respawn {
+            let ran = self.started.elapsed().as_secs_f64();
+            self.backoff = if ran >= STABLE_S || self.backoff == 0.0 {
+                self.first_delay
+            } else {
+                (self.backoff * 2.0).min(MAX_BACKOFF_S)
+            };
+            tracing::warn!(node = %self.report.name, exit = %self.report.last_exit, delay_s = self.backoff, "respawning");
+            self.restart_at = Some(Instant::now() + Duration::from_secs_f64(self.backoff));
+        } else {
+            self.done = true;
+        }
+    }
+
+    fn poll(&mut self) {
+        if let Some(ch) = self.child.as_mut() {
+            match ch.try_wait() {
+                Ok(Some(status)) => {
+                    self.report.last_exit = describe(status);
+                    if status.success() {
+                        tracing::info!(node = %self.report.name, "exited");
+                    } else {
+                        tracing::warn!(node = %self.report.name, exit = %self.report.last_exit, "exited");
+                    }
+                    self.after_exit();
+                }
+                Ok(None) => {}
+                Err(e) => tracing::warn!(node = %self.report.name, "wait: {e}"),
+            }
+        }
+        if self.restart_at.is_some_and(|t| Instant::now() >= t) {
+            self.restart_at = None;
+            self.spawn();
+        }
+    }
+
+    fn signal(&self, sig: libc::c_int) {
+        if let Some(ch) = &self.child {
+            // SAFETY: plain kill(2) on our own child's pid.
+            unsafe {
+                libc::kill(ch.id() as libc::pid_t, sig);
+            }
+        }
+    }
+}
+
+fn proc(name: &str, kind: &str, cmd: Vec<String>, respawn: bool, delay: f64) -> Proc {
+    Proc {
+        report: NodeReport {
+            name: name.into(),
+            kind: kind.into(),
+            starts: 0,
+            last_exit: String::new(),
+            killed_at_shutdown: false,
+        },
+        cmd,
+        respawn,
+        first_delay: delay,
+        backoff: 0.0,
+        child: None,
+        started: Instant::now(),
+        restart_at: None,
+        done: false,
+    }
+}
+
+fn s(x: impl ToString) -> String {
+    x.to_string()
+}
+
+/// The bag player and recorder as `tjy bag` child processes.
+fn bag_procs(launch: &Launch, exe: &Path) -> (Option<Proc>, Option<Proc>) {
+    let transport = s(launch.spec.transport_name());
+    let exe = s(exe.display());
+    let record = launch.spec.bag_record.as_ref().zip(launch.bag_record_dir.as_ref()).map(|(r, dir)| {
+        let mut cmd = vec![exe.clone(), s("bag"), s("record"), s(dir.display())];
+        cmd.extend(r.topics.iter().cloned());
+        cmd.extend([s("--transport"), transport.clone(), s("--compression"), r.compression.clone()]);
+        proc("bag_record", "bag_record", cmd, false, 0.0)
+    });
+    let play = launch.spec.bag_play.as_ref().zip(launch.bag_play_path.as_ref()).map(|(p, path)| {
+        let mut cmd = vec![exe.clone(), s("bag"), s("play"), s(path.display()), s("--rate"), s(p.rate)];
+        cmd.extend([s("--transport"), transport.clone()]);
+        if p.looped {
+            cmd.push(s("--loop"));
+        }
+        if p.start_offset_s > 0.0 {
+            cmd.extend([s("--start-offset"), s(p.start_offset_s)]);
+        }
+        if p.clock {
+            cmd.push(s("--clock"));
+        }
+        if !p.topics.is_empty() {
+            cmd.push(s("--topics"));
+            cmd.extend(p.topics.iter().cloned());
+        }
+        for (from, to) in &p.remap {
+            cmd.extend([s("--remap"), format!("{from}:={to}")]);
+        }
+        proc("bag_play", "bag_play", cmd, false, 0.0)
+    });
+    (record, play)
+}
+
+impl super::LaunchFile {
+    fn transport_name(&self) -> &'static str {
+        match self.transport {
+            super::Transport::Dds => "dds",
+            super::Transport::Iceoryx2 => "iceoryx2",
+            super::Transport::Inproc => "inproc",
+        }
+    }
+}
+
+/// Stop the processes in order, each with a share of the remaining budget; kill the rest.
+fn shutdown(procs: &mut [Proc], budget: Duration) -> f64 {
+    let t0 = Instant::now();
+    let deadline = t0 + budget;
+    let n = procs.iter().filter(|p| p.child.is_some()).count().max(1);
+    let share = budget / n as u32;
+    for p in procs.iter_mut() {
+        p.respawn = false;
+        p.restart_at = None;
+        if p.child.is_none() {
+            continue;
+        }
+        p.signal(libc::SIGTERM);
+        let until = (Instant::now() + share.max(Duration::from_millis(200))).min(deadline);
+        while p.child.is_some() && Instant::now() < until {
+            p.poll();
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+    // Whoever is left had its SIGTERM: give it the rest of the budget, then kill.
+    while procs.iter().any(|p| p.child.is_some()) && Instant::now() < deadline {
+        procs.iter_mut().for_each(Proc::poll);
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    for p in procs.iter_mut().filter(|p| p.child.is_some()) {
+        p.signal(libc::SIGKILL);
+        if let Some(mut ch) = p.child.take() {
+            let _ = ch.wait();
+        }
+        p.report.last_exit = "killed after timeout".into();
+        p.report.killed_at_shutdown = true;
+        tracing::error!(node = %p.report.name, "did not stop within {:.1}s: killed", budget.as_secs_f64());
+    }
+    t0.elapsed().as_secs_f64()
+}
+
+fn run_processes(launch: &Launch, exe: &Path, stop: &Stop) -> LaunchReport {
+    let file = std::fs::canonicalize(&launch.file).unwrap_or_else(|_| launch.file.clone());
+    let (record, play) = bag_procs(launch, exe);
+    // Start order: recorder, nodes, player. Stop order: player, nodes, recorder.
+    let mut nodes: Vec<Proc> = launch
+        .nodes
+        .iter()
+        .map(|n| {
+            let cmd = vec![
+                s(exe.display()),
+                s("node"),
+                s("run"),
+                s("--from-launch"),
+                s(file.display()),
+                s("--entry"),
+                n.fully_qualified_name(),
+            ];
+            proc(&n.fully_qualified_name(), n.kind, cmd, n.entry.respawn, n.entry.respawn_delay_s)
+        })
+        .collect();
+    let mut order: Vec<Proc> = Vec::new();
+    if let Some(mut r) = record {
+        r.spawn();
+        std::thread::sleep(Duration::from_millis(300));
+        order.push(r);
+    }
+    for n in nodes.iter_mut() {
+        n.spawn();
+    }
+    if let Some(mut p) = play {
+        // Let the nodes' subscribers come up before the first message is played.
+        std::thread::sleep(Duration::from_millis(500));
+        p.spawn();
+        order.insert(0, p);
+    }
+    let recorder = if launch.spec.bag_record.is_some() { Some(order.pop()) } else { None }.flatten();
+    let mut procs: Vec<Proc> = order.into_iter().chain(nodes).chain(recorder).collect();
+    let mut shutdown_s = 0.0;
+    loop {
+        if stop.is_stopped() {
+            tracing::info!("stopping the graph");
+            shutdown_s = shutdown(&mut procs, Duration::from_secs_f64(launch.spec.shutdown_timeout_s));
+            break;
+        }
+        procs.iter_mut().for_each(Proc::poll);
+        if procs.iter().all(|p| p.done) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    report(launch, "processes", procs.into_iter().map(|p| p.report).collect(), shutdown_s)
+}
+
+fn report(launch: &Launch, composition: &str, nodes: Vec<NodeReport>, shutdown_s: f64) -> LaunchReport {
+    let ok = nodes.iter().all(|n| n.last_exit == "ok" || (n.last_exit.starts_with("signal") && shutdown_s > 0.0));
+    LaunchReport { file: launch.file.display().to_string(), composition: composition.into(), nodes, shutdown_s, ok }
+}
+
+/// Run one node in this thread until `stop` (respawning on error when asked).
+pub fn run_single_node(kind: &NodeKind, r: &ResolvedNode, ctx: &crate::GraphContext, stop: &Stop) -> NodeReport {
+    let name = r.fully_qualified_name();
+    let mut rep = NodeReport {
+        name: name.clone(),
+        kind: kind.name.into(),
+        starts: 0,
+        last_exit: String::new(),
+        killed_at_shutdown: false,
+    };
+    let mut backoff = 0.0f64;
+    loop {
+        rep.starts += 1;
+        let started = Instant::now();
+        let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| -> Result<(), super::RunError> {
+            let node = r.build(ctx)?;
+            let _g = node.span().clone().entered();
+            (kind.run)(&node, stop)
+        }));
+        rep.last_exit = match result {
+            Ok(Ok(())) => "ok".into(),
+            Ok(Err(e)) => format!("error: {e}"),
+            Err(_) => "error: panicked".into(),
+        };
+        if rep.last_exit != "ok" {
+            tracing::error!(node = %name, "{}", rep.last_exit);
+        }
+        if stop.is_stopped() || !r.entry.respawn {
+            return rep;
+        }
+        let ran = started.elapsed().as_secs_f64();
+        backoff = if ran >= STABLE_S || backoff == 0.0 {
+            r.entry.respawn_delay_s
+        } else {
+            (backoff * 2.0).min(MAX_BACKOFF_S)
+        };
+        tracing::warn!(node = %name, delay_s = backoff, "respawning");
+        if stop.sleep(Duration::from_secs_f64(backoff)) {
+            return rep;
+        }
+    }
+}
+
+fn run_threads(launch: &Launch, kinds: &[NodeKind], exe: &Path, stop: &Stop) -> LaunchReport {
+    let ctx = launch.context();
+    let (mut record, mut play) = bag_procs(launch, exe);
+    if let Some(r) = record.as_mut() {
+        r.spawn();
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    let mut threads = Vec::new();
+    for r in &launch.nodes {
+        let Some(kind) = kinds.iter().find(|k| k.name == r.kind).copied() else { continue };
+        let own = Stop::new();
+        let (r, ctx, own2) = (r.clone(), ctx.clone(), own.clone());
+        match std::thread::Builder::new()
+            .name(r.entry.name.clone())
+            .spawn(move || run_single_node(&kind, &r, &ctx, &own2))
+        {
+            Ok(h) => threads.push((own, h)),
+            Err(e) => tracing::error!("cannot start a thread for a node: {e}"),
+        }
+    }
+    if let Some(p) = play.as_mut() {
+        std::thread::sleep(Duration::from_millis(500));
+        p.spawn();
+    }
+    let mut shutdown_s = 0.0;
+    loop {
+        for p in record.iter_mut().chain(play.iter_mut()) {
+            p.poll();
+        }
+        if stop.is_stopped() {
+            let t0 = Instant::now();
+            let budget = Duration::from_secs_f64(launch.spec.shutdown_timeout_s);
+            if let Some(p) = play.as_mut() {
+                shutdown(std::slice::from_mut(p), budget / 4);
+            }
+            let deadline = t0 + budget;
+            for (own, h) in &threads {
+                own.stop();
+                while !h.is_finished() && Instant::now() < deadline {
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+            }
+            if let Some(r) = record.as_mut() {
+                shutdown(std::slice::from_mut(r), deadline.saturating_duration_since(Instant::now()).max(budget / 4));
+            }
+            shutdown_s = t0.elapsed().as_secs_f64();
+            break;
+        }
+        if threads.iter().all(|(_, h)| h.is_finished()) && play.as_ref().is_none_or(|p| p.done) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let mut reports: Vec<NodeReport> = play.map(|p| p.report).into_iter().collect();
+    for (_, h) in threads {
+        if h.is_finished() {
+            reports.push(h.join().unwrap_or_else(|_| NodeReport {
+                name: "?".into(),
+                kind: "?".into(),
+                starts: 1,
+                last_exit: "error: panicked".into(),
+                killed_at_shutdown: false,
+            }));
+        } else {
+            reports.push(NodeReport {
+                name: h.thread().name().unwrap_or("?").into(),
+                kind: "?".into(),
+                starts: 1,
+                last_exit: "killed after timeout".into(),
+                killed_at_shutdown: true,
+            });
+        }
+    }
+    reports.extend(record.map(|r| r.report));
+    report(launch, "single_process", reports, shutdown_s)
+}
+
+/// Run a validated launch until every node has ended, or `stop` (then shut down in
+/// order). `exe` is the `tjy` binary, used for node processes and the bag player.
+pub fn run(launch: &Launch, kinds: &[NodeKind], exe: &Path, stop: &Stop) -> LaunchReport {
+    match launch.spec.composition {
+        Composition::Processes => run_processes(launch, exe, stop),
+        Composition::SingleProcess => run_threads(launch, kinds, exe, stop),
+    }
+}

@@ -1,0 +1,153 @@
+//! Launch-file validation: every error names the file, the line and the key.
+
+use super::*;
+
+fn kinds() -> Vec<NodeKind> {
+    test_nodes()
+}
+
+fn err(text: &str) -> LaunchError {
+    match parse(Path::new("t/graph.launch.yaml"), text, &kinds()) {
+        Ok(_) => panic!("accepted:\n{text}"),
+        Err(e) => e,
+    }
+}
+
+const GOOD: &str = "\
+transport: iceoryx2
+nodes:
+  - node: test_talker
+    name: talker
+    params: { rate_hz: 50.0, topic: chatter }
+    respawn: true
+  - node: test_listener
+    name: listener
+    namespace: /ns
+    remap: { /ns/chatter: /chatter }
+";
+
+#[test]
+fn a_good_file_loads_with_params_and_remaps() {
+    let l = parse(Path::new("g.launch.yaml"), GOOD, &kinds()).expect("valid");
+    assert_eq!(l.spec.transport, Transport::Iceoryx2);
+    assert_eq!(l.nodes.len(), 2);
+    assert_eq!(l.nodes[0].params.get::<f64>("n", "rate_hz").unwrap(), Some(50.0));
+    assert_eq!(l.nodes[1].fully_qualified_name(), "/ns/listener");
+    assert!(l.node("/ns/listener").is_some());
+    assert!(l.nodes[0].entry.respawn);
+}
+
+#[test]
+fn unknown_node_names_line_and_key() {
+    let e = err("nodes:\n  - node: test_talker\n    name: a\n  - node: lidar_ingestt\n    name: b\n");
+    assert_eq!((e.line, e.key.as_str()), (Some(4), "nodes[1].node"), "{e}");
+    assert!(e.to_string().starts_with("t/graph.launch.yaml:4: nodes[1].node: unknown node 'lidar_ingestt'"), "{e}");
+    assert!(e.what.contains("test_talker"), "lists the known nodes: {e}");
+}
+
+#[test]
+fn unknown_param_names_the_param_line() {
+    let e = err("nodes:\n  - node: test_talker\n    name: a\n    params:\n      rate_hz: 3\n      rate_hzz: 4\n");
+    assert_eq!((e.line, e.key.as_str()), (Some(6), "nodes[0].params.rate_hzz"), "{e}");
+    assert!(e.what.contains("unknown field `rate_hzz`"), "{e}");
+}
+
+#[test]
+fn wrong_param_type_names_the_param_line() {
+    let e = err("nodes:\n  - node: test_talker\n    name: a\n    params:\n      points: many\n");
+    assert_eq!((e.line, e.key.as_str()), (Some(5), "nodes[0].params.points"), "{e}");
+    assert!(e.what.contains("invalid type"), "{e}");
+}
+
+#[test]
+fn duplicate_names_are_rejected() {
+    let e = err("nodes:\n  - node: test_talker\n    name: a\n  - node: test_listener\n    name: a\n");
+    assert_eq!((e.line, e.key.as_str()), (Some(5), "nodes[1].name"), "{e}");
+    assert!(e.what.contains("duplicate node name /a"), "{e}");
+    // The same name in another namespace is another node.
+    parse(
+        Path::new("x"),
+        "nodes:\n  - node: test_talker\n    name: a\n  - node: test_listener\n    name: a\n    namespace: /b\n",
+        &kinds(),
+    )
+    .expect("distinct namespaces");
+}
+
+#[test]
+fn unknown_transport_and_unknown_keys() {
+    let e = err("transport: zenoh\nnodes: []\n");
+    assert_eq!((e.line, e.key.as_str()), (Some(1), "transport"), "{e}");
+    assert!(e.what.contains("unknown variant `zenoh`") && e.what.contains("iceoryx2"), "{e}");
+    let e = err("nodes:\n  - node: test_talker\n    name: a\n    respwan: true\n");
+    assert_eq!((e.line, e.key.as_str()), (Some(4), "nodes[0].respwan"), "{e}");
+    let e = err("nodes:\n  - node: test_talker\n    name: a\n    respawn: often\n");
+    assert_eq!((e.line, e.key.as_str()), (Some(4), "nodes[0].respawn"), "{e}");
+    let e = err("nodes:\n  - node: test_talker\n");
+    assert!(e.what.contains("missing field `name`") && e.line == Some(2), "{e}");
+}
+
+#[test]
+fn missing_bag_and_params_file() {
+    let e = err("transport: dds\nbag_play:\n  path: no/such/bag\nnodes: []\n");
+    assert_eq!((e.line, e.key.as_str()), (Some(3), "bag_play.path"), "{e}");
+    assert!(e.what.contains("no/such/bag does not exist"), "{e}");
+    let e = err("nodes:\n  - node: test_talker\n    name: a\n    params_file: nope.yaml\n");
+    assert_eq!((e.line, e.key.as_str()), (Some(4), "nodes[0].params_file"), "{e}");
+}
+
+#[test]
+fn params_file_errors_name_the_params_file_line() {
+    let dir = std::env::temp_dir().join(format!("tjy_launch_pf_{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("p.yaml"), "/**:\n  ros__parameters:\n    rate_hz: 5.0\n    pointz: 3\n").unwrap();
+    let f = dir.join("g.launch.yaml");
+    let text = "nodes:\n  - node: test_talker\n    name: a\n    params_file: p.yaml\n";
+    let e = parse(&f, text, &kinds()).unwrap_err();
+    assert!(e.file.ends_with("p.yaml") && e.line == Some(4) && e.key.contains("pointz"), "{e}");
+    std::fs::write(dir.join("p.yaml"), "/**:\n  ros__parameters:\n    rate_hz: 5.0\n").unwrap();
+    let l = parse(&f, &format!("{text}    params: {{ points: 7 }}\n"), &kinds()).expect("valid");
+    assert_eq!(l.nodes[0].params.get::<f64>("a", "rate_hz").unwrap(), Some(5.0));
+    assert_eq!(l.nodes[0].params.get::<u32>("a", "points").unwrap(), Some(7));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn inproc_needs_one_process() {
+    let e = err("transport: inproc\nnodes:\n  - node: test_talker\n    name: a\n");
+    assert_eq!((e.line, e.key.as_str()), (Some(1), "transport"), "{e}");
+    parse(
+        Path::new("x"),
+        "transport: inproc\ncomposition: single_process\nnodes:\n  - node: test_talker\n    name: a\n",
+        &kinds(),
+    )
+    .expect("single process inproc");
+    let e = err("topic_transport:\n  /x: inproc\nnodes:\n  - node: test_talker\n    name: a\n");
+    assert_eq!((e.line, e.key.as_str()), (Some(2), "topic_transport./x"), "{e}");
+}
+
+#[test]
+fn bad_names_and_remaps() {
+    let e = err("nodes:\n  - node: test_talker\n    name: my-node\n");
+    assert_eq!((e.line, e.key.as_str()), (Some(3), "nodes[0].name"), "{e}");
+    let e = err("nodes:\n  - node: test_talker\n    name: a\n    remap: { chatter: 'bad name' }\n");
+    assert_eq!(e.key, "nodes[0].remap.chatter", "{e}");
+    let e = err("nodes:\n  - node: test_talker\n    name: a\n    namespace: ns\n");
+    assert_eq!(e.key, "nodes[0].namespace", "{e}");
+}
+
+#[test]
+fn syntax_errors_have_a_line() {
+    let e = err("nodes:\n  - node: test_talker\n    name: [a\n");
+    assert!(e.line.is_some(), "{e}");
+}
+
+#[test]
+fn schema_types_node_params() {
+    let s = schemas(&kinds());
+    let launch = &s["launch.schema.json"];
+    let variants = launch.pointer("/properties/nodes/items/oneOf").and_then(|v| v.as_array()).expect("oneOf");
+    assert_eq!(variants.len(), 2);
+    assert_eq!(variants[0].pointer("/properties/node/const").and_then(|v| v.as_str()), Some("test_talker"));
+    assert!(variants[0].pointer("/properties/params/properties/rate_hz").is_some(), "{}", variants[0]);
+    assert!(s.contains_key("params/test_listener.schema.json"));
+}
