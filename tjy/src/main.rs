@@ -2,6 +2,7 @@
 
 mod bag;
 mod bench;
+mod launch;
 mod topic;
 
 use anyhow::Result;
@@ -26,6 +27,13 @@ enum Command {
     /// MCAP bags.
     #[command(subcommand)]
     Bag(bag::BagCommand),
+    /// Run a launch file (a graph of nodes) until Ctrl-C / SIGTERM.
+    Launch(launch::LaunchArgs),
+    /// Node kinds: list them, run one.
+    #[command(subcommand)]
+    Node(launch::NodeCommand),
+    /// Write (or --check) the JSON schemas of launch files and node params.
+    Schema(launch::SchemaArgs),
 }
 
 /// Parse a transport name for clap.
@@ -39,12 +47,16 @@ fn main() {
             tracing_subscriber::EnvFilter::new("warn,ros2_client::distributions=error,rustdds::network=error")
         }))
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Topic(c) => topic::run(c),
         Command::Bench(c) => bench::run(c),
         Command::Bag(c) => bag::run(c),
+        Command::Launch(a) => launch::run_launch(a),
+        Command::Node(c) => launch::run_node(c),
+        Command::Schema(a) => launch::run_schema(a),
     };
     if let Err(e) = result {
         eprintln!("tjy: error: {e:#}");

@@ -231,8 +231,11 @@ impl Checker<'_> {
     /// Relative paths: the working directory first, then the launch file's folder.
     fn path(&self, key: &str, p: &str) -> Result<PathBuf, LaunchError> {
         let direct = PathBuf::from(p);
-        if direct.is_absolute() || direct.exists() {
+        if direct.exists() {
             return Ok(direct);
+        }
+        if direct.is_absolute() {
+            return Err(self.err(key, format!("{p} does not exist")));
         }
         let beside = self.base.join(p);
         if beside.exists() {
