@@ -3,5 +3,8 @@
 pub mod read;
 pub mod write;
 
-pub use read::{info, scan_file, BagError, BagInfo, BagMessage, Damage, TopicInfo};
+pub use read::{
+    cloud_parts, info, scan_file, BagError, BagInfo, BagMessage, BagReader, BagStream, Damage, FileStream,
+    MessageBytes, StreamMessage, TopicInfo,
+};
 pub use write::{BagCompression, BagOptions, BagWriteError, BagWriter};
