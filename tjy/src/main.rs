@@ -1,5 +1,6 @@
 //! `tjy`: the tjyroad command line.
 
+#[macro_use]
 mod bag;
 mod bench;
 mod launch;

@@ -16,6 +16,46 @@ pub enum TopicCommand {
     PubTestCloud(PubTestCloud),
     /// Print one JSON object per received message, then exit.
     Echo(Echo),
+    /// Topics on the graph: DDS discovery (names and types) and live iceoryx2 services.
+    List(ListArgs),
+    /// Message rate of a topic (mean, min/max/std of the period) over a sliding window.
+    Hz(HzArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct ListArgs {
+    /// dds, iceoryx2, or both (default).
+    #[arg(long, value_parser = parse_backend)]
+    pub transport: Option<Backend>,
+    /// Seconds to listen for DDS discovery before answering.
+    #[arg(long, default_value_t = 2.0)]
+    pub wait: f64,
+    /// Also show tjy's internal topics (DDS chunk streams of large messages).
+    #[arg(long)]
+    pub all: bool,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct HzArgs {
+    pub topic: String,
+    #[arg(long, default_value = "dds", value_parser = parse_backend)]
+    pub transport: Backend,
+    /// Message type (pkg/msg/Name). Over DDS it is discovered when left out.
+    #[arg(long = "type")]
+    pub msg_type: Option<String>,
+    /// Periods in the sliding window.
+    #[arg(long, default_value_t = 1000)]
+    pub window: usize,
+    /// Stop after this many seconds (default: until Ctrl-C).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Print one JSON object at the end instead of a report every second.
+    #[arg(long)]
+    pub json: bool,
+    #[command(flatten)]
+    pub qos: QosArgs,
 }
 
 #[derive(Args, Debug)]
@@ -82,6 +122,8 @@ pub fn run(c: TopicCommand) -> Result<()> {
     match c {
         TopicCommand::PubTestCloud(a) => pub_test_cloud(a),
         TopicCommand::Echo(a) => echo(a),
+        TopicCommand::List(a) => list(a),
+        TopicCommand::Hz(a) => hz(a),
     }
 }
 
@@ -252,5 +294,148 @@ fn echo(a: Echo) -> Result<()> {
         "nav_msgs/msg/Odometry" => generic!(Odometry),
         "tf2_msgs/msg/TFMessage" => generic!(TFMessage),
         other => bail!("tjy topic echo does not print {other} yet"),
+    }
+}
+
+fn list(a: ListArgs) -> Result<()> {
+    let mut rows: Vec<(String, String, &str)> = Vec::new();
+    if a.transport.is_none_or(|t| t == Backend::Dds) {
+        let ctx = GraphContext::with_backend(Backend::Dds);
+        let dds = ctx.dds()?;
+        // Announce ourselves so peers answer discovery quickly, then listen.
+        let _node = ctx.node("tjy_topic_list").build()?;
+        std::thread::sleep(Duration::from_secs_f64(a.wait.max(0.0)));
+        for (name, ty) in dds.discovered_topics() {
+            if a.all || !(name.ends_with("/_chunks") || name == "/ros_discovery_info") {
+                rows.push((name, ty, "dds"));
+            }
+        }
+    }
+    if a.transport.is_none_or(|t| t == Backend::Iceoryx2) {
+        let domain = std::env::var("TJY_SHM_DOMAIN").unwrap_or_else(|_| "default".into());
+        for name in tjy_graph::transport::shm::list_topics(&domain)? {
+            rows.push((name, String::new(), "iceoryx2"));
+        }
+    }
+    if a.transport == Some(Backend::Inproc) {
+        bail!("inproc topics live inside one process: there is nothing to list from outside");
+    }
+    if a.json {
+        let v: Vec<_> = rows.iter().map(|(n, t, tr)| json!({"name": n, "type": t, "transport": tr})).collect();
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        for (n, t, tr) in rows {
+            println!("{n:<40} {:<36} {tr}", if t.is_empty() { "-" } else { &t });
+        }
+    }
+    Ok(())
+}
+
+/// Rate statistics of arrival times over a sliding window.
+#[derive(Debug, Default)]
+struct RateWindow {
+    last: Option<Instant>,
+    periods: std::collections::VecDeque<f64>,
+    window: usize,
+    total: u64,
+}
+
+impl RateWindow {
+    fn arrive(&mut self, t: Instant) {
+        self.total += 1;
+        if let Some(l) = self.last {
+            self.periods.push_back((t - l).as_secs_f64());
+            if self.periods.len() > self.window.max(1) {
+                self.periods.pop_front();
+            }
+        }
+        self.last = Some(t);
+    }
+
+    fn stats(&self) -> Option<serde_json::Value> {
+        let n = self.periods.len();
+        if n == 0 {
+            return None;
+        }
+        let mean = self.periods.iter().sum::<f64>() / n as f64;
+        let var = self.periods.iter().map(|p| (p - mean).powi(2)).sum::<f64>() / n as f64;
+        let min = self.periods.iter().copied().fold(f64::INFINITY, f64::min);
+        let max = self.periods.iter().copied().fold(0.0, f64::max);
+        Some(json!({"rate_hz": if mean > 0.0 { 1.0 / mean } else { 0.0 }, "min_period_s": min, "max_period_s": max,
+            "std_dev_s": var.sqrt(), "window": n, "messages": self.total}))
+    }
+}
+
+fn hz_loop<T: RosMessage>(a: &HzArgs) -> Result<()> {
+    let ctx = GraphContext::with_backend(a.transport);
+    let node = ctx.node("tjy_topic_hz").build()?;
+    let mut sub: Subscriber<T> = node.subscriber::<T>(&a.topic, a.qos.qos()?)?;
+    tjy_graph::launch::stop::install_signal_handlers();
+    let mut w = RateWindow { window: a.window, ..Default::default() };
+    let start = Instant::now();
+    let mut next_report = start + Duration::from_secs(1);
+    loop {
+        if tjy_graph::launch::stop::signalled() || a.duration.is_some_and(|d| start.elapsed().as_secs_f64() >= d) {
+            break;
+        }
+        if let Some(Event::Message(_)) = sub.next_event(Duration::from_millis(50))? {
+            w.arrive(Instant::now());
+        }
+        if !a.json && Instant::now() >= next_report {
+            next_report += Duration::from_secs(1);
+            match w.stats() {
+                Some(s) => println!(
+                    "average rate: {:.3}\n\tmin: {:.4}s max: {:.4}s std dev: {:.5}s window: {}",
+                    s["rate_hz"].as_f64().unwrap_or(0.0),
+                    s["min_period_s"].as_f64().unwrap_or(0.0),
+                    s["max_period_s"].as_f64().unwrap_or(0.0),
+                    s["std_dev_s"].as_f64().unwrap_or(0.0),
+                    s["window"]
+                ),
+                None => println!("no new messages"),
+            }
+        }
+    }
+    let mut v = w.stats().unwrap_or_else(|| json!({"messages": w.total, "rate_hz": 0.0}));
+    v["topic"] = json!(sub.topic());
+    v["type"] = json!(T::DESCRIPTOR.ros_name());
+    v["malformed"] = json!(sub.stats().malformed);
+    if a.json {
+        println!("{v}");
+    }
+    Ok(())
+}
+
+fn hz(a: HzArgs) -> Result<()> {
+    let ty = match &a.msg_type {
+        Some(t) => t.clone(),
+        None if a.transport == Backend::Dds => {
+            let ctx = GraphContext::with_backend(Backend::Dds);
+            let _node = ctx.node("tjy_topic_hz_probe").build()?;
+            let dds = ctx.dds()?;
+            let end = Instant::now() + Duration::from_secs(5);
+            loop {
+                if let Some((_, t)) = dds.discovered_topics().into_iter().find(|(n, _)| *n == a.topic) {
+                    break t;
+                }
+                if Instant::now() > end {
+                    bail!("{}: not discovered within 5 s (give --type to wait for it)", a.topic);
+                }
+                std::thread::sleep(Duration::from_millis(100));
+            }
+        }
+        None => "sensor_msgs/msg/PointCloud2".into(),
+    };
+    macro_rules! typed {
+        ($($t:ty),*) => {
+            match ty.as_str() {
+                $(n if n == <$t as RosMessage>::DESCRIPTOR.ros_name() => hz_loop::<$t>(&a),)*
+                other => bail!("{}: type {other} is not one tjy knows", a.topic),
+            }
+        };
+    }
+    {
+        use tjy_msgs::*;
+        known_types!(typed)
     }
 }

@@ -63,3 +63,63 @@ fn bad_transport_is_a_clear_error() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("unknown transport 'zmq'"), "{err}");
 }
+
+/// A publisher at 20 Hz on each of DDS and iceoryx2: `topic list` finds both (DDS with
+/// its type), `topic hz` measures about 20 Hz on each.
+#[test]
+fn topic_list_and_hz_over_dds_and_iceoryx2() {
+    let domain = format!("tjy_cli_hz_{}", std::process::id());
+    let publish = |topic: &str, transport: &str| {
+        tjy()
+            .args([
+                "topic",
+                "pub-test-cloud",
+                topic,
+                "--rate",
+                "20",
+                "--count",
+                "200",
+                "--points",
+                "100",
+                "--wait",
+                "0",
+            ])
+            .args(["--transport", transport])
+            .env("ROS_DOMAIN_ID", "72")
+            .env("TJY_SHM_DOMAIN", &domain)
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .expect("publisher")
+    };
+    let mut pubs = [publish("/hz/dds", "dds"), publish("/hz/iox", "iceoryx2")];
+    let out = tjy()
+        .args(["topic", "list", "--json", "--wait", "2"])
+        .env("ROS_DOMAIN_ID", "72")
+        .env("TJY_SHM_DOMAIN", &domain)
+        .output()
+        .expect("topic list");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let list: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    let find = |name: &str| list.as_array().and_then(|a| a.iter().find(|t| t["name"] == name).cloned());
+    let dds = find("/hz/dds").unwrap_or_else(|| panic!("/hz/dds not listed: {list}"));
+    assert_eq!((dds["type"].as_str(), dds["transport"].as_str()), (Some("sensor_msgs/msg/PointCloud2"), Some("dds")));
+    assert_eq!(find("/hz/iox").map(|t| t["transport"].clone()), Some(serde_json::json!("iceoryx2")), "{list}");
+    for (topic, transport) in [("/hz/dds", "dds"), ("/hz/iox", "iceoryx2")] {
+        let mut cmd = tjy();
+        cmd.args(["topic", "hz", topic, "--duration", "2.5", "--json", "--transport", transport]);
+        if transport == "iceoryx2" {
+            cmd.args(["--type", "sensor_msgs/msg/PointCloud2"]);
+        }
+        let out = cmd.env("ROS_DOMAIN_ID", "72").env("TJY_SHM_DOMAIN", &domain).output().expect("hz");
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+        let rate = v["rate_hz"].as_f64().unwrap_or(0.0);
+        assert!((15.0..25.0).contains(&rate), "{topic}: {v}");
+        assert!(v["messages"].as_u64().unwrap_or(0) >= 20, "{v}");
+    }
+    for p in pubs.iter_mut() {
+        let _ = p.kill();
+        let _ = p.wait();
+    }
+    tjy_graph::transport::shm::remove_domain_files(&domain);
+}

@@ -171,6 +171,28 @@ impl DdsContext {
         &self.dp
     }
 
+    /// ROS topics seen on the domain so far: (`/name`, `pkg/msg/Type`), sorted. DDS
+    /// topics that are not ROS topics (no `rt/` prefix) are left out.
+    pub fn discovered_topics(&self) -> Vec<(String, String)> {
+        let mut out: Vec<(String, String)> = self
+            .dp
+            .discovered_topics()
+            .iter()
+            .filter_map(|t| {
+                let name = t.topic_name().strip_prefix("rt")?.to_string();
+                let ty = t.type_name();
+                let ros_ty = match ty.split_once("::dds_::") {
+                    Some((pkg, n)) => format!("{}/{}", pkg.replace("::", "/"), n.trim_end_matches('_')),
+                    None => ty.clone(),
+                };
+                Some((name, ros_ty))
+            })
+            .collect();
+        out.sort();
+        out.dedup();
+        out
+    }
+
     /// A ros2-client node, which announces the node on the ROS graph and names topics.
     pub fn ros_node(&self, namespace: &str, name: &str) -> Result<ros2_client::Node, CreateError> {
         let nn = NodeName::new(namespace, name).map_err(|e| CreateError::TopicName {

@@ -478,3 +478,22 @@ fn remove_prefixed(dir: &std::path::Path, prefix: &str) {
         }
     }
 }
+
+/// The topics with a live iceoryx2 service in a tjy shm domain (services carry no type).
+pub fn list_topics(domain: &str) -> Result<Vec<String>, CreateError> {
+    let cfg = config_for(domain)?;
+    let mut out = Vec::new();
+    Svc::list(&cfg, |s| {
+        let name = s.static_details.name().as_str().to_string();
+        if let Some(t) = name.strip_prefix("tjy") {
+            if !t.ends_with("/_event") {
+                out.push(t.to_string());
+            }
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| iox_err(domain, e))?;
+    out.sort();
+    out.dedup();
+    Ok(out)
+}
