@@ -4,6 +4,7 @@
 //! `#[repr(C)]` shared-memory twins used by the iceoryx2 transport.
 
 pub mod cdr;
+pub mod dynamic;
 pub mod message;
 pub mod pointcloud;
 #[cfg(feature = "random")]
