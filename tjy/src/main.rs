@@ -5,6 +5,7 @@ mod bag;
 mod bench;
 mod launch;
 mod topic;
+mod world;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -35,6 +36,9 @@ enum Command {
     Node(launch::NodeCommand),
     /// Write (or --check) the JSON schemas of launch files and node params.
     Schema(launch::SchemaArgs),
+    /// The test world: procedural scene, drive and flight simulators, ground truth.
+    #[command(subcommand)]
+    World(world::WorldCommand),
 }
 
 /// Parse a transport name for clap.
@@ -58,6 +62,7 @@ fn main() {
         Command::Launch(a) => launch::run_launch(a),
         Command::Node(c) => launch::run_node(c),
         Command::Schema(a) => launch::run_schema(a),
+        Command::World(c) => world::run(c),
     };
     if let Err(e) = result {
         eprintln!("tjy: error: {e:#}");

@@ -3,7 +3,12 @@
 //! odometry) and a UAV five-route survey simulator, writing MCAP bags through the same
 //! writer as `tjy bag record`, plus the truth beside them.
 
+pub mod common;
+pub mod drive;
 pub mod geom;
 pub mod scene;
+pub mod uav;
+pub mod world;
 
 pub use scene::{Scene, SceneConfig};
+pub use world::{generate, WorldConfig};

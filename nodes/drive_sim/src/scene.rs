@@ -255,6 +255,7 @@ pub struct Scene {
     pub assets: Vec<Asset>,
     pub moving: Vec<MovingCar>,
     bvh: Bvh,
+    by_instance: std::collections::HashMap<u32, Vec<u32>>,
     /// Road centreline segments (road, a, b) and a grid over them.
     segs: Vec<(u32, V2, V2)>,
     seg_grid: Grid2,
@@ -443,25 +444,19 @@ impl Scene {
 
     /// Distance from `p` to the surface of instance `instance` (for checking truth).
     pub fn distance_to_instance(&self, p: &V3, class_id: u8, instance: u32, t: f64) -> f64 {
+        let prims = self
+            .by_instance
+            .get(&instance)
+            .map(|v| v.iter().map(|&i| self.prims[i as usize].surface_distance(p)).fold(f64::INFINITY, f64::min))
+            .unwrap_or(f64::INFINITY);
         if class_id == class::ROAD || class_id == class::MARKING || (class_id == class::GREEN_BELT && instance == 0) {
-            let ground = (p.z - self.height(p.x, p.y)).abs();
-            let prims = self
-                .prims
-                .iter()
-                .filter(|q| q.surface.instance == instance)
-                .map(|q| q.surface_distance(p))
-                .fold(f64::INFINITY, f64::min);
-            return ground.min(prims);
+            return (p.z - self.height(p.x, p.y)).abs().min(prims);
         }
         if let Some(m) = self.moving.iter().find(|m| m.instance == instance) {
             let (c, yaw) = self.moving_pose(m, t);
             return Obb::new(c, V3::from(m.half), yaw).surface_distance(p);
         }
-        self.prims
-            .iter()
-            .filter(|q| q.surface.instance == instance)
-            .map(|q| q.surface_distance(p))
-            .fold(f64::INFINITY, f64::min)
+        prims
     }
 
     /// Generate the scene for `seed`.
@@ -501,6 +496,7 @@ impl Builder {
                 assets: Vec::new(),
                 moving: Vec::new(),
                 bvh: Bvh::default(),
+                by_instance: Default::default(),
                 segs: Vec::new(),
                 seg_grid: Grid2::new(h + 20.0, 8.0),
                 mark_grid: Grid2::new(h + 20.0, 4.0),
@@ -1112,9 +1108,9 @@ impl Builder {
             self.push_asset(inst, class::CAR, kind, V3::new(c.x, c.y, z), &[body, cabin]);
             placed += 1;
         }
-        // Moving cars on the lanes (not the lane the survey vehicle drives: see drive.rs,
-        // which drives lanes with positive index; these use negative ones).
-        let lanes: Vec<u32> = self.s.lanes.iter().filter(|l| l.index < 0).map(|l| l.id).collect();
+        // Moving cars on the main road's inner lanes; the survey vehicle keeps to the outer
+        // lanes and the cross roads (see drive.rs).
+        let lanes: Vec<u32> = self.s.lanes.iter().filter(|l| l.road == 0 && l.index.abs() == 1).map(|l| l.id).collect();
         for k in 0..self.s.config.moving_cars {
             if lanes.is_empty() {
                 break;
@@ -1137,7 +1133,19 @@ impl Builder {
 
     fn finish(mut self) -> Scene {
         self.s.bvh = Bvh::build(&self.s.prims);
+        for (i, p) in self.s.prims.iter().enumerate() {
+            self.s.by_instance.entry(p.surface.instance).or_default().push(i as u32);
+        }
         self.s
+    }
+}
+
+impl Scene {
+    /// Nearest hit of the static primitives alone (no ground, no moving cars), for
+    /// simulators that intersect the ground and the moving cars themselves (uav.rs does,
+    /// with the cars' poses computed once per image).
+    pub fn cast_prims(&self, r: &Ray, tmax: f64) -> Option<Hit> {
+        self.bvh.cast(&self.prims, r, tmax).map(|(h, _)| h)
     }
 }
 
