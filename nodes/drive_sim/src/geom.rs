@@ -316,26 +316,50 @@ impl Building {
         Some((t_exit, self.body.dir_to_world(&exit_n), glass))
     }
 
-    /// Distance from a point to the building's surface, windows and reveals included.
+    /// Distance from a point to the building's surface: each face of the box (a wall's
+    /// window openings are holes in it), and the glass and reveals of nearby recesses.
     pub fn surface_distance(&self, p: &V3) -> f64 {
         let q = self.body.to_local(p);
         let h = self.body.h();
-        let plain = self.body.surface_distance(p);
-        // Points in a recess: distance to the recess walls.
-        let mut best = plain;
-        for (wall, axis_u, len) in [(0usize, 1usize, 2.0 * h.y), (1, 0, 2.0 * h.x)] {
-            for side in [-1.0, 1.0] {
-                let face = side * h[wall];
-                let depth_in = (face - q[wall]) * side; // >0 inside the wall
-                if depth_in < -0.05 || depth_in > self.windows.depth + 0.05 {
-                    continue;
+        let w = &self.windows;
+        let out = |x: f64, lo: f64, hi: f64| (lo - x).max(0.0).max(x - hi);
+        let mut best = f64::INFINITY;
+        for a in 0..3 {
+            let (b, c) = ((a + 1) % 3, (a + 2) % 3);
+            for s in [-1.0, 1.0] {
+                let dn = q[a] - s * h[a];
+                let (ob, oc) = (out(q[b], -h[b], h[b]), out(q[c], -h[c], h[c]));
+                let mut d = (dn * dn + ob * ob + oc * oc).sqrt();
+                if a != 2 {
+                    let axis_u = if a == 0 { 1 } else { 0 };
+                    let len = 2.0 * h[axis_u];
+                    let (u, v) = (q[axis_u], q.z);
+                    let depth_in = -dn * s;
+                    if ob == 0.0 && oc == 0.0 {
+                        if let Some((u0, u1, v0, v1)) = window_at(w, len, h.z, u, v) {
+                            let border = (u - u0).abs().min((u - u1).abs()).min((v - v0).abs()).min((v - v1).abs());
+                            d = (dn * dn + border * border).sqrt();
+                        }
+                    }
+                    let mut cands: Vec<(f64, f64, f64, f64)> = Vec::new();
+                    for du in [-0.3, 0.0, 0.3] {
+                        for dv in [-0.3, 0.0, 0.3] {
+                            if let Some(r) = window_at(w, len, h.z, u + du, v + dv) {
+                                if !cands.contains(&r) {
+                                    cands.push(r);
+                                }
+                            }
+                        }
+                    }
+                    for (u0, u1, v0, v1) in cands {
+                        let (ou, ov, ow) = (out(u, u0, u1), out(v, v0, v1), out(depth_in, 0.0, w.depth));
+                        let back = ((depth_in - w.depth).powi(2) + ou * ou + ov * ov).sqrt();
+                        let reveal_u = ((u - u0).abs().min((u - u1).abs()).powi(2) + ov * ov + ow * ow).sqrt();
+                        let reveal_v = ((v - v0).abs().min((v - v1).abs()).powi(2) + ou * ou + ow * ow).sqrt();
+                        d = d.min(back).min(reveal_u).min(reveal_v);
+                    }
                 }
-                if let Some((u0, u1, v0, v1)) = window_at(&self.windows, len, h.z, q[axis_u], q.z) {
-                    let dback = (depth_in - self.windows.depth).abs();
-                    let dside =
-                        (q[axis_u] - u0).abs().min((q[axis_u] - u1).abs()).min((q.z - v0).abs()).min((q.z - v1).abs());
-                    best = best.min(dback.min(dside));
-                }
+                best = best.min(d);
             }
         }
         best
