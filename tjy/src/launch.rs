@@ -9,7 +9,9 @@ use tjy_graph::Backend;
 
 /// Every node kind this binary can run.
 pub fn kinds() -> Vec<NodeKind> {
-    launch::test_nodes()
+    let mut k = launch::test_nodes();
+    k.push(tjy_drive_sim::node::kind());
+    k
 }
 
 #[derive(Args, Debug)]

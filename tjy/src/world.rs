@@ -36,7 +36,7 @@ pub struct GenerateArgs {
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
     /// Drive duration limit (s); shorthand for `--set drive.max_duration_s=S`.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub duration: Option<f64>,
     /// Print the resolved configuration as JSON and exit.
     #[arg(long)]

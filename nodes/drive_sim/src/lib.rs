@@ -6,6 +6,7 @@
 pub mod common;
 pub mod drive;
 pub mod geom;
+pub mod node;
 pub mod scene;
 pub mod uav;
 pub mod world;

@@ -256,6 +256,8 @@ pub struct Scene {
     pub moving: Vec<MovingCar>,
     bvh: Bvh,
     by_instance: std::collections::HashMap<u32, Vec<u32>>,
+    /// Cumulative arc length at each lane centreline point.
+    lane_cum: Vec<Vec<f64>>,
     /// Road centreline segments (road, a, b) and a grid over them.
     segs: Vec<(u32, V2, V2)>,
     seg_grid: Grid2,
@@ -373,25 +375,28 @@ impl Scene {
             return None;
         }
         let mut t = (self.height(r.o.x, r.o.y) - r.o.z) / r.d.z;
-        for _ in 0..12 {
+        // Newton-like steps on the plane of the base slope (the crown adds at most a few
+        // per cent, so this contracts fast even for grazing rays).
+        let (gx, gy) = (self.config.slope_x, self.config.slope_y);
+        let denom = r.d.z - gx * r.d.x - gy * r.d.y;
+        if denom.abs() < 1e-9 {
+            return None;
+        }
+        let mut converged = false;
+        for _ in 0..60 {
             if !(0.0..=tmax * 1.5 + 10.0).contains(&t) {
                 return None;
             }
             let p = r.at(t);
-            let h = self.height(p.x, p.y);
-            let e = 0.01;
-            let gx = (self.height(p.x + e, p.y) - self.height(p.x - e, p.y)) / (2.0 * e);
-            let gy = (self.height(p.x, p.y + e) - self.height(p.x, p.y - e)) / (2.0 * e);
-            // Plane z = h + gx (x - px) + gy (y - py); ray o + t d.
-            let denom = r.d.z - gx * r.d.x - gy * r.d.y;
-            if denom.abs() < 1e-9 {
-                return None;
-            }
-            let dt = (h - p.z) / denom;
+            let dt = (self.height(p.x, p.y) - p.z) / denom;
             t += dt;
-            if dt.abs() < 1e-7 {
+            if dt.abs() < 1e-8 {
+                converged = true;
                 break;
             }
+        }
+        if !converged {
+            return None;
         }
         if t <= 1e-6 || t >= tmax {
             return None;
@@ -409,9 +414,14 @@ impl Scene {
     /// Pose of a moving car at time `t` (s): centre and heading.
     pub fn moving_pose(&self, m: &MovingCar, t: f64) -> (V3, f64) {
         let lane = &self.lanes[m.lane as usize];
-        let len = length(&lane.centerline);
+        let cum = &self.lane_cum[m.lane as usize];
+        let len = cum.last().copied().unwrap_or(0.0);
         let s = (m.s0 + m.speed * t).rem_euclid(len.max(1.0));
-        let (p, d) = along(&lane.centerline, s);
+        let i = cum.partition_point(|c| *c <= s).clamp(1, cum.len().max(2) - 1);
+        let (a, b) = (V2::from(lane.centerline[i - 1]), V2::from(lane.centerline[i]));
+        let l = (cum[i] - cum[i - 1]).max(1e-12);
+        let d = (b - a) / l;
+        let p = a + d * (s - cum[i - 1]).clamp(0.0, l);
         let z = self.height(p.x, p.y) + 0.25 + m.half[2];
         (V3::new(p.x, p.y, z), d.y.atan2(d.x))
     }
@@ -497,8 +507,9 @@ impl Builder {
                 moving: Vec::new(),
                 bvh: Bvh::default(),
                 by_instance: Default::default(),
+                lane_cum: Vec::new(),
                 segs: Vec::new(),
-                seg_grid: Grid2::new(h + 20.0, 8.0),
+                seg_grid: Grid2::new(h + 20.0, 3.0),
                 mark_grid: Grid2::new(h + 20.0, 4.0),
             },
             next_instance: 10_000,
@@ -1136,6 +1147,20 @@ impl Builder {
         for (i, p) in self.s.prims.iter().enumerate() {
             self.s.by_instance.entry(p.surface.instance).or_default().push(i as u32);
         }
+        self.s.lane_cum = self
+            .s
+            .lanes
+            .iter()
+            .map(|l| {
+                let mut acc = 0.0;
+                let mut v = vec![0.0];
+                for w in l.centerline.windows(2) {
+                    acc += (V2::from(w[1]) - V2::from(w[0])).norm();
+                    v.push(acc);
+                }
+                v
+            })
+            .collect();
         self.s
     }
 }
