@@ -1,6 +1,6 @@
 # yaml-language-server: $schema=schema/launch.schema.json
 # Live mode without a vehicle: the drive simulator publishes the IP-S2 topics in real
-# time over iceoryx2, and a listener checks the rear scanner's stream arrives.
+# time over iceoryx2 (watch with `tjy topic hz /ips2/imu --type sensor_msgs/msg/Imu --transport iceoryx2`).
 #   tjy launch launch_configs/live_drive.launch.yaml
 transport: iceoryx2
 nodes:

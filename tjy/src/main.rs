@@ -41,6 +41,21 @@ enum Command {
     World(world::WorldCommand),
 }
 
+/// A progress bar on stderr, hidden when stderr is not a terminal (CI, pipes).
+pub fn progress_bar(len: u64, prefix: &str) -> indicatif::ProgressBar {
+    if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::new(len);
+    if let Ok(style) =
+        indicatif::ProgressStyle::with_template("{prefix} {bar:40} {percent:>3}% {msg} [{elapsed}<{eta}]")
+    {
+        bar.set_style(style);
+    }
+    bar.set_prefix(prefix.to_string());
+    bar
+}
+
 /// Parse a transport name for clap.
 pub fn parse_backend(s: &str) -> Result<Backend, String> {
     s.parse()

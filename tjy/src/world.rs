@@ -106,7 +106,12 @@ pub fn run(c: WorldCommand) -> Result<()> {
                 return Ok(());
             }
             let out = a.out.clone().context("--out DIR is required")?;
-            let s = tjy_drive_sim::generate(&cfg, &out)?;
+            let bar = crate::progress_bar(1000, "world");
+            let s = tjy_drive_sim::generate_with_progress(&cfg, &out, &mut |stage, f| {
+                bar.set_message(stage.to_string());
+                bar.set_position((f * 1000.0) as u64);
+            })?;
+            bar.finish_and_clear();
             if a.json {
                 println!("{}", serde_json::to_string_pretty(&s)?);
             } else {

@@ -12,4 +12,4 @@ pub mod uav;
 pub mod world;
 
 pub use scene::{Scene, SceneConfig};
-pub use world::{generate, WorldConfig};
+pub use world::{generate, generate_with_progress, WorldConfig};

@@ -85,6 +85,7 @@ pub fn simulate_drive(
     geo: &GeoOrigin,
     bag_dir: &Path,
     truth_dir: &Path,
+    progress: &mut dyn FnMut(f64),
 ) -> Result<DriveSummary, SimError> {
     let started = Instant::now();
     let mut sim = DriveSim::new(scene, cfg.clone(), *geo).map_err(SimError::Config)?;
@@ -101,7 +102,6 @@ pub fn simulate_drive(
         ("scanner", PlyType::U8),
         ("scan", PlyType::U32),
         ("ray", PlyType::U16),
-        ("time", PlyType::F64),
     ]);
     let mut traj = String::from("# t_s x y z qx qy qz qw (base_link in map, true)\n");
     let (mut scans, mut rays) = (0u64, 0u64);
@@ -143,10 +143,11 @@ pub fn simulate_drive(
             push_ray(&mut rays_ply, r);
         }
         t += slice;
+        progress((t / dur).min(1.0));
     }
     w.finish().map_err(bag_err(bag_dir))?;
     let points = rays_ply.len() as u64;
-    rays_ply.write(&truth_dir.join("drive_rays.ply"), "per-ray truth of every scanner ray that hit: true hit point in map, label, instance, ray id, time since start (s)")?;
+    rays_ply.write(&truth_dir.join("drive_rays.ply"), "per-ray truth of every scanner ray that hit: true hit point in map, label, instance; ray time = scan/rate + ray*time_increment of that LaserScan")?;
     let tpath = truth_dir.join("drive_trajectory.txt");
     std::fs::write(&tpath, traj).map_err(io_err(&tpath))?;
     let seconds = started.elapsed().as_secs_f64();
@@ -171,7 +172,6 @@ fn push_ray(ply: &mut PlyWriter, r: &RayTruth) {
         r.scanner as f64,
         r.scan as f64,
         r.ray as f64,
-        r.time_s,
     ]);
 }
 
@@ -259,6 +259,15 @@ pub struct WorldSummary {
 /// Generate everything under `out`: `drive/`, `truth/` (and the flight and UAV cloud
 /// when their simulators are configured).
 pub fn generate(cfg: &WorldConfig, out: &Path) -> Result<WorldSummary, SimError> {
+    generate_with_progress(cfg, out, &mut |_, _| {})
+}
+
+/// [`generate`], reporting (stage, fraction done) as it goes.
+pub fn generate_with_progress(
+    cfg: &WorldConfig,
+    out: &Path,
+    progress: &mut dyn FnMut(&str, f64),
+) -> Result<WorldSummary, SimError> {
     let started = Instant::now();
     cfg.validate().map_err(SimError::Config)?;
     if out.join("drive").exists() || out.join("truth").exists() {
@@ -271,6 +280,8 @@ pub fn generate(cfg: &WorldConfig, out: &Path) -> Result<WorldSummary, SimError>
     let truth = out.join("truth");
     std::fs::create_dir_all(&truth).map_err(io_err(&truth))?;
     write_scene_truth(&scene, cfg, &truth)?;
-    let drive = simulate_drive(&scene, &cfg.drive, &cfg.geo, &out.join("drive"), &truth)?;
+    progress("scene truth", 1.0);
+    let drive =
+        simulate_drive(&scene, &cfg.drive, &cfg.geo, &out.join("drive"), &truth, &mut |f| progress("drive", f))?;
     Ok(WorldSummary { seed: cfg.seed, drive, seconds: started.elapsed().as_secs_f64() })
 }
