@@ -245,3 +245,49 @@ fn shipped_launch_files_are_valid_and_schemas_current() {
     }
     assert!(n >= 1, "no launch files shipped");
 }
+
+/// `bag_play` in a launch file: the bag's messages reach the graph's listener, in order,
+/// all of them, and the launch ends when playing is done and the graph is stopped.
+#[test]
+fn launch_plays_a_bag_into_the_graph() {
+    use tjy_graph::bag::write::{BagOptions, BagWriter};
+    use tjy_msgs::{CloudLayout, Header, PointCloud2, RosMessage};
+    let dir = tmpdir("bag_play");
+    let bag = dir.join("bag");
+    let mut w = BagWriter::create(&bag, BagOptions::default()).expect("bag");
+    let layout = CloudLayout::xyzi();
+    let n = 30u64;
+    for k in 0..n {
+        let mut c: PointCloud2 =
+            layout.zeroed_cloud(Header::new(1_000_000_000 + k as i64 * 20_000_000, format!("7#{k}")), 10);
+        c.data.iter_mut().enumerate().for_each(|(i, b)| *b = (i as u64 + k) as u8);
+        w.write("/recorded", &PointCloud2::DESCRIPTOR, 1_000_000_000 + k * 20_000_000, &c.to_cdr()).expect("write");
+    }
+    w.finish().expect("finish");
+    let out = dir.join("out.jsonl");
+    let text = format!(
+        "transport: iceoryx2\nbag_play: {{ path: {}, rate: 1.0, remap: {{ /recorded: /played }} }}\nnodes:\n  - node: test_listener\n    name: listener\n    params: {{ topic: /played, output: {} }}\n",
+        serde_json::to_string(&bag.display().to_string()).unwrap(),
+        serde_json::to_string(&out.display().to_string()).unwrap()
+    );
+    let file = dir.join("play.launch.yaml");
+    std::fs::write(&file, text).expect("launch file");
+    let child = tjy()
+        .arg("launch")
+        .arg(&file)
+        .arg("--json")
+        .env("TJY_SHM_DOMAIN", format!("tjy_launch_play_{}", std::process::id()))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("launch");
+    let g = Graph { dir: dir.clone(), child };
+    wait_for("every played message", Duration::from_secs(30), || read_log(&dir).frames.len() as u64 >= n);
+    let (_, report, stderr, dir) = terminate(g);
+    let log = read_log(&dir);
+    let seqs: Vec<u64> = log.frames.iter().map(|f| f.1).collect();
+    assert_eq!(seqs, (0..n).collect::<Vec<_>>(), "{stderr}");
+    let player = report["nodes"].as_array().and_then(|a| a.iter().find(|n| n["name"] == "bag_play").cloned());
+    assert_eq!(player.map(|p| p["last_exit"].clone()), Some(serde_json::json!("ok")), "{report}");
+    std::fs::remove_dir_all(&dir).ok();
+}
