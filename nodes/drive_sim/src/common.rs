@@ -22,6 +22,15 @@ pub fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> SimError + '_ {
     move |source| SimError::Io { path: path.display().to_string(), source }
 }
 
+/// `Ok` when `v` is finite and in [lo, hi]; else an error naming the knob and its range.
+pub fn check_range(name: &str, v: f64, lo: f64, hi: f64) -> Result<(), String> {
+    if v.is_finite() && v >= lo && v <= hi {
+        Ok(())
+    } else {
+        Err(format!("{name} = {v} is out of range [{lo}, {hi}]"))
+    }
+}
+
 /// The `map` frame is local ENU (x east, y north, z up) at this WGS-84 origin.
 #[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize, schemars::JsonSchema, PartialEq)]
 #[serde(deny_unknown_fields)]

@@ -142,13 +142,7 @@ impl DriveConfig {
     }
 
     pub fn validate(&self) -> Result<(), String> {
-        let check = |name: &str, v: f64, lo: f64, hi: f64| {
-            if v.is_finite() && v >= lo && v <= hi {
-                Ok(())
-            } else {
-                Err(format!("{name} = {v} is out of range [{lo}, {hi}]"))
-            }
-        };
+        let check = crate::common::check_range;
         check("speed_kmh", self.speed_kmh, 5.0, 80.0)?;
         check("max_lateral_accel", self.max_lateral_accel, 0.5, 6.0)?;
         if self.scanners.is_empty() || self.scanners.len() > 8 {

@@ -69,13 +69,7 @@ impl SceneConfig {
 
     /// Every knob in range, or the name of the first that is not.
     pub fn validate(&self) -> Result<(), String> {
-        let check = |name: &str, v: f64, lo: f64, hi: f64| {
-            if v.is_finite() && v >= lo && v <= hi {
-                Ok(())
-            } else {
-                Err(format!("{name} = {v} is out of range [{lo}, {hi}]"))
-            }
-        };
+        let check = crate::common::check_range;
         check("half_extent_m", self.half_extent_m, 40.0, 1000.0)?;
         check("lane_width_2lane_m", self.lane_width_2lane_m, 3.5, 3.75)?;
         check("lane_width_4lane_m", self.lane_width_4lane_m, 3.5, 3.75)?;
