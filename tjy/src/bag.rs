@@ -92,44 +92,314 @@ pub struct PlayArgs {
     pub clock: bool,
     #[arg(long, default_value = "dds", value_parser = parse_backend)]
     pub transport: Backend,
-    /// Wait up to this many seconds for subscribers before starting.
+    /// Wait up to this many seconds for every topic to have a subscriber before starting.
     #[arg(long, default_value_t = 1.0)]
     pub wait: f64,
+    /// Print a JSON summary on stdout at the end: messages played and the send error
+    /// (send time minus scheduled time) percentiles.
+    #[arg(long)]
+    pub json: bool,
+    /// Spin instead of sleeping for the last this-many microseconds before each send
+    /// (sleep wake-ups are late by tens of microseconds, more on a busy host).
+    #[arg(long, default_value_t = 300)]
+    pub spin_us: u64,
+    /// Run the sending thread under SCHED_FIFO (needs root or CAP_SYS_NICE), so that a
+    /// busy host cannot delay its wake-ups; falls back to normal scheduling with a
+    /// warning. The bag is still read by a normally scheduled thread.
+    #[arg(long)]
+    pub realtime: bool,
 }
 
-/// A type-erased publisher: decodes CDR bytes into the topic's type and publishes.
-type RawPublish = Box<dyn Fn(&[u8]) -> Result<()>>;
+/// Put the calling thread under SCHED_FIFO (`on`) or back under normal scheduling.
+pub fn set_realtime(on: bool) -> std::io::Result<()> {
+    let (policy, prio) = if on { (libc::SCHED_FIFO, 10) } else { (libc::SCHED_OTHER, 0) };
+    let param = libc::sched_param { sched_priority: prio };
+    // SAFETY: sched_setscheduler reads one sched_param from this stack frame; pid 0 is
+    // the calling thread.
+    if unsafe { libc::sched_setscheduler(0, policy, &param) } != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    Ok(())
+}
 
-fn typed_publisher<T: RosMessage>(node: &tjy_graph::Node, topic: &str) -> Result<RawPublish> {
-    let p = node.publisher::<T>(topic, Qos::reliable(100))?;
-    Ok(Box::new(move |cdr: &[u8]| {
-        let m = T::from_cdr(cdr).map_err(|e| anyhow::anyhow!("{e}"))?;
-        p.publish(m)?;
-        Ok(())
-    }))
+/// `CLOCK_MONOTONIC` in nanoseconds: one clock for every process on the host, so a
+/// subscriber in another process can check the player's schedule.
+pub fn mono_ns() -> i64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec, which lives on this stack frame.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as i64 * 1_000_000_000 + ts.tv_nsec as i64
+}
+
+/// Wait until `due` (monotonic ns): sleep while far, spin for the last `spin_ns`. Returns
+/// the time it returned at (early only when stopping).
+fn wait_until(due: i64, spin_ns: i64) -> i64 {
+    loop {
+        let now = mono_ns();
+        if now >= due || STOP.load(Ordering::Relaxed) {
+            return now;
+        }
+        let left = due - now;
+        if left > spin_ns {
+            // In slices, so that Ctrl-C ends a long gap promptly.
+            std::thread::sleep(Duration::from_nanos((left - spin_ns).min(100_000_000) as u64));
+        } else {
+            std::hint::spin_loop();
+        }
+    }
+}
+
+/// Publishes one topic's CDR bytes. The message is decoded (and, for clouds over shared
+/// memory, copied into the loaned sample) first; then `at_due` is called, which returns
+/// when the message is due, and the send follows at once.
+type RawPublish = Box<dyn Fn(&[u8], &mut dyn FnMut()) -> Result<()>>;
+
+struct TopicOut {
+    publish: RawPublish,
+    subscribers: Box<dyn Fn() -> usize>,
+}
+
+fn typed_publisher<T: RosMessage>(node: &tjy_graph::Node, topic: &str) -> Result<TopicOut> {
+    let p = std::rc::Rc::new(node.publisher::<T>(topic, Qos::reliable(100))?);
+    let q = p.clone();
+    Ok(TopicOut {
+        publish: Box::new(move |cdr: &[u8], at_due: &mut dyn FnMut()| {
+            let m = T::from_cdr(cdr).map_err(|e| anyhow::anyhow!("{e}"))?;
+            at_due();
+            p.publish(m)?;
+            Ok(())
+        }),
+        subscribers: Box::new(move || q.subscriber_count()),
+    })
+}
+
+/// PointCloud2 without decoding its points: the point bytes go from the bag straight
+/// into the transport's buffer (over iceoryx2 the shared-memory sample itself).
+fn cloud_publisher(node: &tjy_graph::Node, topic: &str) -> Result<TopicOut> {
+    let p = std::rc::Rc::new(node.publisher::<tjy_msgs::PointCloud2>(topic, Qos::reliable(100))?);
+    let q = p.clone();
+    let shm = p.backend() == Backend::Iceoryx2;
+    Ok(TopicOut {
+        publish: Box::new(move |cdr: &[u8], at_due: &mut dyn FnMut()| {
+            let (meta, points) = tjy_graph::bag::cloud_parts(cdr).map_err(|e| anyhow::anyhow!("{e}"))?;
+            tjy_msgs::PointCloud2View::new(&meta, points).map_err(|e| anyhow::anyhow!("{e}"))?;
+            if shm && tjy_msgs::shm::ShmCloudMeta::from_cloud(&meta).is_err() {
+                // Metadata too large for the shared-memory header: the transport sends
+                // such clouds as CDR.
+                let m = tjy_msgs::PointCloud2 { data: points.to_vec(), ..meta };
+                at_due();
+                p.publish(m)?;
+                return Ok(());
+            }
+            p.publish_cloud_with(&meta, |buf| {
+                buf.copy_from_slice(points);
+                at_due();
+            })?;
+            Ok(())
+        }),
+        subscribers: Box::new(move || q.subscriber_count()),
+    })
+}
+
+/// Messages read ahead of the player by another thread, bounded by count and bytes.
+struct Prefetch {
+    state: std::sync::Mutex<PrefetchState>,
+    cv: std::sync::Condvar,
+}
+
+#[derive(Default)]
+struct PrefetchState {
+    q: std::collections::VecDeque<tjy_graph::bag::StreamMessage>,
+    bytes: usize,
+    done: bool,
+    stop: bool,
+}
+
+const PREFETCH_MESSAGES: usize = 4096;
+const PREFETCH_BYTES: usize = 256 << 20;
+
+impl Prefetch {
+    fn new() -> Self {
+        Self { state: std::sync::Mutex::new(PrefetchState::default()), cv: std::sync::Condvar::new() }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, PrefetchState> {
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Queue a message; false when the player has stopped.
+    fn push(&self, m: tjy_graph::bag::StreamMessage) -> bool {
+        let mut s = self.lock();
+        while !s.stop && (s.q.len() >= PREFETCH_MESSAGES || (s.bytes >= PREFETCH_BYTES && !s.q.is_empty())) {
+            s = self.cv.wait(s).unwrap_or_else(|e| e.into_inner());
+        }
+        if s.stop {
+            return false;
+        }
+        s.bytes += m.data.len();
+        s.q.push_back(m);
+        self.cv.notify_all();
+        true
+    }
+
+    fn pop(&self) -> Option<tjy_graph::bag::StreamMessage> {
+        let mut s = self.lock();
+        loop {
+            if let Some(m) = s.q.pop_front() {
+                s.bytes -= m.data.len();
+                self.cv.notify_all();
+                return Some(m);
+            }
+            if s.done || s.stop || STOP.load(Ordering::Relaxed) {
+                return None;
+            }
+            s = self.cv.wait_timeout(s, Duration::from_millis(100)).unwrap_or_else(|e| e.into_inner()).0;
+        }
+    }
+
+    /// Wait until the first message is queued (or there is none).
+    fn wait_ready(&self) {
+        let mut s = self.lock();
+        while s.q.is_empty() && !s.done && !s.stop && !STOP.load(Ordering::Relaxed) {
+            s = self.cv.wait_timeout(s, Duration::from_millis(100)).unwrap_or_else(|e| e.into_inner()).0;
+        }
+    }
+
+    fn set(&self, f: impl FnOnce(&mut PrefetchState)) {
+        f(&mut self.lock());
+        self.cv.notify_all();
+    }
+}
+
+fn percentile_us(sorted_ns: &[i64], p: f64) -> f64 {
+    if sorted_ns.is_empty() {
+        return f64::NAN;
+    }
+    sorted_ns[((sorted_ns.len() - 1) as f64 * p).round() as usize] as f64 / 1e3
+}
+
+/// How far ahead of its due time a message is handed to its topic's sender thread, so
+/// that a large one is decoded (a cloud: copied into its sample) before it is due.
+const ROUTE_AHEAD_NS: i64 = 300_000_000;
+
+/// A message for a sender thread, with its due time (monotonic ns).
+struct Job {
+    msg: tjy_graph::bag::StreamMessage,
+    due: i64,
+}
+
+/// What one sender thread did.
+#[derive(Default)]
+struct Sent {
+    played: u64,
+    failed: u64,
+    errors_ns: Vec<i64>,
+}
+
+struct Sender {
+    tx: mpsc::Sender<Job>,
+    matched: std::sync::Arc<AtomicBool>,
+    handle: std::thread::JoinHandle<Sent>,
+}
+
+/// Settings every sender thread shares.
+#[derive(Clone)]
+struct SenderSetup {
+    ctx: GraphContext,
+    spin_ns: i64,
+    realtime: bool,
+    go: std::sync::Arc<AtomicBool>,
+}
+
+/// One thread per topic: it creates the topic's publisher, then for each job decodes
+/// (and for a cloud, copies it into the transport's buffer), waits until it is due and
+/// sends. A 16 MB cloud being prepared thus never delays another topic's messages.
+fn spawn_sender(setup: &SenderSetup, index: usize, topic: String, out: String, type_name: String) -> Result<Sender> {
+    let (tx, rx) = mpsc::channel::<Job>();
+    let (rtx, rrx) = mpsc::channel::<Result<(), String>>();
+    let matched = std::sync::Arc::new(AtomicBool::new(false));
+    let (s, m) = (setup.clone(), matched.clone());
+    let handle = std::thread::Builder::new()
+        .name(format!("play {topic}"))
+        .spawn(move || {
+            let built = (|| -> Result<TopicOut> {
+                let node = s.ctx.node(&format!("tjy_bag_play_{index}")).build()?;
+                if type_name == <tjy_msgs::PointCloud2 as RosMessage>::DESCRIPTOR.ros_name() {
+                    return cloud_publisher(&node, &out);
+                }
+                macro_rules! typed {
+                    ($($t:ty),*) => {
+                        match type_name.as_str() {
+                            $(n if n == <$t as RosMessage>::DESCRIPTOR.ros_name() => typed_publisher::<$t>(&node, &out),)*
+                            other => bail!("{other} not playable yet"),
+                        }
+                    };
+                }
+                use tjy_msgs::*;
+                known_types!(typed)
+            })();
+            let p = match built {
+                Ok(p) => p,
+                Err(e) => {
+                    let _ = rtx.send(Err(format!("{topic}: {e:#}")));
+                    return Sent::default();
+                }
+            };
+            let _ = rtx.send(Ok(()));
+            while !s.go.load(Ordering::SeqCst) && !STOP.load(Ordering::SeqCst) {
+                m.store((p.subscribers)() > 0, Ordering::SeqCst);
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            if s.realtime {
+                let _ = set_realtime(true);
+            }
+            let mut sent = Sent::default();
+            for job in rx {
+                if STOP.load(Ordering::SeqCst) {
+                    break;
+                }
+                let mut sent_at = None;
+                let mut at_due = || {
+                    if sent_at.is_none() {
+                        sent_at = Some(wait_until(job.due, s.spin_ns));
+                    }
+                };
+                match (p.publish)(&job.msg.data, &mut at_due) {
+                    Ok(()) => {
+                        sent.played += 1;
+                        if let Some(t) = sent_at {
+                            sent.errors_ns.push(t - job.due);
+                        }
+                    }
+                    Err(e) => {
+                        sent.failed += 1;
+                        eprintln!("tjy bag play: {}: {e:#}", job.msg.topic);
+                    }
+                }
+            }
+            // Reliable writers must stay until the last samples are acknowledged.
+            std::thread::sleep(Duration::from_millis(500));
+            sent
+        })
+        .context("starting a sender thread")?;
+    rrx.recv().context("sender thread ended")?.map_err(anyhow::Error::msg)?;
+    Ok(Sender { tx, matched, handle })
 }
 
 fn play(a: PlayArgs) -> Result<()> {
     install_stop_handler();
-    let files = tjy_graph::bag::read::bag_files(&a.bag)?;
-    let mut msgs = Vec::new();
-    let mut types = std::collections::BTreeMap::new();
-    for f in &files {
-        let scan = tjy_graph::bag::scan_file(f)?;
-        for r in &scan.damage.regions {
-            eprintln!("tjy bag play: damaged: {r}");
-        }
-        for (ch, m) in scan.messages.iter() {
-            if let Some((enc, schema)) = scan.topic_type(*ch) {
-                types.entry(m.topic.clone()).or_insert((enc.to_string(), schema.name.clone()));
-            }
-        }
-        msgs.extend(scan.messages.into_iter().map(|(_, m)| m));
+    if !(a.rate > 0.0 && a.rate.is_finite()) {
+        bail!("--rate must be a positive number");
     }
-    if msgs.is_empty() {
+    // Streamed: only the summary (or, without one, a first walk that keeps nothing) is
+    // read up front; messages are read ahead of the schedule in bounded memory.
+    let bag = tjy_graph::bag::BagReader::open(&a.bag)?;
+    for r in &bag.damage().regions {
+        eprintln!("tjy bag play: damaged: {r}");
+    }
+    if bag.message_count() == 0 {
         bail!("{}: no readable messages", a.bag.display());
     }
-    msgs.sort_by_key(|m| m.log_time_ns);
     let remap: std::collections::HashMap<String, String> = a
         .remap
         .iter()
@@ -140,10 +410,16 @@ fn play(a: PlayArgs) -> Result<()> {
         })
         .collect::<Result<_>>()?;
     let ctx = GraphContext::with_backend(a.transport);
-    let node = ctx.node("tjy_bag_play").build()?;
-    let mut pubs: std::collections::HashMap<String, RawPublish> = std::collections::HashMap::new();
-    for (topic, (enc, ty)) in &types {
-        if !a.topics.is_empty() && !a.topics.contains(topic) {
+    let setup = SenderSetup {
+        ctx: ctx.clone(),
+        spin_ns: (a.spin_us * 1000) as i64,
+        realtime: a.realtime,
+        go: std::sync::Arc::new(AtomicBool::new(false)),
+    };
+    let mut senders: std::collections::HashMap<String, Sender> = std::collections::HashMap::new();
+    for t in bag.topics() {
+        let (topic, enc, ty) = (&t.name, &t.encoding, &t.type_name);
+        if t.message_count == 0 || (!a.topics.is_empty() && !a.topics.contains(topic)) {
             continue;
         }
         if enc != "cdr" {
@@ -155,52 +431,153 @@ fn play(a: PlayArgs) -> Result<()> {
             continue;
         };
         let out = remap.get(topic).cloned().unwrap_or_else(|| topic.clone());
-        macro_rules! typed {
-            ($($t:ty),*) => {
-                match entry.descriptor.ros_name().as_str() {
-                    $(n if n == <$t as RosMessage>::DESCRIPTOR.ros_name() => typed_publisher::<$t>(&node, &out)?,)*
-                    other => { eprintln!("tjy bag play: skipping {topic}: {other} not playable yet"); continue; }
-                }
-            };
-        }
-        use tjy_msgs::*;
-        let p = known_types!(typed);
-        pubs.insert(topic.clone(), p);
+        let s = spawn_sender(&setup, senders.len(), topic.clone(), out, entry.descriptor.ros_name())?;
+        senders.insert(topic.clone(), s);
     }
-    let clock = if a.clock { Some(node.publisher::<tjy_msgs::Clock>("/clock", Qos::reliable(10))?) } else { None };
-    std::thread::sleep(Duration::from_secs_f64(a.wait));
-    let bag_start = msgs[0].log_time_ns;
-    let from = bag_start + (a.start_offset * 1e9) as u64;
-    let until = a.duration.map(|d| from + (d * 1e9) as u64);
-    let mut played = 0u64;
+    let clock = if a.clock {
+        let node = ctx.node("tjy_bag_play").build()?;
+        Some(node.publisher::<tjy_msgs::Clock>("/clock", Qos::reliable(10))?)
+    } else {
+        None
+    };
+    // Start as soon as every topic has a subscriber, or after `wait` seconds regardless.
+    let deadline = Instant::now() + Duration::from_secs_f64(a.wait.max(0.0));
+    while Instant::now() < deadline
+        && !senders.values().all(|s| s.matched.load(Ordering::SeqCst))
+        && !STOP.load(Ordering::SeqCst)
+    {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    setup.go.store(true, Ordering::SeqCst);
+    let mut realtime = false;
+    if a.realtime {
+        match set_realtime(true) {
+            Ok(()) => realtime = true,
+            Err(e) => eprintln!("tjy bag play: --realtime: {e}; playing with normal scheduling"),
+        }
+    }
+    // SAFETY: prctl(PR_SET_TIMERSLACK) only changes this thread's timer slack (1 ns
+    // instead of the default 50 µs), so sleeps end when asked. Threads started later
+    // inherit it.
+    unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0) };
+    let bag_start = bag.start_ns();
+    let from = bag_start + (a.start_offset.max(0.0) * 1e9) as u64;
+    let until = a.duration.map(|d| from + (d.max(0.0) * 1e9) as u64);
+    let playable: std::collections::HashSet<String> = senders.keys().cloned().collect();
+    let spin_ns = setup.spin_ns;
+    let mut loops = 0u64;
+    let mut first_start = None;
+    let mut read_any = false;
+    let mut next_start: Option<i64> = None;
     loop {
-        let start = Instant::now();
-        for m in msgs.iter().filter(|m| m.log_time_ns >= from && until.is_none_or(|u| m.log_time_ns <= u)) {
+        loops += 1;
+        let pf = std::sync::Arc::new(Prefetch::new());
+        let reader = {
+            let (pf, bag, playable) = (pf.clone(), bag.clone(), playable.clone());
+            std::thread::spawn(move || {
+                if realtime {
+                    // Threads inherit the creator's policy: the reader runs normally.
+                    let _ = set_realtime(false);
+                }
+                let mut stream = bag.messages().log_time_ordered(1024, 64 << 20);
+                let mut seen = 0u64;
+                while let Some(m) = stream.next() {
+                    seen += 1;
+                    for r in stream.inner_mut().new_damage() {
+                        eprintln!("tjy bag play: damaged: {r}");
+                    }
+                    if m.log_time_ns < from || until.is_some_and(|u| m.log_time_ns > u) {
+                        if until.is_some_and(|u| m.log_time_ns > u + 10_000_000_000) {
+                            break; // far past the end of the window: stop reading
+                        }
+                        continue;
+                    }
+                    if !playable.contains(&*m.topic) {
+                        continue;
+                    }
+                    if !pf.push(m) {
+                        break;
+                    }
+                }
+                for r in stream.inner_mut().new_damage() {
+                    eprintln!("tjy bag play: damaged: {r}");
+                }
+                pf.set(|s| s.done = true);
+                seen
+            })
+        };
+        pf.wait_ready();
+        // Scheduled against the start of playback: no drift accumulates. A further loop
+        // starts when the previous one's last message was due.
+        // The first message is due a little after now, so that it too is prepared ahead.
+        let start = next_start.map_or_else(|| mono_ns() + ROUTE_AHEAD_NS, |n| n.max(mono_ns()));
+        first_start.get_or_insert(start);
+        let mut last_due = start;
+        while let Some(m) = pf.pop() {
             if STOP.load(Ordering::SeqCst) {
                 break;
             }
-            let Some(p) = pubs.get(&m.topic) else { continue };
-            // Scheduled against the start of playback: no drift accumulates.
-            let due = Duration::from_secs_f64((m.log_time_ns - from) as f64 / 1e9 / a.rate.max(1e-9));
-            if let Some(w) = due.checked_sub(start.elapsed()) {
-                std::thread::sleep(w);
-            }
+            let Some(s) = senders.get(&*m.topic) else { continue };
+            let due = start + ((m.log_time_ns - from) as f64 / a.rate) as i64;
+            last_due = due;
             if let Some(c) = &clock {
-                c.publish(tjy_msgs::Clock { clock: tjy_msgs::Time::from_nanos(m.log_time_ns as i64) })?;
-            }
-            if let Err(e) = p(&m.data) {
-                eprintln!("tjy bag play: {}: {e}", m.topic);
+                // /clock is published here, at each message's due time; the message
+                // itself goes to its sender thread ahead of time.
+                wait_until(due - ROUTE_AHEAD_NS, 0);
+                let t = m.log_time_ns;
+                let job = Job { msg: m, due };
+                if s.tx.send(job).is_err() {
+                    break;
+                }
+                wait_until(due, spin_ns);
+                if let Err(e) = c.publish(tjy_msgs::Clock { clock: tjy_msgs::Time::from_nanos(t as i64) }) {
+                    eprintln!("tjy bag play: /clock: {e}");
+                }
                 continue;
             }
-            played += 1;
+            wait_until(due - ROUTE_AHEAD_NS, 0);
+            if s.tx.send(Job { msg: m, due }).is_err() {
+                break;
+            }
         }
-        if !a.looped || STOP.load(Ordering::SeqCst) {
+        pf.set(|s| s.stop = true);
+        read_any |= reader.join().map_err(|_| anyhow::anyhow!("bag reader thread panicked"))? > 0;
+        next_start = Some(last_due);
+        if !a.looped || STOP.load(Ordering::SeqCst) || !read_any {
             break;
         }
     }
-    // Reliable writers must stay until the last samples are acknowledged.
-    std::thread::sleep(Duration::from_millis(500));
+    let mut total = Sent::default();
+    for (topic, s) in senders {
+        drop(s.tx);
+        let r = s.handle.join().map_err(|_| anyhow::anyhow!("sender thread of {topic} panicked"))?;
+        total.played += r.played;
+        total.failed += r.failed;
+        total.errors_ns.extend(r.errors_ns);
+    }
+    if !read_any {
+        bail!("{}: no readable messages", a.bag.display());
+    }
+    let (played, failed, mut errors_ns) = (total.played, total.failed, total.errors_ns);
     eprintln!("tjy bag play: {played} messages");
+    if a.json {
+        errors_ns.sort_unstable();
+        let late_2ms = errors_ns.iter().filter(|e| **e > 2_000_000).count();
+        println!(
+            "{}",
+            serde_json::json!({
+                "messages": played, "failed": failed, "loops": loops, "rate": a.rate,
+                "transport": a.transport.to_string(), "realtime": realtime, "spin_us": a.spin_us,
+                "start_mono_ns": first_start, "from_ns": from,
+                "send_error_us": {
+                    "p50": percentile_us(&errors_ns, 0.5), "p99": percentile_us(&errors_ns, 0.99),
+                    "max": errors_ns.last().map(|e| *e as f64 / 1e3), "min": errors_ns.first().map(|e| *e as f64 / 1e3),
+                },
+                "late_over_2ms": late_2ms,
+                "send_time": "after the message was decoded (clouds: copied into the transport's buffer), just before the transport's send",
+            })
+        );
+    }
     Ok(())
 }
 

@@ -121,3 +121,77 @@ fn play_replays_in_order_with_remap() {
     tjy_graph::transport::shm::remove_domain_files(&domain);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The messages of a bag in file order: (topic, CDR bytes).
+fn bag_messages(dir: &std::path::Path) -> Vec<(String, Vec<u8>)> {
+    let bag = tjy_graph::bag::BagReader::open(dir).expect("open bag");
+    let mut s = bag.messages();
+    let out: Vec<(String, Vec<u8>)> = s.by_ref().map(|m| (m.topic.to_string(), m.data.to_vec())).collect();
+    assert!(s.damage().is_empty(), "{}: {:?}", dir.display(), s.damage());
+    out
+}
+
+fn record_topics(dir: &std::path::Path, topics: &[&str], domain: &str) -> Child {
+    tjy()
+        .args(["bag", "record"])
+        .arg(dir)
+        .args(topics.iter().map(|t| format!("{t}:sensor_msgs/msg/PointCloud2")))
+        .args(["--transport", "iceoryx2"])
+        .env("TJY_SHM_DOMAIN", domain)
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("record")
+}
+
+fn stop(mut c: Child) {
+    unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
+    assert!(c.wait().expect("wait").success());
+}
+
+#[test]
+fn record_play_record_keeps_every_message_byte_for_byte_in_order() {
+    let pid = std::process::id();
+    let first = std::env::temp_dir().join(format!("tjy_rpr_first_{pid}"));
+    let second = std::env::temp_dir().join(format!("tjy_rpr_second_{pid}"));
+    for d in [&first, &second] {
+        std::fs::remove_dir_all(d).ok();
+    }
+    let domain = format!("rpr{pid}");
+    let topics = ["/rpr/a", "/rpr/b"];
+    // 1. Record two streams, one after the other, so the bag's order spans topics.
+    let rec = record_topics(&first, &topics, &domain);
+    std::thread::sleep(Duration::from_millis(700));
+    assert!(publish(topics[0], &domain, 12).wait().expect("pub").success());
+    assert!(publish(topics[1], &domain, 12).wait().expect("pub").success());
+    std::thread::sleep(Duration::from_millis(500));
+    stop(rec);
+    let a = bag_messages(&first);
+    assert_eq!(a.len(), 24, "the first recording lost messages");
+    // 2. Play it while a second recorder records.
+    let rec = record_topics(&second, &topics, &domain);
+    std::thread::sleep(Duration::from_millis(700));
+    let out = tjy()
+        .args(["bag", "play"])
+        .arg(&first)
+        .args(["--transport", "iceoryx2", "--wait", "10", "--json"])
+        .env("TJY_SHM_DOMAIN", &domain)
+        .output()
+        .expect("play");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).expect("play --json");
+    assert_eq!(summary["messages"], 24, "{summary}");
+    assert!(summary["send_error_us"]["p99"].as_f64().is_some(), "{summary}");
+    std::thread::sleep(Duration::from_millis(500));
+    stop(rec);
+    // 3. Same messages, same bytes, same order.
+    let b = bag_messages(&second);
+    assert_eq!(a.len(), b.len());
+    for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+        assert_eq!(x.0, y.0, "message {i}: topic");
+        assert!(x.1 == y.1, "message {i} on {}: bytes differ ({} vs {} bytes)", x.0, x.1.len(), y.1.len());
+    }
+    tjy_graph::transport::shm::remove_domain_files(&domain);
+    for d in [&first, &second] {
+        std::fs::remove_dir_all(d).ok();
+    }
+}

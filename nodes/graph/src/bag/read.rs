@@ -20,7 +20,6 @@
 use mcap::records::{op, Record};
 use memmap2::Mmap;
 use std::collections::{BTreeMap, BinaryHeap};
-use std::io::Read;
 use std::ops::Deref;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -106,15 +105,101 @@ fn read_u16(b: &[u8], at: usize) -> Option<u16> {
     b.get(at..at.checked_add(2)?).map(|s| u16::from_le_bytes([s[0], s[1]]))
 }
 
+/// An LZ4 frame decompression context (liblz4's, through the `lz4` crate's bindings).
+struct Lz4Context(lz4::liblz4::LZ4FDecompressionContext);
+
+impl Lz4Context {
+    fn new() -> Result<Self, String> {
+        let mut ctx = lz4::liblz4::LZ4FDecompressionContext(std::ptr::null_mut());
+        // SAFETY: liblz4 writes a freshly allocated context into `ctx`.
+        let code = unsafe { lz4::liblz4::LZ4F_createDecompressionContext(&mut ctx, lz4::liblz4::LZ4F_VERSION) };
+        lz4::liblz4::check_error(code).map_err(|e| format!("lz4: {e}"))?;
+        Ok(Self(ctx))
+    }
+
+    /// Decompress the LZ4 frame(s) in `src` into exactly `dst`, in one pass straight into
+    /// `dst` (the `lz4` crate's reader goes through a 32 kB staging buffer). With
+    /// `skip_checksums` liblz4 does not compute the frames' XXH32 content checksum: the
+    /// caller checks the chunk's CRC over the same bytes instead.
+    fn decompress(&mut self, src: &[u8], dst: &mut [u8], skip_checksums: bool) -> Result<(), String> {
+        let result = self.decompress_inner(src, dst, skip_checksums);
+        if result.is_err() {
+            // SAFETY: the context is valid; resetting makes it usable for the next frame.
+            unsafe { lz4::liblz4::LZ4F_resetDecompressionContext(self.0) };
+        }
+        result
+    }
+
+    fn decompress_inner(&mut self, src: &[u8], dst: &mut [u8], skip_checksums: bool) -> Result<(), String> {
+        let (mut si, mut di) = (0usize, 0usize);
+        // liblz4 1.10 (bundled by lz4-sys): the first reserved word is `skipChecksums`.
+        let opts = lz4::liblz4::LZ4FDecompressOptions { stable_dst: 1, reserved: [u32::from(skip_checksums), 0, 0] };
+        loop {
+            let mut src_size = src.len() - si;
+            let mut dst_size = dst.len() - di;
+            // SAFETY: both pointers and sizes describe the unread rest of `src` and the
+            // unwritten rest of `dst`; liblz4 reads and writes within them and reports
+            // how much it used. `stable_dst`: everything decompressed so far stays in
+            // place right before the next output position, as liblz4 requires.
+            let code = unsafe {
+                lz4::liblz4::LZ4F_decompress(
+                    self.0,
+                    dst.as_mut_ptr().add(di),
+                    &mut dst_size,
+                    src.as_ptr().add(si),
+                    &mut src_size,
+                    &opts,
+                )
+            };
+            let hint = lz4::liblz4::check_error(code).map_err(|e| format!("lz4: {e}"))?;
+            si += src_size;
+            di += dst_size;
+            if hint == 0 && si == src.len() {
+                break; // the last frame ended with the input
+            }
+            if hint != 0 && si == src.len() {
+                return Err("lz4: frame cut short".into());
+            }
+            if src_size == 0 && dst_size == 0 {
+                return Err(format!("lz4: more than the {} bytes the chunk header says", dst.len()));
+            }
+        }
+        if di != dst.len() {
+            return Err(format!("lz4: {di} bytes where the chunk header says {}", dst.len()));
+        }
+        Ok(())
+    }
+}
+
+impl Drop for Lz4Context {
+    fn drop(&mut self) {
+        // SAFETY: the context was created by LZ4F_createDecompressionContext and is freed
+        // once, here.
+        unsafe { lz4::liblz4::LZ4F_freeDecompressionContext(self.0) };
+    }
+}
+
+// SAFETY: a liblz4 context is plain heap state used by one thread at a time (the
+// walker owns it; `&mut self` serialises every use).
+unsafe impl Send for Lz4Context {}
+
 /// Decompression contexts kept from chunk to chunk.
 #[derive(Default)]
 struct Decoders {
     zstd: Option<zstd::bulk::Decompressor<'static>>,
+    lz4: Option<Lz4Context>,
 }
 
 impl Decoders {
     /// Decompress `data` into exactly `out` (the chunk's declared uncompressed size).
-    fn decompress_into(&mut self, compression: &str, data: &[u8], out: &mut [u8]) -> Result<(), String> {
+    /// `crc_follows`: the caller checks a CRC over `out` (so codec checksums are skipped).
+    fn decompress_into(
+        &mut self,
+        compression: &str,
+        data: &[u8],
+        out: &mut [u8],
+        crc_follows: bool,
+    ) -> Result<(), String> {
         match compression {
             "zstd" => {
                 let d = match &mut self.zstd {
@@ -128,14 +213,11 @@ impl Decoders {
                 Ok(())
             }
             "lz4" => {
-                let mut dec = lz4::Decoder::new(data).map_err(|e| format!("lz4: {e}"))?;
-                dec.read_exact(out).map_err(|e| format!("lz4: {e}"))?;
-                let mut more = [0u8; 1];
-                match dec.read(&mut more) {
-                    Ok(0) => Ok(()),
-                    Ok(_) => Err(format!("lz4: more than the {} bytes the chunk header says", out.len())),
-                    Err(e) => Err(format!("lz4: {e}")),
-                }
+                let c = match &mut self.lz4 {
+                    Some(c) => c,
+                    None => self.lz4.insert(Lz4Context::new()?),
+                };
+                c.decompress(data, out, crc_follows)
             }
             other => Err(format!("unknown chunk compression '{other}'")),
         }
@@ -438,7 +520,7 @@ impl Walker {
                     .map_err(|_| format!("cannot allocate {size} bytes for a chunk"))?;
                 out.resize(size, 0);
             }
-            self.decoders.decompress_into(head.compression, head.data, &mut out[..size])?;
+            self.decoders.decompress_into(head.compression, head.data, &mut out[..size], head.uncompressed_crc != 0)?;
             (&self.chunk[..size], 0)
         };
         if head.uncompressed_crc != 0 && crc32fast::hash(records_buf) != head.uncompressed_crc {
@@ -502,7 +584,11 @@ impl Walker {
                 }
                 self.scratch.resize(size, 0);
             }
-            if self.decoders.decompress_into(head.compression, head.data, &mut self.scratch[..size]).is_err() {
+            if self
+                .decoders
+                .decompress_into(head.compression, head.data, &mut self.scratch[..size], head.uncompressed_crc != 0)
+                .is_err()
+            {
                 return false;
             }
             &self.scratch[..size]
