@@ -7,7 +7,7 @@ use tjy_drive_sim::WorldConfig;
 
 #[derive(Subcommand, Debug)]
 pub enum WorldCommand {
-    /// Generate a scene and its recordings: DIR/drive/ (bag), DIR/truth/.
+    /// Generate a scene and its recordings: DIR/drive/, DIR/flight/ (bags), DIR/truth/.
     Generate(GenerateArgs),
     /// Draw a world's drive truth cloud from above, coloured by class, as a PNG.
     Preview {
@@ -18,6 +18,16 @@ pub enum WorldCommand {
         /// Metres per pixel.
         #[arg(long, default_value_t = 0.2)]
         resolution: f64,
+    },
+    /// Write image N of a world's flight bag as a PNG (scaled to --width).
+    Image {
+        dir: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        index: usize,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 640)]
+        width: u32,
     },
 }
 
@@ -116,13 +126,18 @@ pub fn run(c: WorldCommand) -> Result<()> {
                 println!("{}", serde_json::to_string_pretty(&s)?);
             } else {
                 eprintln!(
-                    "world seed {}: drive {:.1} s, {:.0} m, {} scans, {} points ({:.0} rays/s) in {:.1} s → {}",
+                    "world seed {}: drive {:.1} s, {:.0} m, {} scans, {} points ({:.0} rays/s); flight {} images of {}x{} ({:.2} images/s, {:.0} rays/s); {:.1} s in all → {}",
                     s.seed,
                     s.drive.duration_s,
                     s.drive.length_m,
                     s.drive.scans,
                     s.drive.points,
                     s.drive.rays_per_s,
+                    s.flight.images,
+                    s.flight.width,
+                    s.flight.height,
+                    s.flight.images_per_s,
+                    s.flight.rays_per_s,
                     s.seconds,
                     out.display()
                 );
@@ -135,6 +150,27 @@ pub fn run(c: WorldCommand) -> Result<()> {
             tjy_drive_sim::common::top_view_png(col("x")?, col("y")?, col("z")?, col("label")?, resolution, &out)?;
             eprintln!("wrote {} ({} points)", out.display(), ply.len());
             Ok(())
+        }
+        WorldCommand::Image { dir, index, out, width } => {
+            use tjy_msgs::RosMessage;
+            let files = tjy_graph::bag::read::bag_files(&dir.join("flight"))?;
+            let mut k = 0;
+            for f in files {
+                let scan = tjy_graph::bag::read::scan_file(&f)?;
+                for (_, m) in scan.messages.iter().filter(|(_, m)| m.topic == "/uav/image") {
+                    if k == index {
+                        let img = tjy_msgs::CompressedImage::from_cdr(&m.data).context("image message")?;
+                        let dec = image::load_from_memory(&img.data).context("decoding the image")?;
+                        let h = (dec.height() as u64 * width as u64 / dec.width().max(1) as u64) as u32;
+                        let small = dec.resize_exact(width, h.max(1), image::imageops::FilterType::Triangle);
+                        small.save(&out).with_context(|| format!("writing {}", out.display()))?;
+                        eprintln!("wrote {} (image {index}, {}x{})", out.display(), dec.width(), dec.height());
+                        return Ok(());
+                    }
+                    k += 1;
+                }
+            }
+            bail!("{}: the flight has {k} images, no image {index}", dir.display())
         }
     }
 }

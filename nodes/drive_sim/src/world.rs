@@ -20,6 +20,7 @@ pub struct WorldConfig {
     pub scene: SceneConfig,
     pub drive: DriveConfig,
     pub geo: GeoOrigin,
+    pub flight: crate::uav::FlightConfig,
     /// Spacing of the top-down labelled reference cloud (m).
     pub reference_spacing_m: f64,
 }
@@ -30,8 +31,9 @@ impl WorldConfig {
             "small" => Ok(Self {
                 seed,
                 scene: SceneConfig::small(),
-                drive: DriveConfig { max_duration_s: 35.0, ..DriveConfig::small() },
+                drive: DriveConfig { max_duration_s: 20.0, ..DriveConfig::small() },
                 geo: GeoOrigin::default(),
+                flight: crate::uav::FlightConfig::small(),
                 reference_spacing_m: 0.5,
             }),
             "default" => Ok(Self {
@@ -39,6 +41,7 @@ impl WorldConfig {
                 scene: SceneConfig::default_preset(),
                 drive: DriveConfig::default_preset(),
                 geo: GeoOrigin::default(),
+                flight: crate::uav::FlightConfig::default_preset(),
                 reference_spacing_m: 0.25,
             }),
             other => Err(format!("unknown preset '{other}' (small, default)")),
@@ -48,6 +51,7 @@ impl WorldConfig {
     pub fn validate(&self) -> Result<(), String> {
         self.scene.validate().map_err(|e| format!("scene.{e}"))?;
         self.drive.validate().map_err(|e| format!("drive.{e}"))?;
+        self.flight.validate().map_err(|e| format!("flight.{e}"))?;
         let s = self.reference_spacing_m;
         if !(s.is_finite() && (0.05..=5.0).contains(&s)) {
             return Err(format!("reference_spacing_m = {s} is out of range [0.05, 5]"));
@@ -253,11 +257,11 @@ pub fn write_scene_truth(scene: &Scene, cfg: &WorldConfig, truth_dir: &Path) -> 
 pub struct WorldSummary {
     pub seed: u64,
     pub drive: DriveSummary,
+    pub flight: crate::uav::FlightSummary,
     pub seconds: f64,
 }
 
-/// Generate everything under `out`: `drive/`, `truth/` (and the flight and UAV cloud
-/// when their simulators are configured).
+/// Generate everything under `out`: `drive/`, `flight/` (bags) and `truth/`.
 pub fn generate(cfg: &WorldConfig, out: &Path) -> Result<WorldSummary, SimError> {
     generate_with_progress(cfg, out, &mut |_, _| {})
 }
@@ -283,5 +287,8 @@ pub fn generate_with_progress(
     progress("scene truth", 1.0);
     let drive =
         simulate_drive(&scene, &cfg.drive, &cfg.geo, &out.join("drive"), &truth, &mut |f| progress("drive", f))?;
-    Ok(WorldSummary { seed: cfg.seed, drive, seconds: started.elapsed().as_secs_f64() })
+    progress("flight", 0.0);
+    let flight = crate::uav::simulate_flight(&scene, &cfg.flight, &cfg.geo, &out.join("flight"), &truth)?;
+    progress("flight", 1.0);
+    Ok(WorldSummary { seed: cfg.seed, drive, flight, seconds: started.elapsed().as_secs_f64() })
 }
