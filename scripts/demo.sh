@@ -1,13 +1,29 @@
 #!/usr/bin/env bash
-# The demo: what runs end to end today. Streams synthetic PointCloud2 between two
-# processes over iceoryx2 (zero-copy) and over DDS, echoing them as JSON, then measures
-# both transports and the CDR codec. (The road pipeline on the shipped bags replaces
-# this as its nodes land.)
+# The demo: what runs end to end today. Shows the shipped test-world recordings, replays
+# the drive through a launched graph over iceoryx2 while measuring its topics, streams
+# synthetic PointCloud2 between processes over iceoryx2 and DDS, then measures both
+# transports and the CDR codec. (The road pipeline on the shipped bags takes over as its
+# nodes land.)
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/tjyroad/target}"
 cargo build --release -p tjy
 tjy="$CARGO_TARGET_DIR/release/tjy"
+
+echo "== the shipped recordings"
+for b in bags/demo_drive bags/demo_flight bags/demo_uav_cloud; do
+  [ -d "$b" ] && "$tjy" bag info "$b"
+done
+
+echo "== replaying the demo drive through a launched graph (iceoryx2), measuring its rates"
+export TJY_SHM_DOMAIN="tjy_demo_$$"
+"$tjy" launch launch_configs/demo_replay.launch.yaml &
+launch_pid=$!
+sleep 1
+"$tjy" topic hz /ips2/scan/rear --type sensor_msgs/msg/LaserScan --transport iceoryx2 --duration 6 --json
+"$tjy" topic hz /ips2/imu --type sensor_msgs/msg/Imu --transport iceoryx2 --duration 4 --json
+kill -TERM "$launch_pid" 2>/dev/null || true
+wait "$launch_pid" || true
 
 for transport in iceoryx2 dds; do
   echo "== 5 clouds of 100k points over $transport"

@@ -11,7 +11,7 @@ pub enum WorldCommand {
     Generate(GenerateArgs),
     /// Draw a world's drive truth cloud from above, coloured by class, as a PNG.
     Preview {
-        /// The folder `generate --out` wrote.
+        /// The folder `generate --out` wrote (or its `truth/`).
         dir: PathBuf,
         #[arg(long)]
         out: PathBuf,
@@ -21,6 +21,7 @@ pub enum WorldCommand {
     },
     /// Write image N of a world's flight bag as a PNG (scaled to --width).
     Image {
+        /// The folder `generate --out` wrote (or its flight bag).
         dir: PathBuf,
         #[arg(long, default_value_t = 0)]
         index: usize,
@@ -145,7 +146,9 @@ pub fn run(c: WorldCommand) -> Result<()> {
             Ok(())
         }
         WorldCommand::Preview { dir, out, resolution } => {
-            let ply = tjy_drive_sim::common::read_ply(&dir.join("truth/drive_rays.ply"))?;
+            // A world folder, or its truth folder.
+            let truth = if dir.join("truth").is_dir() { dir.join("truth") } else { dir.clone() };
+            let ply = tjy_drive_sim::common::read_ply(&truth.join("drive_rays.ply"))?;
             let col = |n: &str| ply.get(n).with_context(|| format!("drive_rays.ply has no '{n}'"));
             tjy_drive_sim::common::top_view_png(col("x")?, col("y")?, col("z")?, col("label")?, resolution, &out)?;
             eprintln!("wrote {} ({} points)", out.display(), ply.len());
@@ -153,7 +156,9 @@ pub fn run(c: WorldCommand) -> Result<()> {
         }
         WorldCommand::Image { dir, index, out, width } => {
             use tjy_msgs::RosMessage;
-            let files = tjy_graph::bag::read::bag_files(&dir.join("flight"))?;
+            // A world folder, or the flight bag itself.
+            let bag = if dir.join("flight").is_dir() { dir.join("flight") } else { dir.clone() };
+            let files = tjy_graph::bag::read::bag_files(&bag)?;
             let mut k = 0;
             for f in files {
                 let scan = tjy_graph::bag::read::scan_file(&f)?;
