@@ -54,3 +54,51 @@ fn live_drive_sim_publishes_in_real_time() {
     let _ = sim.wait();
     tjy_graph::transport::shm::remove_domain_files(&domain);
 }
+
+fn files(dir: &std::path::Path, base: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
+    for e in std::fs::read_dir(dir).expect("dir").flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            files(&p, base, out);
+        } else {
+            out.push(p.strip_prefix(base).expect("prefix").to_path_buf());
+        }
+    }
+}
+
+/// The shipped demo recordings are what `scripts/make_demo_bags.sh` makes, bit for bit.
+#[test]
+fn shipped_demo_bags_regenerate_bit_for_bit() {
+    let root = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    let out = std::env::temp_dir().join(format!("tjy_world_demo_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let st =
+        tjy().args(["world", "generate", "--preset", "small", "--seed", "1", "--out"]).arg(&out).status().expect("tjy");
+    assert!(st.success());
+    let mut compared = 0;
+    for (made, shipped) in
+        [("drive", "demo_drive"), ("flight", "demo_flight"), ("uav_cloud", "demo_uav_cloud"), ("truth", "demo_truth")]
+    {
+        let (m, s) = (out.join(made), root.join("bags").join(shipped));
+        if !m.exists() {
+            continue;
+        }
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        files(&m, &m, &mut a);
+        files(&s, &s, &mut b);
+        a.sort();
+        b.sort();
+        assert_eq!(a, b, "{shipped}: the file lists differ (run scripts/make_demo_bags.sh)");
+        for f in &a {
+            let same = std::fs::read(m.join(f)).ok() == std::fs::read(s.join(f)).ok();
+            assert!(
+                same,
+                "bags/{shipped}/{} differs from a fresh generation (run scripts/make_demo_bags.sh)",
+                f.display()
+            );
+            compared += 1;
+        }
+    }
+    assert!(compared > 10);
+    std::fs::remove_dir_all(&out).ok();
+}
