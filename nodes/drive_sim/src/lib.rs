@@ -9,6 +9,7 @@ pub mod geom;
 pub mod node;
 pub mod scene;
 pub mod uav;
+pub mod uav_cloud;
 pub mod world;
 
 pub use scene::{Scene, SceneConfig};

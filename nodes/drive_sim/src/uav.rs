@@ -134,7 +134,7 @@ impl FlightConfig {
     pub fn default_preset() -> Self {
         Self {
             altitude_m: 60.0,
-            area_margin_m: 30.0,
+            area_margin_m: 35.0,
             image_width: 1600,
             image_height: 1067,
             jpeg_quality: 90,
@@ -885,9 +885,15 @@ impl<'a> Caster<'a> {
 
 /// Lighting of a diffuse surface: sun (with shadow) + sky ambient, linear RGB.
 pub fn irradiance(caster: &Caster, p: &V3, n: &V3, sun: &V3, shadows: bool) -> [f32; 3] {
+    irradiance_rays(caster, p, n, sun, shadows).0
+}
+
+/// [`irradiance`], and whether it cast a shadow ray.
+fn irradiance_rays(caster: &Caster, p: &V3, n: &V3, sun: &V3, shadows: bool) -> ([f32; 3], bool) {
     let ndl = n.dot(sun).max(0.0) as f32;
     let mut vis = 1.0f32;
-    if shadows && ndl > 0.0 {
+    let cast = shadows && ndl > 0.0;
+    if cast {
         let r = Ray { o: p + n * 2e-3 + sun * 1e-3, d: *sun };
         if caster.occluded(&r, 400.0) {
             vis = 0.0;
@@ -895,15 +901,16 @@ pub fn irradiance(caster: &Caster, p: &V3, n: &V3, sun: &V3, shadows: bool) -> [
     }
     let amb = 0.30 * (0.75 + 0.25 * n.z as f32);
     let s = ndl * vis * 1.05;
-    [s + amb * 0.92, s * 0.97 + amb * 0.98, s * 0.90 + amb * 1.15]
+    ([s + amb * 0.92, s * 0.97 + amb * 0.98, s * 0.90 + amb * 1.15], cast)
 }
 
 /// Radiance leaving a hit toward the viewer (linear RGB).
-fn shade(caster: &Caster, r: &Ray, hit: &Hit, sun: &V3, shadows: bool) -> [f32; 3] {
+fn shade(caster: &Caster, r: &Ray, hit: &Hit, sun: &V3, shadows: bool, rays: &mut u64) -> [f32; 3] {
     let p = r.at(hit.t);
     let n = if hit.n.dot(&r.d) > 0.0 { -hit.n } else { hit.n };
     let a = albedo(&hit.surface, &p, &n);
-    let e = irradiance(caster, &p, &n, sun, shadows);
+    let (e, cast) = irradiance_rays(caster, &p, &n, sun, shadows);
+    *rays += cast as u64;
     let mut c = [a[0] * e[0], a[1] * e[1], a[2] * e[2]];
     if matches!(hit.surface.material, Material::Glass | Material::CarPaint(_)) {
         // Mirror-ish: reflect the sky (or a dim ground) with a Fresnel-like weight.
@@ -971,6 +978,8 @@ pub struct Rendered {
     pub height: u32,
     pub rgb: Vec<u8>,
     pub depth_m: Vec<f32>,
+    /// Rays cast: primary and shadow.
+    pub rays: u64,
 }
 
 const TMAX: f64 = 2000.0;
@@ -991,24 +1000,29 @@ pub fn render(accel: &Accel, cam: &Camera, opts: &RenderOptions) -> Rendered {
     let k = opts.supersample.max(1);
     let gamma = Gamma::new();
     let sigma = opts.noise_sigma as f32;
+    let total = std::sync::atomic::AtomicU64::new(0);
     rgb.par_chunks_mut(w * 3).zip(depth.par_chunks_mut(w)).enumerate().for_each(|(row, (line, drow))| {
+        let mut rays = 0u64;
         let mut rng = ChaCha8Rng::seed_from_u64(hash64(opts.seed ^ (row as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)));
         for col in 0..w {
             let r = cam.ray(col as f64, row as f64);
             let hit = caster.cast(&r, TMAX);
+            rays += 1;
             drow[col] = hit.map_or(0.0, |hh| (hh.t * r.d.dot(&zaxis)) as f32);
             let mut c = [0f32; 3];
             if k == 1 {
-                c = hit.map_or_else(|| sky(&r.d), |hh| shade(&caster, &r, &hh, &opts.sun, opts.shadows));
+                c = hit.map_or_else(|| sky(&r.d), |hh| shade(&caster, &r, &hh, &opts.sun, opts.shadows, &mut rays));
             } else {
                 for sj in 0..k {
                     for si in 0..k {
                         let du = (si as f64 + 0.5) / k as f64 - 0.5;
                         let dv = (sj as f64 + 0.5) / k as f64 - 0.5;
                         let rs = cam.ray(col as f64 + du, row as f64 + dv);
-                        let s = caster
-                            .cast(&rs, TMAX)
-                            .map_or_else(|| sky(&rs.d), |hh| shade(&caster, &rs, &hh, &opts.sun, opts.shadows));
+                        rays += 1;
+                        let s = caster.cast(&rs, TMAX).map_or_else(
+                            || sky(&rs.d),
+                            |hh| shade(&caster, &rs, &hh, &opts.sun, opts.shadows, &mut rays),
+                        );
                         for q in 0..3 {
                             c[q] += s[q] / (k * k) as f32;
                         }
@@ -1020,8 +1034,9 @@ pub fn render(accel: &Accel, cam: &Camera, opts: &RenderOptions) -> Rendered {
                 line[col * 3 + q] = (gamma.encode(c[q]) + n + 0.5).clamp(0.0, 255.0) as u8;
             }
         }
+        total.fetch_add(rays, std::sync::atomic::Ordering::Relaxed);
     });
-    Rendered { width: cam.width, height: cam.height, rgb, depth_m: depth }
+    Rendered { width: cam.width, height: cam.height, rgb, depth_m: depth, rays: total.into_inner() }
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1185,8 +1200,8 @@ fn encode_image(r: &Rendered, quality: u8, depth: bool) -> Result<Encoded, SimEr
         let mut png = Vec::new();
         image::codecs::png::PngEncoder::new_with_quality(
             &mut png,
-            image::codecs::png::CompressionType::Fast,
-            image::codecs::png::FilterType::Up,
+            image::codecs::png::CompressionType::Default,
+            image::codecs::png::FilterType::Adaptive,
         )
         .write_image(&bytes, r.width, r.height, image::ExtendedColorType::L16)
         .map_err(|e| SimError::Image { path: "png".into(), why: e.to_string() })?;
@@ -1249,7 +1264,7 @@ pub fn simulate_flight(
                 let opts = opts_for(s.index);
                 let r = render(&accel, &s.camera, &opts);
                 let mut e = encode_image(&r, cfg.jpeg_quality, cfg.depth_maps)?;
-                e.rays = count_rays(&r, &opts);
+                e.rays = r.rays;
                 Ok(e)
             })
             .collect();
@@ -1360,16 +1375,6 @@ pub fn simulate_flight(
         duration_s: shots.last().map_or(0.0, |s| s.camera.time_s - cfg.start_time_s),
         gsd_nadir_m: cfg.altitude_m / cfg.focal_px(),
     })
-}
-
-/// Primary rays (one per pixel, or 1 + k² when supersampled) plus an estimate of the
-/// shadow rays (one per lit pixel).
-fn count_rays(r: &Rendered, opts: &RenderOptions) -> u64 {
-    let px = r.depth_m.len() as u64;
-    let k = opts.supersample.max(1) as u64;
-    let primary = if k == 1 { px } else { px * (1 + k * k) };
-    let shadow = if opts.shadows { r.depth_m.iter().filter(|d| **d > 0.0).count() as u64 * k * k } else { 0 };
-    primary + shadow
 }
 
 /// The CameraInfo of a camera: K, P = [K | 0], plumb_bob with zero distortion.
