@@ -97,8 +97,8 @@ pub struct FlightConfig {
 }
 
 impl FlightConfig {
-    /// The shipped demo flight: 800×534 images over the small scene; a few dozen images
-    /// whose bag stays well under 20 MB.
+    /// The shipped demo flight over the small scene: 5 routes × 12 = 60 images of 800×534
+    /// (JPEG q85, 10 cm nadir GSD at 55 m); a bag of about 8 MB, depth maps about 5 MB.
     pub fn small() -> Self {
         Self {
             altitude_m: 55.0,
@@ -129,8 +129,8 @@ impl FlightConfig {
         }
     }
 
-    /// The default flight: 1600×1067 images (24 mm-equivalent lens) over the default
-    /// scene.
+    /// The default flight over the default scene: 5 routes × 36 = 180 images of 1600×1067
+    /// (24 mm-equivalent lens, JPEG q90, 5.6 cm nadir GSD at 60 m); a bag of about 95 MB.
     pub fn default_preset() -> Self {
         Self {
             altitude_m: 60.0,
