@@ -7,7 +7,7 @@ use tjy_drive_sim::WorldConfig;
 
 #[derive(Subcommand, Debug)]
 pub enum WorldCommand {
-    /// Generate a scene and its recordings: DIR/drive/, DIR/flight/ (bags), DIR/truth/.
+    /// Generate a scene and its recordings: DIR/drive/, DIR/flight/, DIR/uav_cloud/ (bags), DIR/truth/.
     Generate(GenerateArgs),
     /// Draw a world's drive truth cloud from above, coloured by class, as a PNG.
     Preview {
@@ -127,7 +127,7 @@ pub fn run(c: WorldCommand) -> Result<()> {
                 println!("{}", serde_json::to_string_pretty(&s)?);
             } else {
                 eprintln!(
-                    "world seed {}: drive {:.1} s, {:.0} m, {} scans, {} points ({:.0} rays/s); flight {} images of {}x{} ({:.2} images/s, {:.0} rays/s); {:.1} s in all → {}",
+                    "world seed {}: drive {:.1} s, {:.0} m, {} scans, {} points ({:.0} rays/s); flight {} images of {}x{} ({:.2} images/s, {:.0} rays/s); UAV cloud {} points in {} tiles; {:.1} s in all → {}",
                     s.seed,
                     s.drive.duration_s,
                     s.drive.length_m,
@@ -139,6 +139,8 @@ pub fn run(c: WorldCommand) -> Result<()> {
                     s.flight.height,
                     s.flight.images_per_s,
                     s.flight.rays_per_s,
+                    s.uav_cloud.points,
+                    s.uav_cloud.tiles,
                     s.seconds,
                     out.display()
                 );

@@ -90,7 +90,7 @@ impl UavCloudConfig {
     /// The shipped demo cloud over the small scene: 50 points/m², about 1 M points, a bag
     /// of about 14 MB.
     pub fn small() -> Self {
-        Self { density_per_m2: 50.0, ..Self::default_preset() }
+        Self { density_per_m2: 20.0, ..Self::default_preset() }
     }
 
     /// The default: 1000 points/m², like dense MVS from 2–3 cm imagery.

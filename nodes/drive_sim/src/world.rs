@@ -21,6 +21,7 @@ pub struct WorldConfig {
     pub drive: DriveConfig,
     pub geo: GeoOrigin,
     pub flight: crate::uav::FlightConfig,
+    pub uav_cloud: crate::uav_cloud::UavCloudConfig,
     /// Spacing of the top-down labelled reference cloud (m).
     pub reference_spacing_m: f64,
 }
@@ -31,9 +32,10 @@ impl WorldConfig {
             "small" => Ok(Self {
                 seed,
                 scene: SceneConfig::small(),
-                drive: DriveConfig { max_duration_s: 20.0, ..DriveConfig::small() },
+                drive: DriveConfig { max_duration_s: 15.0, ..DriveConfig::small() },
                 geo: GeoOrigin::default(),
                 flight: crate::uav::FlightConfig::small(),
+                uav_cloud: crate::uav_cloud::UavCloudConfig::small(),
                 reference_spacing_m: 0.5,
             }),
             "default" => Ok(Self {
@@ -42,6 +44,7 @@ impl WorldConfig {
                 drive: DriveConfig::default_preset(),
                 geo: GeoOrigin::default(),
                 flight: crate::uav::FlightConfig::default_preset(),
+                uav_cloud: crate::uav_cloud::UavCloudConfig::default_preset(),
                 reference_spacing_m: 0.25,
             }),
             other => Err(format!("unknown preset '{other}' (small, default)")),
@@ -52,6 +55,7 @@ impl WorldConfig {
         self.scene.validate().map_err(|e| format!("scene.{e}"))?;
         self.drive.validate().map_err(|e| format!("drive.{e}"))?;
         self.flight.validate().map_err(|e| format!("flight.{e}"))?;
+        self.uav_cloud.validate().map_err(|e| format!("uav_cloud.{e}"))?;
         let s = self.reference_spacing_m;
         if !(s.is_finite() && (0.05..=5.0).contains(&s)) {
             return Err(format!("reference_spacing_m = {s} is out of range [0.05, 5]"));
@@ -258,10 +262,11 @@ pub struct WorldSummary {
     pub seed: u64,
     pub drive: DriveSummary,
     pub flight: crate::uav::FlightSummary,
+    pub uav_cloud: crate::uav_cloud::CloudSummary,
     pub seconds: f64,
 }
 
-/// Generate everything under `out`: `drive/`, `flight/` (bags) and `truth/`.
+/// Generate everything under `out`: `drive/`, `flight/`, `uav_cloud/` (bags) and `truth/`.
 pub fn generate(cfg: &WorldConfig, out: &Path) -> Result<WorldSummary, SimError> {
     generate_with_progress(cfg, out, &mut |_, _| {})
 }
@@ -289,6 +294,8 @@ pub fn generate_with_progress(
         simulate_drive(&scene, &cfg.drive, &cfg.geo, &out.join("drive"), &truth, &mut |f| progress("drive", f))?;
     progress("flight", 0.0);
     let flight = crate::uav::simulate_flight(&scene, &cfg.flight, &cfg.geo, &out.join("flight"), &truth)?;
-    progress("flight", 1.0);
-    Ok(WorldSummary { seed: cfg.seed, drive, flight, seconds: started.elapsed().as_secs_f64() })
+    progress("uav cloud", 0.0);
+    let uav_cloud = crate::uav_cloud::photogrammetry_cloud(&scene, &cfg.uav_cloud, &out.join("uav_cloud"), &truth)?;
+    progress("uav cloud", 1.0);
+    Ok(WorldSummary { seed: cfg.seed, drive, flight, uav_cloud, seconds: started.elapsed().as_secs_f64() })
 }
