@@ -388,14 +388,32 @@ fn sum_x(v: &tjy_msgs::PointCloud2View<'_>) -> Result<f64> {
     let mut sum = 0.0f64;
     for row in v.data.chunks(row_step.max(1)).take(v.meta.height as usize) {
         let row = row.get(..width * step).context("row shorter than width * point_step")?;
-        let mut acc = 0.0f32;
-        for p in row.chunks_exact(step) {
-            let b = p.get(off..off + 4).context("x outside the point")?;
-            acc += f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+        // Four partial sums in f64: exact enough to compare with other readers, and
+        // not one long dependency chain.
+        let mut acc = [0.0f64; 4];
+        let mut quads = row.chunks_exact(step * 4);
+        for q in quads.by_ref() {
+            for (k, a) in acc.iter_mut().enumerate() {
+                let b = q.get(k * step + off..k * step + off + 4).context("x outside the point")?;
+                *a += f64::from(f32::from_le_bytes([b[0], b[1], b[2], b[3]]));
+            }
         }
-        sum += f64::from(acc);
+        for p in quads.remainder().chunks_exact(step) {
+            let b = p.get(off..off + 4).context("x outside the point")?;
+            acc[0] += f64::from(f32::from_le_bytes([b[0], b[1], b[2], b[3]]));
+        }
+        sum += acc.iter().sum::<f64>();
     }
     Ok(sum)
+}
+
+/// CPU seconds of this process so far (user, system), all threads.
+fn cpu_times() -> (f64, f64) {
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: getrusage fills the one struct it is given.
+    unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) };
+    let t = |v: libc::timeval| v.tv_sec as f64 + v.tv_usec as f64 / 1e6;
+    (t(u.ru_utime), t(u.ru_stime))
 }
 
 fn bag_files_of(dir: &std::path::Path) -> Result<Vec<std::path::PathBuf>> {
@@ -427,6 +445,20 @@ fn bag_bench(a: BagBenchArgs) -> Result<()> {
     let msg_bytes = clouds[0].len();
     let count = ((a.gb * 1e9) / msg_bytes as f64).ceil().max(1.0) as u64;
     let opts = BagOptions { compression: a.compression, ..BagOptions::default() };
+    // The ceiling: the same bytes written to a new file with plain write() calls, just
+    // before the bag (both build their page cache from the same kind of free memory).
+    std::fs::create_dir_all(&base)?;
+    let raw_path = base.join(format!("tjy_bench_raw_{}.bin", std::process::id()));
+    let t = Instant::now();
+    {
+        use std::io::Write;
+        let mut f = std::fs::File::create(&raw_path)?;
+        for i in 0..count {
+            f.write_all(&clouds[(i % 4) as usize])?;
+        }
+    }
+    let raw_write_s = t.elapsed().as_secs_f64();
+    let cpu0 = cpu_times();
     let t0 = Instant::now();
     let mut w = BagWriter::create(&dir, opts)?;
     let start_ns = 1_700_000_000_000_000_000u64;
@@ -439,6 +471,8 @@ fn bag_bench(a: BagBenchArgs) -> Result<()> {
     }
     w.finish()?;
     let write_s = t0.elapsed().as_secs_f64();
+    let cpu1 = cpu_times();
+    std::fs::remove_file(&raw_path).ok();
     let files = bag_files_of(&dir)?;
     let mut file_bytes = 0u64;
     for f in &files {
@@ -449,9 +483,11 @@ fn bag_bench(a: BagBenchArgs) -> Result<()> {
     let write_fsync_s = t0.elapsed().as_secs_f64();
     let total = count * msg_bytes as u64;
 
+    let cpu2 = cpu_times();
     let t1 = Instant::now();
     let (n, bytes, in_place, sum_x) = read_clouds(&dir)?;
     let read_s = t1.elapsed().as_secs_f64();
+    let cpu3 = cpu_times();
     if n != count || bytes != total {
         bail!("read back {n} messages ({bytes} bytes), wrote {count} ({total} bytes)");
     }
@@ -481,6 +517,9 @@ fn bag_bench(a: BagBenchArgs) -> Result<()> {
         "read_s": read_s, "read_gb_s": total as f64 / read_s / 1e9, "read_cache": "warm",
         "read_in_place_fraction": in_place as f64 / total.max(1) as f64,
         "sum_x": sum_x, "cold": cold,
+        "write_cpu_user_s": cpu1.0 - cpu0.0, "write_cpu_sys_s": cpu1.1 - cpu0.1,
+        "read_cpu_user_s": cpu3.0 - cpu2.0, "read_cpu_sys_s": cpu3.1 - cpu2.1,
+        "raw_write_s": raw_write_s, "raw_write_gb_s": total as f64 / raw_write_s / 1e9,
         "bag": if a.keep { json!(dir.display().to_string()) } else { serde_json::Value::Null },
     });
     println!("{out}");
@@ -626,6 +665,7 @@ fn play_bench(a: PlayBenchArgs) -> Result<()> {
         write_play_bench_bag(&a, &dir)?;
     }
     let write_s = t.elapsed().as_secs_f64();
+    let floor = wakeup_floor(3.0);
     let bag = tjy_graph::bag::BagReader::open(&dir)?;
     let bag_bytes: u64 = bag.files.iter().map(|f| f.bytes).sum();
     let topics = bag.topics();
@@ -722,10 +762,27 @@ fn play_bench(a: PlayBenchArgs) -> Result<()> {
         "receive_error_us": {"p50": percentile(&all, 0.5), "p99": percentile(&all, 0.99), "max": all.last()},
         "receive_late_over_2ms": all.iter().filter(|e| **e > 2000.0).count(),
         "late_first": late_first,
+        "sleep_overshoot_us": floor,
         "topics": per_topic,
     });
     println!("{out}");
     Ok(())
+}
+
+/// The host's floor for any player: how late a thread that sleeps 4 ms wakes up (timer
+/// slack 1 ns, normal scheduling), measured for `seconds` just before the run.
+fn wakeup_floor(seconds: f64) -> serde_json::Value {
+    // SAFETY: prctl(PR_SET_TIMERSLACK) only changes this thread's timer slack.
+    unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0) };
+    let mut over = Vec::new();
+    let end = Instant::now() + Duration::from_secs_f64(seconds);
+    while Instant::now() < end {
+        let t = Instant::now();
+        std::thread::sleep(Duration::from_millis(4));
+        over.push((t.elapsed().as_secs_f64() - 0.004) * 1e6);
+    }
+    over.sort_by(f64::total_cmp);
+    json!({"p50": percentile(&over, 0.5), "p99": percentile(&over, 0.99), "max": over.last(), "samples": over.len()})
 }
 
 /// Receive on one topic; (header stamp, CLOCK_MONOTONIC receive time) per message.

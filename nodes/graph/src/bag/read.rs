@@ -417,6 +417,15 @@ impl Walker {
         }
         let pos = self.pos;
         if pos >= buf.len() {
+            // Every record ended cleanly, but a finished file ends with data end, summary,
+            // footer and magic: this one was cut at a record boundary (a writer killed
+            // between two chunks).
+            self.damage.truncated = true;
+            self.damage.note(
+                &self.name,
+                pos,
+                "file ends after its last complete record, without data end or footer (not finished)",
+            );
             self.done = true;
             return None;
         }
