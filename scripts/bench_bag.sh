@@ -13,6 +13,7 @@
 # and a table of medians at the end.
 #
 # Usage: scripts/bench_bag.sh [GB] [REPEATS] [POINTS]    (defaults 1.0 3 1000000)
+#        TJY_BIN=path/to/tjy scripts/bench_bag.sh ...      (measure that binary)
 # Needs .venv with mcap, lz4, zstandard, numpy (scripts/setup_peers.sh).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -21,8 +22,17 @@ REPS=${2:-3}
 POINTS=${3:-1000000}
 DIR=${TJY_BENCH_DIR:-/tmp}
 export CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-$HOME/.cache/tjyroad/target}
-cargo build --release -p tjy >&2
-TJY=$CARGO_TARGET_DIR/release/tjy
+# A private copy of the binary: the target dir is shared, and another checkout's build
+# may replace release/tjy while this runs. TJY_BIN: use that binary instead of building.
+TJY=$(mktemp /tmp/tjy_bench_bin_XXXXXX)
+trap 'rm -f "$TJY"' EXIT
+if [ -n "${TJY_BIN:-}" ]; then
+    cp "$TJY_BIN" "$TJY"
+else
+    cargo build --release -p tjy >&2
+    cp "$CARGO_TARGET_DIR/release/tjy" "$TJY"
+fi
+chmod +x "$TJY"
 PY=${TJY_PYTHON:-.venv/bin/python}
 OUT=$(mktemp /tmp/tjy_bench_bag_XXXXXX.jsonl)
 need=$(python3 -c "print(int($GB * 2.2 * 1e9 / 1e6))")

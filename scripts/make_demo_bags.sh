@@ -5,7 +5,7 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/tjyroad/target}"
-cargo build --release -p tjy
+cargo build --release --workspace --all-targets  # as the tests build it: one feature set, one binary
 tjy="$CARGO_TARGET_DIR/release/tjy"
 tmp="$(mktemp -d)"
 trap 'rm -rf "$tmp"' EXIT
