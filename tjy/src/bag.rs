@@ -469,6 +469,7 @@ fn play(a: PlayArgs) -> Result<()> {
     let mut first_start = None;
     let mut read_any = false;
     let mut next_start: Option<i64> = None;
+    let (mut starved, mut min_slack) = (0u64, i64::MAX);
     loop {
         loops += 1;
         let pf = std::sync::Arc::new(Prefetch::new());
@@ -520,6 +521,12 @@ fn play(a: PlayArgs) -> Result<()> {
             let Some(s) = senders.get(&*m.topic) else { continue };
             let due = start + ((m.log_time_ns - from) as f64 / a.rate) as i64;
             last_due = due;
+            // A message the read-ahead delivers after it was due starves every topic.
+            let slack = due - mono_ns();
+            if slack < 0 {
+                starved += 1;
+            }
+            min_slack = min_slack.min(slack);
             if let Some(c) = &clock {
                 // /clock is published here, at each message's due time; the message
                 // itself goes to its sender thread ahead of time.
@@ -574,6 +581,7 @@ fn play(a: PlayArgs) -> Result<()> {
                     "max": errors_ns.last().map(|e| *e as f64 / 1e3), "min": errors_ns.first().map(|e| *e as f64 / 1e3),
                 },
                 "late_over_2ms": late_2ms,
+                "read_ahead_late": starved, "read_ahead_min_slack_ms": if min_slack == i64::MAX { None } else { Some(min_slack as f64 / 1e6) },
                 "send_time": "after the message was decoded (clouds: copied into the transport's buffer), just before the transport's send",
             })
         );

@@ -723,6 +723,7 @@ fn play_bench(a: PlayBenchArgs) -> Result<()> {
     // it was due (the player's start + log time offset / rate). Both are CLOCK_MONOTONIC.
     let mut all = Vec::new();
     let mut late: Vec<(f64, String, f64)> = Vec::new();
+    let mut timed: Vec<(f64, f64)> = Vec::new();
     let mut per_topic = serde_json::Map::new();
     for t in &topics {
         let g = &got["topics"][&t.name];
@@ -736,6 +737,7 @@ fn play_bench(a: PlayBenchArgs) -> Result<()> {
             .map(|(s, r)| (*r - (start + ((*s - from) as f64 / a.rate) as i64)) as f64 / 1e3)
             .collect();
         for (s, e) in stamps.iter().zip(&errs) {
+            timed.push(((*s - from) as f64 / 1e9, *e));
             if *e > 2000.0 {
                 late.push(((*s - from) as f64 / 1e9, t.name.clone(), *e / 1e3));
             }
@@ -748,6 +750,18 @@ fn play_bench(a: PlayBenchArgs) -> Result<()> {
                 "p50_us": percentile(&errs, 0.5), "p99_us": percentile(&errs, 0.99), "max_us": errs.last()}),
         );
     }
+    // Drift: median receive error of the last tenth of the bag minus the first tenth.
+    let tenth = |errs: &mut Vec<(f64, f64)>, last: bool| {
+        let span = a.seconds / 10.0;
+        let mut v: Vec<f64> = errs
+            .iter()
+            .filter(|(t, _)| if last { *t >= a.seconds - span } else { *t < span })
+            .map(|(_, e)| *e)
+            .collect();
+        v.sort_by(f64::total_cmp);
+        percentile(&v, 0.5)
+    };
+    let drift_us = tenth(&mut timed, true) - tenth(&mut timed, false);
     all.sort_by(f64::total_cmp);
     // The first late receptions (bag seconds, topic, ms late): where to look first.
     late.sort_by(|x, y| x.0.total_cmp(&y.0));
@@ -759,8 +773,10 @@ fn play_bench(a: PlayBenchArgs) -> Result<()> {
         "bag_bytes": bag_bytes, "bag_messages": bag.message_count(), "write_s": write_s,
         "played": player["messages"], "received": all.len(),
         "send_error_us": player["send_error_us"], "send_late_over_2ms": player["late_over_2ms"],
+        "read_ahead_late": player["read_ahead_late"], "read_ahead_min_slack_ms": player["read_ahead_min_slack_ms"],
         "receive_error_us": {"p50": percentile(&all, 0.5), "p99": percentile(&all, 0.99), "max": all.last()},
         "receive_late_over_2ms": all.iter().filter(|e| **e > 2000.0).count(),
+        "drift_us": drift_us,
         "late_first": late_first,
         "sleep_overshoot_us": floor,
         "topics": per_topic,
