@@ -416,6 +416,17 @@ fn cpu_times() -> (f64, f64) {
     (t(u.ru_utime), t(u.ru_stime))
 }
 
+/// Removes a benchmark's bag folder when dropped (on success and on every error path).
+struct RemoveOnDrop(Option<std::path::PathBuf>);
+
+impl Drop for RemoveOnDrop {
+    fn drop(&mut self) {
+        if let Some(d) = &self.0 {
+            std::fs::remove_dir_all(d).ok();
+        }
+    }
+}
+
 fn bag_files_of(dir: &std::path::Path) -> Result<Vec<std::path::PathBuf>> {
     Ok(tjy_graph::bag::read::bag_files(dir)?)
 }
@@ -461,6 +472,8 @@ fn bag_bench(a: BagBenchArgs) -> Result<()> {
     let cpu0 = cpu_times();
     let t0 = Instant::now();
     let mut w = BagWriter::create(&dir, opts)?;
+    // Gigabytes under /tmp must not outlive a failed run.
+    let _cleanup = RemoveOnDrop((!a.keep).then(|| dir.clone()));
     let start_ns = 1_700_000_000_000_000_000u64;
     for i in 0..count {
         let t = start_ns + i * 100_000_000; // 10 Hz
@@ -506,9 +519,7 @@ fn bag_bench(a: BagBenchArgs) -> Result<()> {
         let s = t.elapsed().as_secs_f64();
         cold = json!({"read_s": s, "read_gb_s": total as f64 / s / 1e9, "messages": n2});
     }
-    if !a.keep {
-        std::fs::remove_dir_all(&dir).ok();
-    }
+
     let out = json!({
         "compression": format!("{:?}", a.compression).to_lowercase(), "points": a.points,
         "messages": count, "message_bytes": msg_bytes, "bytes": total, "file_bytes": file_bytes,
@@ -658,10 +669,12 @@ fn play_bench(a: PlayBenchArgs) -> Result<()> {
         None => (a.dir.clone().unwrap_or_else(std::env::temp_dir).join(format!("tjy_bench_play_{pid}")), true),
     };
     let t = Instant::now();
+    let mut cleanup = RemoveOnDrop(None);
     if synthetic {
         if dir.exists() {
             std::fs::remove_dir_all(&dir)?;
         }
+        cleanup.0 = (!a.keep).then(|| dir.clone());
         write_play_bench_bag(&a, &dir)?;
     }
     let write_s = t.elapsed().as_secs_f64();
@@ -713,9 +726,7 @@ fn play_bench(a: PlayBenchArgs) -> Result<()> {
     let line = lines.next().context("subscriber printed no result")??;
     sub.wait()?;
     tjy_graph::transport::shm::remove_domain_files(&domain);
-    if synthetic && !a.keep {
-        std::fs::remove_dir_all(&dir).ok();
-    }
+    drop(cleanup);
     let got: serde_json::Value = serde_json::from_str(&line).context("subscriber result")?;
     let start = player["start_mono_ns"].as_i64().context("player start")?;
     let from = player["from_ns"].as_u64().context("player from")? as i64;
