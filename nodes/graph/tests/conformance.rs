@@ -46,6 +46,20 @@ fn receive(
     count: usize,
     ready: std::sync::mpsc::Sender<()>,
 ) -> thread::JoinHandle<Vec<(i32, bool)>> {
+    receive_stalling(ctx, name, topic, qos, count, ready, Duration::ZERO)
+}
+
+/// As `receive`, but the subscriber stops taking messages for `stall` after the first
+/// one, as a node busy with a heavy callback (or descheduled on a loaded host) would.
+fn receive_stalling(
+    ctx: &GraphContext,
+    name: &str,
+    topic: &str,
+    qos: Qos,
+    count: usize,
+    ready: std::sync::mpsc::Sender<()>,
+    stall: Duration,
+) -> thread::JoinHandle<Vec<(i32, bool)>> {
     let (ctx, name, topic) = (ctx.clone(), name.to_string(), topic.to_string());
     thread::spawn(move || {
         let node = ctx.node(&name).build().expect("node");
@@ -60,6 +74,9 @@ fn receive(
             let i = v.header().stamp.sec;
             let expect = cloud(i as u32, v.len());
             got.push((i, v.data == expect.data.as_slice() && v.meta.fields == expect.fields));
+            if got.len() == 1 && !stall.is_zero() {
+                thread::sleep(stall);
+            }
         }
         got
     })
@@ -85,6 +102,24 @@ fn order_and_no_loss(backend: Backend) {
     }
     let got = h.join().expect("subscriber thread");
     expect_in_order(&got, 0..200);
+    cleanup(&ctx);
+}
+
+/// Reliable delivery survives a subscriber that stops taking messages while a burst of
+/// 300 arrives (the publisher outruns it by far more than `depth`).
+fn slow_subscriber_loses_nothing(backend: Backend) {
+    let (ctx, topic) = context(backend, "slow");
+    let (tx, rx) = std::sync::mpsc::channel();
+    let h = receive_stalling(&ctx, "sub", &topic, Qos::reliable(10), 300, tx, Duration::from_millis(1500));
+    rx.recv().ok();
+    let node = ctx.node("pub").build().expect("node");
+    let p = node.publisher::<PointCloud2>(&topic, Qos::reliable(10)).expect("publisher");
+    assert!(p.wait_for_subscribers(1, WAIT), "subscriber matched");
+    for i in 0..300 {
+        p.publish(cloud(i, 1000)).expect("publish");
+    }
+    let got = h.join().expect("subscriber thread");
+    expect_in_order(&got, 0..300);
     cleanup(&ctx);
 }
 
@@ -225,6 +260,10 @@ macro_rules! suite {
             #[test]
             fn order_and_no_loss() {
                 super::order_and_no_loss($b)
+            }
+            #[test]
+            fn slow_subscriber_loses_nothing() {
+                super::slow_subscriber_loses_nothing($b)
             }
             #[test]
             fn large_payloads() {

@@ -25,7 +25,7 @@ use ros2_client::{MessageTypeName, Name, NodeName, NodeOptions};
 use rustdds::bytes::Bytes;
 use rustdds::mio1::{Events, Interest, Poll, Token};
 use rustdds::no_key::{DataReader, DataWriter, Decode, DefaultDecoder, DeserializerAdapter, SerializerAdapter};
-use rustdds::policy::{Durability, History, Reliability};
+use rustdds::policy::{Durability, History, Reliability, ResourceLimits};
 use rustdds::{
     DataWriterStatus, DomainParticipant, DomainParticipantBuilder, QosPolicies, QosPolicyBuilder,
     RepresentationIdentifier, StatusEvented, GUID,
@@ -128,17 +128,32 @@ fn to_dds_qos(q: &Qos, depth: usize) -> QosPolicies {
 /// (keep-all): with keep-last, a burst larger than `depth` that arrives while the
 /// application is busy would be acknowledged and then overwritten, a silent loss. The
 /// writer's send window (its depth) still bounds what is in flight.
-fn reader_qos(q: &Qos, base: QosPolicies) -> QosPolicies {
+///
+/// RustDDS keeps received samples in a per-topic cache that evicts the oldest beyond its
+/// resource limit (64 samples unless told) whether or not the reader took them, so a
+/// subscriber descheduled for a burst of 64 messages lost them. The limit is raised to
+/// `max(depth, READER_BACKLOG)` samples: main-topic samples are at most one chunk
+/// (`chunk_bytes`, 60 kB by default), so the backlog is bounded by ~60 MB per topic.
+fn reader_qos(q: &Qos, base: QosPolicies, depth: usize) -> QosPolicies {
     if q.is_reliable() && q.durability == QDurability::Volatile {
+        let samples = depth.max(READER_BACKLOG).min(i32::MAX as usize) as i32;
         QosPolicies::builder()
             .history(History::KeepAll)
             .reliability(Reliability::Reliable { max_blocking_time: rustdds::Duration::from_millis(100) })
             .durability(Durability::Volatile)
+            .resource_limits(ResourceLimits {
+                max_samples: samples,
+                max_instances: 1,
+                max_samples_per_instance: samples,
+            })
             .build()
     } else {
         base
     }
 }
+
+/// Samples a reliable subscriber holds before the oldest untaken one is evicted.
+const READER_BACKLOG: usize = 1024;
 
 /// History depth of the chunk topic: enough chunks for `depth` messages of 16 MB.
 fn chunk_depth(q: &Qos, chunk_bytes: usize) -> usize {
@@ -259,7 +274,7 @@ impl DdsContext {
         let d = T::DESCRIPTOR;
         let dq = to_dds_qos(qos, qos.depth);
         let t = self.topic(node, topic, d.package, d.name, &dq)?;
-        let dq = reader_qos(qos, dq);
+        let dq = reader_qos(qos, dq, qos.depth);
         let mut reader =
             self.subscriber.create_datareader_no_key::<Decoded<T>, TjyAdapter<T>>(&t, Some(dq)).map_err(dds_err)?;
         let poll = Poll::new().map_err(dds_err)?;
@@ -267,7 +282,7 @@ impl DdsContext {
         let chunk_reader = if self.config.chunk_bytes > 0 {
             let cq = to_dds_qos(qos, chunk_depth(qos, self.config.chunk_bytes));
             let ct = self.topic(node, &format!("{topic}/_chunks"), "tjy_msgs", "MessageChunk", &cq)?;
-            let cq = reader_qos(qos, cq);
+            let cq = reader_qos(qos, cq, chunk_depth(qos, self.config.chunk_bytes));
             let mut r = self
                 .subscriber
                 .create_datareader_no_key::<Decoded<MessageChunk>, TjyAdapter<MessageChunk>>(&ct, Some(cq))
