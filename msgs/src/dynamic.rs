@@ -464,34 +464,44 @@ fn package_of(name: &str) -> &str {
 
 /// The text up to a `#` that is not inside a quoted value.
 fn strip_comment(line: &str) -> &str {
-    let mut quote: Option<char> = None;
-    let mut escaped = false;
+    let mut quotes = Quotes::default();
     let mut prev = ' ';
     for (i, c) in line.char_indices() {
-        match quote {
-            Some(q) => {
-                if escaped {
-                    escaped = false;
-                } else if c == '\\' {
-                    escaped = true;
-                } else if c == q {
-                    quote = None;
-                }
+        if !quotes.inside(c) {
+            if c == '#' {
+                return &line[..i];
             }
-            None => {
-                if c == '#' {
-                    return &line[..i];
-                }
-                // A quote opens a quoted value only where a value starts, so that an
-                // apostrophe inside an unquoted string default does not hide a comment.
-                if (c == '"' || c == '\'') && (prev.is_whitespace() || matches!(prev, '=' | '[' | ',')) {
-                    quote = Some(c);
-                }
+            // A quote opens a quoted value only where a value starts, so that an
+            // apostrophe inside an unquoted string default does not hide a comment.
+            if (c == '"' || c == '\'') && (prev.is_whitespace() || matches!(prev, '=' | '[' | ',')) {
+                quotes.open = Some(c);
             }
         }
         prev = c;
     }
     line
+}
+
+/// Whether a left-to-right scan is inside a quoted value (with backslash escapes).
+#[derive(Default)]
+struct Quotes {
+    open: Option<char>,
+    escaped: bool,
+}
+
+impl Quotes {
+    /// Feed `c`: true when it belongs to a quoted value (the closing quote included).
+    fn inside(&mut self, c: char) -> bool {
+        let Some(q) = self.open else { return false };
+        if self.escaped {
+            self.escaped = false;
+        } else if c == '\\' {
+            self.escaped = true;
+        } else if c == q {
+            self.open = None;
+        }
+        true
+    }
 }
 
 fn split_blocks<'a>(root: &str, text: &'a str) -> Result<Vec<Block<'a>>, SchemaError> {
@@ -776,26 +786,17 @@ fn parse_scalar(p: Primitive, string_bound: Option<usize>, text: &str) -> Result
 /// Split `a, "b, c", d` at the commas outside quotes.
 fn split_items(inner: &str) -> Vec<&str> {
     let mut items = Vec::new();
-    let mut quote: Option<char> = None;
-    let mut escaped = false;
+    let mut quotes = Quotes::default();
     let mut start = 0;
     for (i, c) in inner.char_indices() {
-        match quote {
-            Some(q) => {
-                if escaped {
-                    escaped = false;
-                } else if c == '\\' {
-                    escaped = true;
-                } else if c == q {
-                    quote = None;
-                }
-            }
-            None if c == '"' || c == '\'' => quote = Some(c),
-            None if c == ',' => {
-                items.push(inner[start..i].trim());
-                start = i + 1;
-            }
-            None => {}
+        if quotes.inside(c) {
+            continue;
+        }
+        if c == '"' || c == '\'' {
+            quotes.open = Some(c);
+        } else if c == ',' {
+            items.push(inner[start..i].trim());
+            start = i + 1;
         }
     }
     items.push(inner[start..].trim());

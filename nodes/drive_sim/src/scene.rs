@@ -1159,15 +1159,6 @@ impl Builder {
     }
 }
 
-impl Scene {
-    /// Nearest hit of the static primitives alone (no ground, no moving cars), for
-    /// simulators that intersect the ground and the moving cars themselves (uav.rs does,
-    /// with the cars' poses computed once per image).
-    pub fn cast_prims(&self, r: &Ray, tmax: f64) -> Option<Hit> {
-        self.bvh.cast(&self.prims, r, tmax).map(|(h, _)| h)
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -144,13 +144,7 @@ impl FlightConfig {
 
     /// Every knob in range, or the name of the first that is not, with its range.
     pub fn validate(&self) -> Result<(), String> {
-        let check = |name: &str, v: f64, lo: f64, hi: f64| {
-            if v.is_finite() && v >= lo && v <= hi {
-                Ok(())
-            } else {
-                Err(format!("{name} = {v} is out of range [{lo}, {hi}]"))
-            }
-        };
+        let check = crate::common::check_range;
         check("altitude_m", self.altitude_m, 10.0, 500.0)?;
         check("forward_overlap", self.forward_overlap, 0.0, 0.95)?;
         check("side_overlap", self.side_overlap, 0.0, 0.95)?;
