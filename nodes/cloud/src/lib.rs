@@ -1,0 +1,1 @@
+//! tjy_cloud: the point-cloud core shared by the nodes.
