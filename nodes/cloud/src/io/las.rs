@@ -1,0 +1,577 @@
+//! ASPRS LAS 1.0–1.4 and LAZ (LASzip, including COPC files, which are LAZ 1.4 with an
+//! index the sequential reader ignores), through the `las` crate with its `laz` feature.
+//!
+//! Before the crate sees a file, its header is checked against the file's length here:
+//! VLR and EVLR lengths, the point-data offset, and the point count (uncompressed: count
+//! × record length must fit; compressed: at most [`MAX_POINTS_PER_LAZ_BYTE`] points per
+//! byte of point data). Points are then decoded in batches, so nothing is ever reserved
+//! from a header count alone.
+//!
+//! Columns: positions with scale and offset applied; intensity; colour (16-bit channels
+//! shifted down by 8 when any value exceeds 255, else taken as 8-bit: both conventions
+//! are found in the wild); the label mapped from the ASPRS class by
+//! [`crate::cloud::label::from_asprs`]. Extras: `classification` (raw ASPRS class),
+//! `return_number`, `number_of_returns`, `scan_angle` (degrees), `user_data`,
+//! `point_source_id`, and where the point format has them `gps_time`, `scanner_channel`
+//! (formats 6–10), `nir` (8, 10). Extra-bytes fields described by the Extra Bytes VLR
+//! become extras under their own names (scale/offset applied; the deprecated 2- and
+//! 3-element types become `name_0..`); undescribed extra bytes are skipped.
+//!
+//! Fields the writer itself adds as extra bytes are read back into their typed columns:
+//! uint8 `label` (the project label, preferred over the class mapping), float32
+//! `intensity` (exact intensity when the values do not fit LAS's u16), float32
+//! `normal_x normal_y normal_z`.
+//!
+//! The writer produces LAS 1.4 with point format 6 (7 with colour, 8 with `nir`). The
+//! scale is the finest of 0.1 mm, 1 mm, 1 cm, ... for which the cloud's extent fits the
+//! i32 range around an offset at the floor of the minimum, so positions round-trip to
+//! 0.05 mm for any cloud under 214 km across. The class is the raw `classification`
+//! extra when present, else [`crate::cloud::label::to_asprs`] of the label.
+
+use crate::cloud::{label, Cloud, Extra, Scalar};
+use crate::io::{At, IoError};
+use std::io::Cursor;
+use std::path::Path;
+
+/// A LAZ file claiming more points per byte of compressed point data than this is
+/// refused before decoding (LASzip reaches ~10 bytes per point on typical data; a file of
+/// identical points can get far below one byte, but not 1/256).
+pub const MAX_POINTS_PER_LAZ_BYTE: u64 = 256;
+
+/// Points decoded per batch.
+const BATCH: u64 = 1 << 16;
+
+fn u16_at(d: &[u8], o: usize) -> Option<u16> {
+    Some(u16::from_le_bytes(d.get(o..o + 2)?.try_into().ok()?))
+}
+fn u32_at(d: &[u8], o: usize) -> Option<u32> {
+    Some(u32::from_le_bytes(d.get(o..o + 4)?.try_into().ok()?))
+}
+fn u64_at(d: &[u8], o: usize) -> Option<u64> {
+    Some(u64::from_le_bytes(d.get(o..o + 8)?.try_into().ok()?))
+}
+
+/// Check the raw header's offsets and counts against the file length.
+fn precheck(path: &Path, d: &[u8]) -> Result<(), IoError> {
+    let len = d.len() as u64;
+    let trunc = |at: u64, what: &str, needed: u64| IoError::Truncated {
+        path: path.to_path_buf(),
+        at: At::Byte(at),
+        what: what.to_string(),
+        needed,
+        available: len.saturating_sub(at),
+    };
+    let bad = |at: u64, what: String| IoError::BadHeader { path: path.to_path_buf(), at: At::Byte(at), what };
+    if d.len() < 227 {
+        return Err(trunc(0, "LAS header", 227));
+    }
+    if &d[..4] != b"LASF" {
+        return Err(bad(0, "no LASF signature".into()));
+    }
+    let (major, minor) = (d[24], d[25]);
+    if major != 1 || minor > 4 {
+        return Err(IoError::Unsupported { path: path.to_path_buf(), what: format!("LAS version {major}.{minor}") });
+    }
+    let header_size = u64::from(u16_at(d, 94).unwrap_or(0));
+    let offset = u64::from(u32_at(d, 96).unwrap_or(0));
+    let n_vlrs = u64::from(u32_at(d, 100).unwrap_or(0));
+    let format = d[104];
+    let record_len = u64::from(u16_at(d, 105).unwrap_or(0));
+    let legacy_count = u64::from(u32_at(d, 107).unwrap_or(0));
+    if header_size < 227 || header_size > len {
+        return Err(bad(94, format!("header size {header_size} (file has {len} bytes)")));
+    }
+    if offset < header_size || offset > len {
+        return Err(bad(96, format!("offset to point data {offset} (header {header_size}, file {len} bytes)")));
+    }
+    if record_len < 20 {
+        return Err(bad(105, format!("point record length {record_len} (at least 20)")));
+    }
+    // VLRs: 54-byte headers, each followed by its data, all inside the file.
+    let mut at = header_size;
+    if n_vlrs > len / 54 {
+        return Err(IoError::ImplausibleCount {
+            path: path.to_path_buf(),
+            at: At::Byte(100),
+            what: "VLRs".into(),
+            claimed: n_vlrs,
+            available: len,
+            max: len / 54,
+        });
+    }
+    for _ in 0..n_vlrs {
+        let l = u16_at(d, at as usize + 52).ok_or_else(|| trunc(at, "VLR header", 54))?;
+        at += 54 + u64::from(l);
+        if at > len {
+            return Err(trunc(at - u64::from(l), "VLR data", u64::from(l)));
+        }
+    }
+    let mut count = legacy_count;
+    let mut points_end = len;
+    if minor >= 4 && header_size >= 375 {
+        let evlr_start = u64_at(d, 235).unwrap_or(0);
+        let n_evlrs = u64::from(u32_at(d, 243).unwrap_or(0));
+        let count14 = u64_at(d, 247).unwrap_or(0);
+        if count14 != 0 {
+            count = count14;
+        }
+        if n_evlrs > 0 {
+            if evlr_start < offset || evlr_start > len {
+                return Err(bad(235, format!("start of first EVLR {evlr_start} (file {len} bytes)")));
+            }
+            points_end = evlr_start;
+            if n_evlrs > len / 60 {
+                return Err(IoError::ImplausibleCount {
+                    path: path.to_path_buf(),
+                    at: At::Byte(243),
+                    what: "EVLRs".into(),
+                    claimed: n_evlrs,
+                    available: len,
+                    max: len / 60,
+                });
+            }
+            let mut at = evlr_start;
+            for _ in 0..n_evlrs {
+                let l = u64_at(d, at as usize + 20).ok_or_else(|| trunc(at, "EVLR header", 60))?;
+                let end = at.checked_add(60).and_then(|v| v.checked_add(l)).filter(|e| *e <= len);
+                at = end.ok_or_else(|| trunc(at + 60, "EVLR data", l))?;
+            }
+        }
+    }
+    let point_bytes = points_end.saturating_sub(offset);
+    let compressed = format & 0xC0 != 0;
+    let max = if compressed { point_bytes.saturating_mul(MAX_POINTS_PER_LAZ_BYTE) } else { point_bytes / record_len };
+    if count > max {
+        return Err(IoError::ImplausibleCount {
+            path: path.to_path_buf(),
+            at: At::Byte(if minor >= 4 { 247 } else { 107 }),
+            what: "points".into(),
+            claimed: count,
+            available: point_bytes,
+            max,
+        });
+    }
+    Ok(())
+}
+
+/// One Extra Bytes VLR descriptor, resolved to where its values sit in the extra bytes.
+#[derive(Debug, Clone)]
+struct ExtraDim {
+    name: String,
+    datatype: Scalar,
+    /// Byte offset inside the point's extra bytes.
+    offset: usize,
+    elements: usize,
+    scale: [f64; 3],
+    offset_value: [f64; 3],
+}
+
+fn scalar_of_code(code: u8) -> Option<(Scalar, usize)> {
+    if code == 0 || code > 30 {
+        return None;
+    }
+    let base = (code - 1) % 10;
+    let elements = usize::from((code - 1) / 10) + 1;
+    let s = [
+        Scalar::U8,
+        Scalar::I8,
+        Scalar::U16,
+        Scalar::I16,
+        Scalar::U32,
+        Scalar::I32,
+        Scalar::U64,
+        Scalar::I64,
+        Scalar::F32,
+        Scalar::F64,
+    ][usize::from(base)];
+    Some((s, elements))
+}
+
+fn cstr(b: &[u8]) -> String {
+    let end = b.iter().position(|c| *c == 0).unwrap_or(b.len());
+    String::from_utf8_lossy(&b[..end]).trim().to_string()
+}
+
+/// Parse the Extra Bytes VLR (LASF_Spec / 4): 192-byte descriptors laid out in order.
+fn extra_dims(header: &las::Header) -> Vec<ExtraDim> {
+    let Some(vlr) = header.all_vlrs().find(|v| v.user_id == "LASF_Spec" && v.record_id == 4) else {
+        return Vec::new();
+    };
+    let mut dims = Vec::new();
+    let mut offset = 0usize;
+    for d in vlr.data.chunks_exact(192) {
+        let (code, options) = (d[2], d[3]);
+        let name = cstr(&d[4..36]);
+        let f3 = |o: usize| {
+            let v = |k: usize| f64::from_le_bytes(d[o + 8 * k..o + 8 * k + 8].try_into().unwrap_or([0; 8]));
+            [v(0), v(1), v(2)]
+        };
+        if code == 0 {
+            // Undocumented bytes: `options` is their count.
+            offset += usize::from(options);
+            continue;
+        }
+        let Some((datatype, elements)) = scalar_of_code(code) else {
+            // A reserved type: its size is unknown, so nothing after it can be placed.
+            break;
+        };
+        let scale = if options & 0x08 != 0 { f3(112) } else { [1.0; 3] };
+        let offset_value = if options & 0x10 != 0 { f3(136) } else { [0.0; 3] };
+        dims.push(ExtraDim { name, datatype, offset, elements, scale, offset_value });
+        offset += datatype.size() * elements;
+    }
+    dims
+}
+
+fn las_err(path: &Path) -> impl Fn(las::Error) -> IoError + '_ {
+    move |e| IoError::Las { path: path.to_path_buf(), source: Box::new(e) }
+}
+
+/// Read LAS/LAZ bytes.
+///
+/// # Errors
+/// [`IoError`]: a header inconsistent with the file (checked here), or anything the
+/// `las` crate rejects ([`IoError::Las`]), or fewer points than the header says.
+pub fn read_bytes(path: &Path, data: &[u8]) -> Result<Cloud, IoError> {
+    read_owned(path, data.to_vec())
+}
+
+/// Read LAS/LAZ bytes the caller hands over (no copy).
+///
+/// # Errors
+/// As [`read_bytes`].
+pub fn read_owned(path: &Path, data: Vec<u8>) -> Result<Cloud, IoError> {
+    precheck(path, &data)?;
+    let mut reader = las::Reader::new(Cursor::new(data)).map_err(las_err(path))?;
+    let header = reader.header().clone();
+    let fmt = *header.point_format();
+    let count = header.number_of_points();
+    let dims = extra_dims(&header);
+    let base_len = usize::from(fmt.len()) - usize::from(fmt.extra_bytes);
+    let mut cloud = Cloud::default();
+    let (mut intensity, mut class, mut rn, mut nr, mut angle, mut ud, mut psid) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut time, mut channel, mut nir, mut rgb16) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut extra: Vec<Vec<f64>> = dims.iter().flat_map(|d| vec![Vec::new(); d.elements]).collect();
+    let mut pd = las::PointDataBuilder::new().for_header(&header).build();
+    let mut total = 0u64;
+    while total < count {
+        let got = reader.fill_points(BATCH.min(count - total), &mut pd).map_err(las_err(path))?;
+        if got == 0 {
+            break;
+        }
+        total += got;
+        cloud.xyz.extend(pd.x().zip(pd.y()).zip(pd.z()).map(|((x, y), z)| [x, y, z]));
+        intensity.extend(pd.intensity().map(f32::from));
+        class.extend(pd.classification());
+        rn.extend(pd.return_number().map(f64::from));
+        nr.extend(pd.number_of_returns().map(f64::from));
+        angle.extend(pd.scan_angle_degrees().map(f64::from));
+        ud.extend(pd.user_data().map(f64::from));
+        psid.extend(pd.point_source_id().map(f64::from));
+        if let Some(t) = pd.gps_time() {
+            time.extend(t);
+        }
+        if let Some(c) = pd.rgb() {
+            rgb16.extend(c);
+        }
+        if let Some(v) = pd.nir() {
+            nir.extend(v.map(f64::from));
+        }
+        let rec = pd.record_len();
+        for r in pd.raw_bytes().chunks_exact(rec) {
+            if fmt.is_extended {
+                channel.push(f64::from((r[15] >> 4) & 3));
+            }
+            let eb = r.get(base_len..).unwrap_or_default();
+            let mut col = 0;
+            for d in &dims {
+                for k in 0..d.elements {
+                    let o = d.offset + k * d.datatype.size();
+                    let v = match eb.get(o..o + d.datatype.size()) {
+                        Some(b) => d.datatype.decode(b, false) * d.scale[k] + d.offset_value[k],
+                        None => f64::NAN,
+                    };
+                    extra[col].push(v);
+                    col += 1;
+                }
+            }
+        }
+    }
+    if total != count {
+        return Err(IoError::CountMismatch {
+            path: path.to_path_buf(),
+            at: At::Byte(0),
+            what: "points decoded".into(),
+            expected: count,
+            actual: total,
+        });
+    }
+    cloud.intensity = Some(intensity);
+    if fmt.has_color {
+        let shift = if rgb16.iter().any(|(r, g, b)| *r > 255 || *g > 255 || *b > 255) { 8 } else { 0 };
+        cloud.rgb =
+            Some(rgb16.iter().map(|(r, g, b)| [(r >> shift) as u8, (g >> shift) as u8, (b >> shift) as u8]).collect());
+    }
+    cloud.label = Some(class.iter().map(|c| label::from_asprs(*c)).collect());
+    cloud.set_extra("classification", Scalar::U8, class.iter().map(|c| f64::from(*c)).collect());
+    cloud.set_extra("return_number", Scalar::U8, rn);
+    cloud.set_extra("number_of_returns", Scalar::U8, nr);
+    cloud.set_extra("scan_angle", Scalar::F32, angle);
+    cloud.set_extra("user_data", Scalar::U8, ud);
+    cloud.set_extra("point_source_id", Scalar::U16, psid);
+    if fmt.has_gps_time {
+        cloud.set_extra("gps_time", Scalar::F64, time);
+    }
+    if fmt.is_extended {
+        cloud.set_extra("scanner_channel", Scalar::U8, channel);
+    }
+    if fmt.has_nir {
+        cloud.set_extra("nir", Scalar::U16, nir);
+    }
+    // Extra-bytes fields: the writer's own ones go back to their typed columns.
+    let mut values = extra.into_iter();
+    let mut normals: [Option<Vec<f64>>; 3] = [None, None, None];
+    for d in &dims {
+        for k in 0..d.elements {
+            let v = values.next().unwrap_or_default();
+            let name = if d.elements == 1 { d.name.clone() } else { format!("{}_{k}", d.name) };
+            match (name.as_str(), d.datatype) {
+                ("label", Scalar::U8) => cloud.label = Some(v.iter().map(|x| *x as u8).collect()),
+                ("intensity", Scalar::F32) => cloud.intensity = Some(v.iter().map(|x| *x as f32).collect()),
+                ("normal_x", Scalar::F32) => normals[0] = Some(v),
+                ("normal_y", Scalar::F32) => normals[1] = Some(v),
+                ("normal_z", Scalar::F32) => normals[2] = Some(v),
+                _ => {
+                    let mut unique = name.clone();
+                    let mut i = 2;
+                    while cloud.extra(&unique).is_some() {
+                        unique = format!("{name}_{i}");
+                        i += 1;
+                    }
+                    let scaled = d.scale[k] != 1.0 || d.offset_value[k] != 0.0;
+                    let datatype = if scaled { Scalar::F64 } else { d.datatype };
+                    cloud.extra.push(Extra { name: unique, datatype, values: v });
+                }
+            }
+        }
+    }
+    match normals {
+        [Some(x), Some(y), Some(z)] => {
+            cloud.normals = Some((0..cloud.len()).map(|i| [x[i] as f32, y[i] as f32, z[i] as f32]).collect());
+        }
+        [x, y, z] => {
+            for (n, v) in [("normal_x", x), ("normal_y", y), ("normal_z", z)] {
+                if let Some(v) = v {
+                    cloud.set_extra(n, Scalar::F32, v);
+                }
+            }
+        }
+    }
+    Ok(cloud)
+}
+
+/// Extras that are LAS standard fields (written there, not as extra bytes).
+const STANDARD: [&str; 9] = [
+    "classification",
+    "return_number",
+    "number_of_returns",
+    "scan_angle",
+    "user_data",
+    "point_source_id",
+    "gps_time",
+    "scanner_channel",
+    "nir",
+];
+
+fn code_of(s: Scalar) -> u8 {
+    match s {
+        Scalar::U8 => 1,
+        Scalar::I8 => 2,
+        Scalar::U16 => 3,
+        Scalar::I16 => 4,
+        Scalar::U32 => 5,
+        Scalar::I32 => 6,
+        Scalar::U64 => 7,
+        Scalar::I64 => 8,
+        Scalar::F32 => 9,
+        Scalar::F64 => 10,
+    }
+}
+
+/// Scale and offset for one axis: the finest power-of-ten scale (0.1 mm at best) for
+/// which `[lo, hi]` fits in i32 around `offset = floor(lo)`.
+fn transform(lo: f64, hi: f64) -> las::Transform {
+    let offset = lo.floor();
+    let mut scale = 1e-4;
+    while (hi - offset) / scale > 2.0e9 && scale < 1e6 {
+        scale *= 10.0;
+    }
+    las::Transform { scale, offset }
+}
+
+/// Encode a cloud as LAS 1.4 (LAZ when `compress`).
+///
+/// # Errors
+/// [`IoError::Write`] for a non-finite position (LAS cannot store NaN: drop such points
+/// first) or anything the `las` crate refuses.
+pub fn write_bytes(path: &Path, cloud: &Cloud, compress: bool) -> Result<Vec<u8>, IoError> {
+    let werr = |what: String| IoError::Write { path: path.to_path_buf(), what };
+    if let Some(i) = cloud.xyz.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
+        return Err(werr(format!(
+            "point {i} has a non-finite position; LAS cannot store it (drop non-finite points first)"
+        )));
+    }
+    let (lo, hi) = cloud.bounds().unwrap_or(([0.0; 3], [0.0; 3]));
+    let has_nir = cloud.extra("nir").is_some();
+    let mut format = las::point::Format::new(match (has_nir, cloud.rgb.is_some()) {
+        (true, _) => 8,
+        (false, true) => 7,
+        (false, false) => 6,
+    })
+    .map_err(|e| werr(e.to_string()))?;
+    // Extra bytes: the label, an exact intensity when u16 cannot hold it, normals, and
+    // every extra that is not a standard field.
+    let intensity_fits =
+        cloud.intensity.as_ref().is_none_or(|v| v.iter().all(|x| x.fract() == 0.0 && (0.0..=65535.0).contains(x)));
+    let mut eb: Vec<(String, Scalar, Box<dyn Fn(usize) -> f64 + '_>)> = Vec::new();
+    if let Some(l) = &cloud.label {
+        eb.push(("label".into(), Scalar::U8, Box::new(move |i| f64::from(l[i]))));
+    }
+    if let (false, Some(v)) = (intensity_fits, &cloud.intensity) {
+        eb.push(("intensity".into(), Scalar::F32, Box::new(move |i| f64::from(v[i]))));
+    }
+    if let Some(n) = &cloud.normals {
+        for (k, name) in ["normal_x", "normal_y", "normal_z"].into_iter().enumerate() {
+            eb.push((name.into(), Scalar::F32, Box::new(move |i| f64::from(n[i][k]))));
+        }
+    }
+    for e in cloud.extra.iter().filter(|e| !STANDARD.contains(&e.name.as_str())) {
+        eb.push((e.name.clone(), e.datatype, Box::new(move |i| e.values[i])));
+    }
+    let mut vlr_data = Vec::with_capacity(eb.len() * 192);
+    for (name, t, _) in &eb {
+        let mut d = [0u8; 192];
+        d[2] = code_of(*t);
+        let nb = name.as_bytes();
+        let l = nb.len().min(31);
+        d[4..4 + l].copy_from_slice(&nb[..l]);
+        vlr_data.extend_from_slice(&d);
+    }
+    format.extra_bytes = eb.iter().map(|e| e.1.size() as u16).sum();
+    format.is_compressed = compress;
+    let mut b = las::Builder::from((1, 4));
+    b.point_format = format;
+    b.generating_software = "tjyroad".into();
+    b.system_identifier = "tjyroad".into();
+    b.transforms = las::Vector { x: transform(lo[0], hi[0]), y: transform(lo[1], hi[1]), z: transform(lo[2], hi[2]) };
+    if !eb.is_empty() {
+        b.vlrs.push(las::Vlr {
+            user_id: "LASF_Spec".into(),
+            record_id: 4,
+            description: "Extra Bytes".into(),
+            data: vlr_data,
+        });
+    }
+    let header = b.into_header().map_err(las_err(path))?;
+    let mut w = las::Writer::new(Cursor::new(Vec::new()), header).map_err(las_err(path))?;
+    let ex = |name: &str, i: usize| cloud.extra(name).map(|e| e.values[i]);
+    let mut bytes = Vec::new();
+    for i in 0..cloud.len() {
+        let [x, y, z] = cloud.xyz[i];
+        let class = match ex("classification", i) {
+            Some(c) => c as u8,
+            None => cloud.label.as_ref().map_or(1, |l| label::to_asprs(l[i])),
+        };
+        bytes.clear();
+        for (_, t, f) in &eb {
+            t.encode_le(f(i), &mut bytes);
+        }
+        let point = las::Point {
+            x,
+            y,
+            z,
+            intensity: cloud.intensity.as_ref().map_or(0, |v| {
+                let x = f64::from(v[i]);
+                if intensity_fits {
+                    x as u16
+                } else if (0.0..=1.0).contains(&x) {
+                    (x * 65535.0).round() as u16
+                } else {
+                    x.round().clamp(0.0, 65535.0) as u16
+                }
+            }),
+            return_number: ex("return_number", i).map_or(1, |v| (v as u8).min(15)),
+            number_of_returns: ex("number_of_returns", i).map_or(1, |v| (v as u8).min(15)),
+            classification: las::point::Classification::new(class).unwrap_or(las::point::Classification::Unclassified),
+            scan_angle: ex("scan_angle", i).map_or(0.0, |v| v as f32),
+            user_data: ex("user_data", i).map_or(0, |v| v as u8),
+            point_source_id: ex("point_source_id", i).map_or(0, |v| v as u16),
+            scanner_channel: ex("scanner_channel", i).map_or(0, |v| (v as u8).min(3)),
+            gps_time: Some(ex("gps_time", i).unwrap_or(0.0)),
+            color: cloud.rgb.as_ref().map(|c| {
+                let [r, g, b] = c[i];
+                las::Color::new(u16::from(r) * 257, u16::from(g) * 257, u16::from(b) * 257)
+            }),
+            nir: has_nir.then(|| ex("nir", i).map_or(0, |v| v as u16)),
+            extra_bytes: bytes.clone(),
+            ..las::Point::default()
+        };
+        w.write_point(point).map_err(las_err(path))?;
+    }
+    let out = w.into_inner().map_err(las_err(path))?;
+    Ok(out.into_inner())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scale_fits_the_extent() {
+        let t = transform(500_000.123, 500_100.0);
+        assert_eq!(t.offset, 500_000.0);
+        assert!((t.scale - 1e-4).abs() < 1e-12);
+        let t = transform(0.0, 1.0e6);
+        assert!((t.scale - 1e-3).abs() < 1e-12);
+    }
+
+    #[test]
+    fn round_trip_las_and_laz() {
+        let mut c = Cloud::from_xyz(vec![[654_321.1234, 4_321_987.6543, 12.3456], [654_400.0, 4_322_000.0, -3.0]]);
+        c.label = Some(vec![label::CAR, label::ROAD_SURFACE]);
+        c.intensity = Some(vec![0.25, 0.5]);
+        c.rgb = Some(vec![[255, 0, 7], [1, 2, 3]]);
+        c.normals = Some(vec![[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]);
+        c.set_extra("gps_time", Scalar::F64, vec![1.5, 2.5]);
+        c.set_extra("ring", Scalar::U16, vec![3.0, 63.0]);
+        for compress in [false, true] {
+            let bytes = write_bytes(Path::new("t.las"), &c, compress).unwrap();
+            let back = read_bytes(Path::new("t.las"), &bytes).unwrap();
+            for (a, b) in back.xyz.iter().zip(&c.xyz) {
+                for k in 0..3 {
+                    assert!((a[k] - b[k]).abs() <= 0.5e-4 + 1e-9, "{a:?} {b:?}");
+                }
+            }
+            assert_eq!(back.label, c.label);
+            assert_eq!(back.intensity, c.intensity);
+            assert_eq!(back.rgb, c.rgb);
+            assert_eq!(back.normals, c.normals);
+            assert_eq!(back.extra("gps_time").unwrap().values, vec![1.5, 2.5]);
+            assert_eq!(back.extra("ring").unwrap().values, vec![3.0, 63.0]);
+            // Car has no ASPRS class (1), road surface is 11.
+            assert_eq!(back.extra("classification").unwrap().values, vec![1.0, 11.0]);
+        }
+    }
+
+    #[test]
+    fn huge_counts_are_refused_before_decoding() {
+        let mut c = Cloud::from_xyz(vec![[0.0; 3]]);
+        c.label = Some(vec![1]);
+        let mut bytes = write_bytes(Path::new("t.las"), &c, false).unwrap();
+        bytes[247..255].copy_from_slice(&1_000_000_000_000u64.to_le_bytes());
+        assert!(matches!(read_bytes(Path::new("t.las"), &bytes), Err(IoError::ImplausibleCount { .. })));
+        let e = read_bytes(Path::new("t.las"), &bytes[..300]).unwrap_err();
+        assert!(matches!(e, IoError::Truncated { .. } | IoError::BadHeader { .. }), "{e}");
+    }
+}
