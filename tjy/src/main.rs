@@ -3,6 +3,7 @@
 #[macro_use]
 mod bag;
 mod bench;
+mod ingest;
 mod launch;
 mod topic;
 mod world;
@@ -39,6 +40,8 @@ enum Command {
     /// The test world: procedural scene, drive and flight simulators, ground truth.
     #[command(subcommand)]
     World(world::WorldCommand),
+    /// Point-cloud files (LAS/LAZ, PCD, PLY, KITTI .bin, .npy) into one cloud: a file, a bag, a topic.
+    Ingest(ingest::IngestArgs),
 }
 
 /// A progress bar on stderr, hidden when stderr is not a terminal (CI, pipes).
@@ -78,6 +81,7 @@ fn main() {
         Command::Node(c) => launch::run_node(c),
         Command::Schema(a) => launch::run_schema(a),
         Command::World(c) => world::run(c),
+        Command::Ingest(a) => ingest::run(a),
     };
     if let Err(e) = result {
         eprintln!("tjy: error: {e:#}");

@@ -100,7 +100,7 @@ fn precheck(path: &Path, d: &[u8]) -> Result<(), IoError> {
         });
     }
     for _ in 0..n_vlrs {
-        let l = u16_at(d, at as usize + 52).ok_or_else(|| trunc(at, "VLR header", 54))?;
+        let l = u16_at(d, at as usize + 20).ok_or_else(|| trunc(at, "VLR header", 54))?;
         at += 54 + u64::from(l);
         if at > len {
             return Err(trunc(at - u64::from(l), "VLR data", u64::from(l)));

@@ -1,0 +1,163 @@
+//! `tjy ingest`: point-cloud files in (LAS/LAZ, PCD, PLY, KITTI/nuScenes `.bin`, `.npy`),
+//! one cloud out: a file (PLY, PCD, LAS/LAZ by extension), a PointCloud2 message in an
+//! MCAP bag, and/or one PointCloud2 published on a topic.
+//!
+//! Several inputs are concatenated in the order given. An attribute present in only some
+//! inputs is kept; the points of the other inputs get a fill value (intensity 0, colour
+//! black, label 255 = ignore, normals and extras NaN): see [`tjy_cloud::Cloud::concat`].
+//! NaN points (PCL's invalid pixels) are kept unless `--drop-non-finite`; LAS output needs
+//! them dropped.
+
+use crate::parse_backend;
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use serde_json::json;
+use std::path::PathBuf;
+use std::time::Duration;
+use tjy_cloud::{Cloud, Encoding, ReadOptions, XyzType};
+use tjy_graph::bag::{BagOptions, BagWriter};
+use tjy_graph::{Backend, GraphContext, Qos};
+use tjy_msgs::{Header, PointCloud2, RosMessage};
+
+#[derive(Args, Debug)]
+pub struct IngestArgs {
+    /// Input files (.las .laz .pcd .ply .bin .npy; the format is read from the magic bytes,
+    /// else the extension).
+    #[arg(required = true)]
+    pub inputs: Vec<PathBuf>,
+    /// Output file: .ply, .pcd, .las or .laz.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Write PLY/PCD output as text instead of binary.
+    #[arg(long)]
+    pub ascii: bool,
+    /// Write the cloud as one sensor_msgs/msg/PointCloud2 into a new MCAP bag folder.
+    #[arg(long, requires = "topic")]
+    pub to_bag: Option<PathBuf>,
+    /// Topic of the message in --to-bag.
+    #[arg(long)]
+    pub topic: Option<String>,
+    /// Publish the cloud once on this topic (reliable + transient local).
+    #[arg(long)]
+    pub publish: Option<String>,
+    /// Transport for --publish.
+    #[arg(long, default_value = "dds", value_parser = parse_backend)]
+    pub transport: Backend,
+    /// Seconds to wait for a first subscriber before publishing (it publishes anyway).
+    #[arg(long, default_value_t = 2.0)]
+    pub wait: f64,
+    /// Seconds to stay up after publishing, so that late subscribers get the message
+    /// (transient local is served by a live publisher).
+    #[arg(long, default_value_t = 2.0)]
+    pub linger: f64,
+    /// frame_id of the PointCloud2 header.
+    #[arg(long, default_value = "map")]
+    pub frame: String,
+    /// float32 instead of float64 x/y/z in the PointCloud2.
+    #[arg(long)]
+    pub xyz_f32: bool,
+    /// Drop points whose x, y or z is NaN or infinite.
+    #[arg(long)]
+    pub drop_non_finite: bool,
+    /// float32 values per point of .bin inputs (default: 5 for *.pcd.bin, else 4).
+    #[arg(long)]
+    pub bin_columns: Option<usize>,
+    /// Do not attach SemanticKITTI labels found beside the inputs.
+    #[arg(long)]
+    pub no_sidecar_labels: bool,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run(a: IngestArgs) -> Result<()> {
+    let opts = ReadOptions { bin_columns: a.bin_columns, sidecar_labels: !a.no_sidecar_labels };
+    let mut clouds = Vec::with_capacity(a.inputs.len());
+    let mut per_input = Vec::new();
+    for p in &a.inputs {
+        let c = tjy_cloud::read_with(p, &opts)?;
+        per_input.push(json!({"path": p.display().to_string(), "points": c.len(), "fields": fields(&c)}));
+        clouds.push(c);
+    }
+    let mut cloud = Cloud::concat(clouds);
+    let dropped = if a.drop_non_finite { cloud.remove_non_finite() } else { 0 };
+    if let Some(out) = &a.out {
+        let enc = if a.ascii { Encoding::Ascii } else { Encoding::Binary };
+        tjy_cloud::write(out, &cloud, enc)?;
+    }
+    let stamp_ns = tjy_graph::clock::wall_ns();
+    let needs_msg = a.to_bag.is_some() || a.publish.is_some();
+    let msg = needs_msg.then(|| {
+        let xyz = if a.xyz_f32 { XyzType::F32 } else { XyzType::F64 };
+        tjy_cloud::to_pointcloud2(&cloud, Header::new(stamp_ns, &a.frame), xyz)
+    });
+    if let (Some(dir), Some(msg)) = (&a.to_bag, &msg) {
+        let topic = a.topic.as_deref().context("--to-bag needs --topic")?;
+        let mut w = BagWriter::create(dir, BagOptions::default())?;
+        w.write(topic, PointCloud2::DESCRIPTOR, stamp_ns.max(0) as u64, &msg.to_cdr())?;
+        w.finish()?;
+    }
+    if let (Some(topic), Some(msg)) = (&a.publish, msg) {
+        publish(&a, topic, msg)?;
+    }
+    let bounds = cloud.bounds();
+    if a.json {
+        let v = json!({
+            "points": cloud.len(),
+            "fields": fields(&cloud),
+            "bounds": bounds.map(|(lo, hi)| json!({"min": lo, "max": hi})),
+            "organised": cloud.organised.map(|o| json!({"width": o.width, "height": o.height})),
+            "dropped_non_finite": dropped,
+            "inputs": per_input,
+            "out": a.out.as_ref().map(|p| p.display().to_string()),
+            "bag": a.to_bag.as_ref().map(|p| p.display().to_string()),
+            "topic": a.topic.clone().or(a.publish.clone()),
+        });
+        println!("{v}");
+    } else {
+        let b = match bounds {
+            Some((lo, hi)) => {
+                format!("[{:.3}, {:.3}, {:.3}]..[{:.3}, {:.3}, {:.3}]", lo[0], lo[1], lo[2], hi[0], hi[1], hi[2])
+            }
+            None => "none".into(),
+        };
+        let dest: Vec<String> = [
+            a.out.as_ref().map(|p| p.display().to_string()),
+            a.to_bag.as_ref().map(|p| format!("bag {}", p.display())),
+            a.publish.as_ref().map(|t| format!("topic {t}")),
+        ]
+        .into_iter()
+        .flatten()
+        .collect();
+        println!(
+            "{} points from {} file(s); fields {}; bounds {b}{}{}",
+            cloud.len(),
+            a.inputs.len(),
+            fields(&cloud).join(" "),
+            if dropped > 0 { format!("; dropped {dropped} non-finite") } else { String::new() },
+            if dest.is_empty() { String::new() } else { format!(" -> {}", dest.join(", ")) },
+        );
+    }
+    Ok(())
+}
+
+fn fields(c: &Cloud) -> Vec<String> {
+    let mut v = vec!["x".to_string(), "y".into(), "z".into()];
+    v.extend(c.attribute_names());
+    v
+}
+
+fn publish(a: &IngestArgs, topic: &str, msg: PointCloud2) -> Result<()> {
+    if !topic.starts_with('/') {
+        bail!("topic '{topic}' must start with '/'");
+    }
+    let ctx = GraphContext::with_backend(a.transport);
+    let node = ctx.node("tjy_ingest").build()?;
+    let publisher = node.publisher::<PointCloud2>(topic, Qos::transient_local(1))?;
+    if !publisher.wait_for_subscribers(1, Duration::from_secs_f64(a.wait.max(0.0))) {
+        tracing::warn!("no subscriber on {topic} after {}s; publishing anyway (transient local)", a.wait);
+    }
+    publisher.publish(msg)?;
+    std::thread::sleep(Duration::from_secs_f64(a.linger.max(0.0)));
+    Ok(())
+}
