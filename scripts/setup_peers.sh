@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Creates the Python venv that holds the independent interop peers (Cyclone DDS, rosbags,
-# mcap) used by the DDS / CDR / MCAP interop tests. Idempotent: a stamp file keyed on the
+# mcap, laspy + lazrs for the LAS/LAZ reader tests) used by the DDS / CDR / MCAP interop tests. Idempotent: a stamp file keyed on the
 # requirement list lets repeat runs skip pip entirely.
 set -euo pipefail
 
@@ -15,6 +15,8 @@ requirements=(
   "mcap>=1.2,<2"
   "mcap-ros2-support>=0.5,<1"
   "numpy>=1.26,<3"
+  "laspy>=2.5,<3"
+  "lazrs>=0.6,<1"
 )
 
 # Large DDS samples need socket buffers above the kernel's default cap (see STACK_NOTES).

@@ -15,7 +15,8 @@
 //! `point_source_id`, and where the point format has them `gps_time`, `scanner_channel`
 //! (formats 6–10), `nir` (8, 10). Extra-bytes fields described by the Extra Bytes VLR
 //! become extras under their own names (scale/offset applied; the deprecated 2- and
-//! 3-element types become `name_0..`); undescribed extra bytes are skipped.
+//! 3-element types become `name_0..`, undocumented bytes of type 0 uint8 `name_0..`); extra bytes
+//! without a descriptor are skipped.
 //!
 //! Fields the writer itself adds as extra bytes are read back into their typed columns:
 //! uint8 `label` (the project label, preferred over the class mapping), float32
@@ -166,6 +167,17 @@ struct ExtraDim {
     offset_value: [f64; 3],
 }
 
+impl ExtraDim {
+    /// Scale of element `k` (only the first three elements of a dimension have one).
+    fn scale(&self, k: usize) -> f64 {
+        self.scale.get(k).copied().unwrap_or(1.0)
+    }
+
+    fn offset_value(&self, k: usize) -> f64 {
+        self.offset_value.get(k).copied().unwrap_or(0.0)
+    }
+}
+
 fn scalar_of_code(code: u8) -> Option<(Scalar, usize)> {
     if code == 0 || code > 30 {
         return None;
@@ -207,8 +219,13 @@ fn extra_dims(header: &las::Header) -> Vec<ExtraDim> {
             [v(0), v(1), v(2)]
         };
         if code == 0 {
-            // Undocumented bytes: `options` is their count.
-            offset += usize::from(options);
+            // Undocumented bytes: `options` is their count; kept as uint8 values.
+            let elements = usize::from(options);
+            if elements > 0 {
+                let (scale, offset_value) = ([1.0; 3], [0.0; 3]);
+                dims.push(ExtraDim { name, datatype: Scalar::U8, offset, elements, scale, offset_value });
+            }
+            offset += elements;
             continue;
         }
         let Some((datatype, elements)) = scalar_of_code(code) else {
@@ -289,7 +306,7 @@ pub fn read_owned(path: &Path, data: Vec<u8>) -> Result<Cloud, IoError> {
                 for k in 0..d.elements {
                     let o = d.offset + k * d.datatype.size();
                     let v = match eb.get(o..o + d.datatype.size()) {
-                        Some(b) => d.datatype.decode(b, false) * d.scale[k] + d.offset_value[k],
+                        Some(b) => d.datatype.decode(b, false) * d.scale(k) + d.offset_value(k),
                         None => f64::NAN,
                     };
                     extra[col].push(v);
@@ -349,7 +366,7 @@ pub fn read_owned(path: &Path, data: Vec<u8>) -> Result<Cloud, IoError> {
                         unique = format!("{name}_{i}");
                         i += 1;
                     }
-                    let scaled = d.scale[k] != 1.0 || d.offset_value[k] != 0.0;
+                    let scaled = d.scale(k) != 1.0 || d.offset_value(k) != 0.0;
                     let datatype = if scaled { Scalar::F64 } else { d.datatype };
                     cloud.extra.push(Extra { name: unique, datatype, values: v });
                 }
