@@ -1,0 +1,153 @@
+//! `tjy ingest`: every real file in `shared/data/las`, `shared/data/pcd` (recursively) and
+//! `shared/data/kitti` goes to PLY with its point count and positions kept; several inputs
+//! concatenate; the cloud goes into a bag as one PointCloud2 and onto a topic that a late
+//! subscriber still receives; bad input is a named error and a non-zero exit.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use tjy_msgs::{PointCloud2, RosMessage};
+
+fn tjy() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_tjy"))
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("tjy_cli_ingest_{}", std::process::id()));
+    std::fs::create_dir_all(&d).expect("tmp dir");
+    d.join(name)
+}
+
+fn files(dir: &Path, exts: &[&str], out: &mut Vec<PathBuf>) {
+    for e in std::fs::read_dir(dir).expect("read_dir") {
+        let p = e.expect("entry").path();
+        if p.is_dir() {
+            files(&p, exts, out);
+        } else if p.extension().is_some_and(|x| exts.iter().any(|e| x.eq_ignore_ascii_case(e))) {
+            out.push(p);
+        }
+    }
+}
+
+fn ingest_json(args: &[&std::ffi::OsStr]) -> serde_json::Value {
+    let out = tjy().arg("ingest").args(args).arg("--json").output().expect("tjy ingest");
+    assert!(out.status.success(), "tjy ingest {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).expect("json")
+}
+
+#[test]
+fn every_shared_file_keeps_its_count_through_ply() {
+    let d = tjy_graph::testing::data_dir();
+    let mut inputs = Vec::new();
+    files(&d.join("las"), &["las", "laz", "pcd"], &mut inputs);
+    files(&d.join("pcd"), &["pcd"], &mut inputs);
+    files(&d.join("kitti"), &["bin"], &mut inputs);
+    inputs.sort();
+    assert!(inputs.len() >= 70, "found {} files", inputs.len());
+    let ply = tmp("x.ply");
+    for f in &inputs {
+        let direct = tjy_cloud::read(f).unwrap_or_else(|e| panic!("{e}"));
+        let v = ingest_json(&[f.as_os_str(), "--out".as_ref(), ply.as_os_str()]);
+        assert_eq!(v["points"].as_u64(), Some(direct.len() as u64), "{}", f.display());
+        let back = tjy_cloud::read(&ply).expect("read the PLY back");
+        assert_eq!(back.len(), direct.len(), "{}", f.display());
+        // Positions are written as float64: exact, NaN pixels included.
+        assert!(
+            back.xyz
+                .iter()
+                .zip(&direct.xyz)
+                .all(|(a, b)| (0..3).all(|k| a[k] == b[k] || (a[k].is_nan() && b[k].is_nan()))),
+            "{}: positions changed",
+            f.display()
+        );
+        assert_eq!(back.label, direct.label, "{}", f.display());
+    }
+    let _ = std::fs::remove_file(&ply);
+}
+
+#[test]
+fn inputs_concatenate_and_missing_attributes_are_filled() {
+    let d = tjy_graph::testing::data_dir();
+    let las = d.join("las/lidR/MixedConifer.laz");
+    let pcd = d.join("pcd/pcl/bun0.pcd");
+    let out = tmp("cat.pcd");
+    let v = ingest_json(&[las.as_os_str(), pcd.as_os_str(), "--out".as_ref(), out.as_os_str()]);
+    assert_eq!(v["points"].as_u64(), Some(37_657 + 397));
+    let fields: Vec<&str> = v["fields"].as_array().expect("fields").iter().filter_map(|f| f.as_str()).collect();
+    for want in ["label", "normals", "treeID", "curvature"] {
+        assert!(fields.contains(&want), "{want} in {fields:?}");
+    }
+    let c = tjy_cloud::read(&out).expect("read back");
+    let labels = c.label.expect("labels");
+    assert!(labels[37_657..].iter().all(|l| *l == tjy_cloud::label::IGNORE), "PCD points get label 255");
+    assert!(c.normals.expect("normals")[..37_657].iter().all(|n| n[0].is_nan()), "LAS points get NaN normals");
+    let _ = std::fs::remove_file(&out);
+}
+
+#[test]
+fn to_bag_writes_one_pointcloud2() {
+    let d = tjy_graph::testing::data_dir();
+    let f = d.join("kitti/velodyne/000008.bin");
+    let bag = tmp("bag");
+    let _ = std::fs::remove_dir_all(&bag);
+    ingest_json(&[f.as_os_str(), "--to-bag".as_ref(), bag.as_os_str(), "--topic".as_ref(), "/kitti/points".as_ref()]);
+    let r = tjy_graph::bag::BagReader::open(&bag).expect("bag");
+    let topics = r.topics();
+    assert_eq!(topics.len(), 1);
+    assert_eq!(
+        (topics[0].name.as_str(), topics[0].type_name.as_str()),
+        ("/kitti/points", "sensor_msgs/msg/PointCloud2")
+    );
+    let m = r.messages().next().expect("one message");
+    let msg = PointCloud2::from_cdr(&m.data).expect("decodes");
+    let back = tjy_cloud::from_pointcloud2(&msg).expect("valid cloud");
+    let direct = tjy_cloud::read(&f).expect("read");
+    assert_eq!(back.xyz, direct.xyz);
+    assert_eq!(back.intensity, direct.intensity);
+    let _ = std::fs::remove_dir_all(&bag);
+}
+
+#[test]
+fn publish_reaches_a_late_subscriber() {
+    let d = tjy_graph::testing::data_dir();
+    let f = d.join("pcd/pcl/lamppost.pcd");
+    let topic = format!("/cli_ingest/late_{}", std::process::id());
+    let mut publisher = tjy()
+        .arg("ingest")
+        .arg(&f)
+        .args(["--publish", &topic, "--transport", "dds", "--wait", "0", "--linger", "20"])
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("publisher");
+    // The subscriber starts after the message was sent: transient local delivers it.
+    std::thread::sleep(std::time::Duration::from_secs(2));
+    let echo = tjy()
+        .args(["topic", "echo", &topic, "--transport", "dds", "--qos", "transient_local", "--count", "1"])
+        .args(["--json", "--timeout", "15"])
+        .output()
+        .expect("echo");
+    let _ = publisher.kill();
+    let _ = publisher.wait();
+    assert!(echo.status.success(), "echo: {}", String::from_utf8_lossy(&echo.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&echo.stdout).expect("json");
+    assert_eq!(v["width"].as_u64(), Some(1771));
+}
+
+#[test]
+fn bad_input_is_a_named_error_and_a_failing_exit() {
+    let d = tjy_graph::testing::data_dir();
+    let whole = std::fs::read(d.join("las/laspy/simple.las")).expect("las");
+    let cut = tmp("cut.las");
+    std::fs::write(&cut, &whole[..whole.len() / 2]).expect("write");
+    let out = tjy().arg("ingest").arg(&cut).args(["--out"]).arg(tmp("never.ply")).output().expect("run");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("cut.las") && err.contains("points"), "{err}");
+    let pcd = tmp("bad.pcd");
+    std::fs::write(&pcd, b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 2\nDATA ascii\n1 2 3\n1 x 3\n")
+        .expect("write");
+    let out = tjy().arg("ingest").arg(&pcd).output().expect("run");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("bad.pcd: line 8"), "{err}");
+    assert!(!tmp("never.ply").exists());
+}
