@@ -25,12 +25,9 @@ impl std::fmt::Display for At {
 /// Why a point-cloud file could not be read or written.
 #[derive(Debug, thiserror::Error)]
 pub enum IoError {
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    /// (The cause is in the message, not in `source()`, so that error chains print it once.)
+    #[error("{path}: {error}")]
+    Io { path: PathBuf, error: std::io::Error },
     #[error("{path}: unknown point-cloud format (extension '{extension}', first bytes {magic:02x?}); known: .las .laz .pcd .ply .bin .npy")]
     UnknownFormat { path: PathBuf, extension: String, magic: Vec<u8> },
     #[error("{path}: {at}: truncated: {what} needs {needed} bytes, {available} left")]
@@ -53,20 +50,12 @@ pub enum IoError {
     Unsupported { path: PathBuf, what: String },
     #[error("{path}: no x/y/z: {what}")]
     NoPositions { path: PathBuf, what: String },
-    #[error("{path}: LAS/LAZ: {source}")]
-    Las {
-        path: PathBuf,
-        #[source]
-        source: Box<las::Error>,
-    },
+    #[error("{path}: LAS/LAZ: {error}")]
+    Las { path: PathBuf, error: Box<las::Error> },
     #[error("{path}: cannot write: {what}")]
     Write { path: PathBuf, what: String },
-    #[error("{path}: {source}")]
-    Cloud {
-        path: PathBuf,
-        #[source]
-        source: crate::cloud::CloudError,
-    },
+    #[error("{path}: {error}")]
+    Cloud { path: PathBuf, error: crate::cloud::CloudError },
 }
 
 impl IoError {

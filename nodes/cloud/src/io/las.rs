@@ -152,6 +152,39 @@ fn precheck(path: &Path, d: &[u8]) -> Result<(), IoError> {
             max,
         });
     }
+    if compressed {
+        precheck_chunk_table(path, d, offset, count)?;
+    }
+    Ok(())
+}
+
+/// LASzip's chunk table: the laz crate reserves one entry per chunk the table claims, so
+/// that number is bounded here by the compressed bytes (a chunk takes at least one) and by
+/// the point count (a chunk holds at least one point). The offset is found as laz finds
+/// it: the i64 at the start of the point data, or the file's last 8 bytes when that one
+/// was never filled in.
+fn precheck_chunk_table(path: &Path, d: &[u8], offset: u64, count: u64) -> Result<(), IoError> {
+    let i64_at = |o: u64| u64_at(d, o as usize).map(|v| v as i64);
+    let mut table = i64_at(offset).unwrap_or(-1);
+    if table <= offset as i64 {
+        table = i64_at((d.len() as u64).saturating_sub(8)).unwrap_or(-1);
+    }
+    if table <= offset as i64 {
+        return Ok(()); // laz reports the missing table itself
+    }
+    let Some(chunks) = u32_at(d, table as usize + 4) else { return Ok(()) };
+    let chunks = u64::from(chunks);
+    let max = (table as u64).saturating_sub(offset).min(count.saturating_add(16));
+    if chunks > max {
+        return Err(IoError::ImplausibleCount {
+            path: path.to_path_buf(),
+            at: At::Byte(table as u64 + 4),
+            what: "LAZ chunks".into(),
+            claimed: chunks,
+            available: (table as u64).saturating_sub(offset),
+            max,
+        });
+    }
     Ok(())
 }
 
@@ -241,7 +274,7 @@ fn extra_dims(header: &las::Header) -> Vec<ExtraDim> {
 }
 
 fn las_err(path: &Path) -> impl Fn(las::Error) -> IoError + '_ {
-    move |e| IoError::Las { path: path.to_path_buf(), source: Box::new(e) }
+    move |e| IoError::Las { path: path.to_path_buf(), error: Box::new(e) }
 }
 
 /// Read LAS/LAZ bytes.

@@ -114,7 +114,7 @@ pub fn read(path: impl AsRef<Path>) -> Result<Cloud, IoError> {
 /// malformed (the error names the byte offset or line).
 pub fn read_with(path: impl AsRef<Path>, opts: &ReadOptions) -> Result<Cloud, IoError> {
     let path = path.as_ref();
-    let data = std::fs::read(path).map_err(|source| IoError::Io { path: path.to_path_buf(), source })?;
+    let data = std::fs::read(path).map_err(|error| IoError::Io { path: path.to_path_buf(), error })?;
     let format = Format::detect(path, &data).ok_or_else(|| IoError::UnknownFormat {
         path: path.to_path_buf(),
         extension: extension(path),
@@ -133,7 +133,7 @@ pub fn read_with(path: impl AsRef<Path>, opts: &ReadOptions) -> Result<Cloud, Io
     if opts.sidecar_labels {
         attach_sidecar_labels(path, format, &mut cloud)?;
     }
-    cloud.check().map_err(|source| IoError::Cloud { path: path.to_path_buf(), source })?;
+    cloud.check().map_err(|error| IoError::Cloud { path: path.to_path_buf(), error })?;
     Ok(cloud)
 }
 
@@ -152,7 +152,7 @@ fn sidecar(path: &Path, parent_name: &str, ext: &str) -> Option<PathBuf> {
 }
 
 fn attach_sidecar_labels(path: &Path, format: Format, cloud: &mut Cloud) -> Result<(), IoError> {
-    let io = |p: &Path, source| IoError::Io { path: p.to_path_buf(), source };
+    let io = |p: &Path, error| IoError::Io { path: p.to_path_buf(), error };
     match format {
         Format::Bin => {
             if let Some(lp) = sidecar(path, "velodyne", "label") {
@@ -187,7 +187,7 @@ pub enum Encoding {
 /// format cannot hold (LAS and non-finite positions), [`IoError::Io`] on a failed write.
 pub fn write(path: impl AsRef<Path>, cloud: &Cloud, encoding: Encoding) -> Result<(), IoError> {
     let path = path.as_ref();
-    cloud.check().map_err(|source| IoError::Cloud { path: path.to_path_buf(), source })?;
+    cloud.check().map_err(|error| IoError::Cloud { path: path.to_path_buf(), error })?;
     let bytes = match extension(path).as_str() {
         "ply" => ply::write_bytes(cloud, encoding),
         "pcd" => pcd::write_bytes(cloud, encoding),
@@ -201,5 +201,5 @@ pub fn write(path: impl AsRef<Path>, cloud: &Cloud, encoding: Encoding) -> Resul
             })
         }
     };
-    std::fs::write(path, bytes).map_err(|source| IoError::Io { path: path.to_path_buf(), source })
+    std::fs::write(path, bytes).map_err(|error| IoError::Io { path: path.to_path_buf(), error })
 }

@@ -1,0 +1,11 @@
+//! Fuzz the ply reader: any bytes give a cloud or an IoError, never a panic or an OOM.
+#![no_main]
+
+use libfuzzer_sys::fuzz_target;
+use std::path::Path;
+
+fuzz_target!(|data: &[u8]| {
+    if let Ok(c) = tjy_cloud::io::ply::read_bytes(Path::new("fuzz.ply"), data) {
+        assert!(c.check().is_ok());
+    }
+});
