@@ -11,6 +11,7 @@
 //! fields with count > 1 are skipped.
 
 use crate::cloud::{Cloud, Organised, Scalar};
+use crate::io::columns::WriteColumn;
 use tjy_msgs::{CloudLayout, Header, PointCloud2, PointCloudError, PointField};
 
 /// Float type of the position fields written to a message.
@@ -54,7 +55,7 @@ pub fn to_pointcloud2(cloud: &Cloud, header: Header, xyz: XyzType) -> PointCloud
         XyzType::F32 => Scalar::F32,
     };
     // (name, stored type, value of point i); packed rgb is handled as its bit pattern.
-    let mut cols: Vec<(String, Scalar, Box<dyn Fn(usize) -> f64 + '_>)> = Vec::new();
+    let mut cols: Vec<WriteColumn<'_>> = Vec::new();
     for (k, n) in ["x", "y", "z"].into_iter().enumerate() {
         cols.push((n.into(), xt, Box::new(move |i| cloud.xyz[i][k])));
     }

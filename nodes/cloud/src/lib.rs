@@ -8,6 +8,9 @@
 //!
 //! No middleware here: nodes and the `tjy` command are the adapters.
 
+// Unit tests may unwrap: a failed unwrap there is a failed test.
+#![cfg_attr(test, allow(clippy::unwrap_used))]
+
 pub mod cloud;
 pub mod convert;
 pub mod io;

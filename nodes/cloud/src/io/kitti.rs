@@ -42,7 +42,7 @@ pub fn read_bin(path: &Path, data: &[u8], columns: usize) -> Result<Cloud, IoErr
     }
     let stride = 4 * columns;
     let n = data.len() / stride;
-    if data.len() % stride != 0 {
+    if !data.len().is_multiple_of(stride) {
         return Err(IoError::Truncated {
             path: path.to_path_buf(),
             at: At::Byte((n * stride) as u64),

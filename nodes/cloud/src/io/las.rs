@@ -4,8 +4,9 @@
 //! Before the crate sees a file, its header is checked against the file's length here:
 //! VLR and EVLR lengths, the point-data offset, and the point count (uncompressed: count
 //! × record length must fit; compressed: at most [`MAX_POINTS_PER_LAZ_BYTE`] points per
-//! byte of point data). Points are then decoded in batches, so nothing is ever reserved
-//! from a header count alone.
+//! byte of point data; the LAZ chunk table's chunk count). Points are then decoded in
+//! batches, so nothing is ever reserved from a header count alone. A panic inside the
+//! decoder on corrupt data (the laz crate has some) becomes [`IoError::Corrupt`].
 //!
 //! Columns: positions with scale and offset applied; intensity; colour (16-bit channels
 //! shifted down by 8 when any value exceeds 255, else taken as 8-bit: both conventions
@@ -30,6 +31,7 @@
 //! extra when present, else [`crate::cloud::label::to_asprs`] of the label.
 
 use crate::cloud::{label, Cloud, Extra, Scalar};
+use crate::io::columns::WriteColumn;
 use crate::io::{At, IoError};
 use std::io::Cursor;
 use std::path::Path;
@@ -292,6 +294,28 @@ pub fn read_bytes(path: &Path, data: &[u8]) -> Result<Cloud, IoError> {
 /// As [`read_bytes`].
 pub fn read_owned(path: &Path, data: Vec<u8>) -> Result<Cloud, IoError> {
     precheck(path, &data)?;
+    // The laz crate's arithmetic decoder indexes its tables with values read from the
+    // stream and panics on some corrupt streams (found by fuzzing, laz 0.13.0). Such a
+    // panic is turned into an error here; nothing it touched outlives the call.
+    let compressed = data.get(104).is_some_and(|f| f & 0xC0 != 0);
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| decode(path, data))) {
+        Ok(r) => r,
+        Err(payload) => {
+            let msg = payload
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| payload.downcast_ref::<String>().cloned())
+                .unwrap_or_default();
+            Err(IoError::Corrupt {
+                path: path.to_path_buf(),
+                at: At::Byte(0),
+                what: format!("{} decoder failed: {msg}", if compressed { "LAZ" } else { "LAS" }),
+            })
+        }
+    }
+}
+
+fn decode(path: &Path, data: Vec<u8>) -> Result<Cloud, IoError> {
     let mut reader = las::Reader::new(Cursor::new(data)).map_err(las_err(path))?;
     let header = reader.header().clone();
     let fmt = *header.point_format();
@@ -484,7 +508,7 @@ pub fn write_bytes(path: &Path, cloud: &Cloud, compress: bool) -> Result<Vec<u8>
     // every extra that is not a standard field.
     let intensity_fits =
         cloud.intensity.as_ref().is_none_or(|v| v.iter().all(|x| x.fract() == 0.0 && (0.0..=65535.0).contains(x)));
-    let mut eb: Vec<(String, Scalar, Box<dyn Fn(usize) -> f64 + '_>)> = Vec::new();
+    let mut eb: Vec<WriteColumn<'_>> = Vec::new();
     if let Some(l) = &cloud.label {
         eb.push(("label".into(), Scalar::U8, Box::new(move |i| f64::from(l[i]))));
     }
@@ -588,7 +612,7 @@ mod tests {
 
     #[test]
     fn round_trip_las_and_laz() {
-        let mut c = Cloud::from_xyz(vec![[654_321.1234, 4_321_987.6543, 12.3456], [654_400.0, 4_322_000.0, -3.0]]);
+        let mut c = Cloud::from_xyz(vec![[654_321.123_4, 4_321_987.654_3, 12.345_6], [654_400.0, 4_322_000.0, -3.0]]);
         c.label = Some(vec![label::CAR, label::ROAD_SURFACE]);
         c.intensity = Some(vec![0.25, 0.5]);
         c.rgb = Some(vec![[255, 0, 7], [1, 2, 3]]);

@@ -23,7 +23,7 @@
 //! - A field named `label` of type uint8 is the project label in every format; any
 //!   other type of `label` is kept as an extra.
 
-mod columns;
+pub(crate) mod columns;
 pub mod error;
 pub mod kitti;
 pub mod las;

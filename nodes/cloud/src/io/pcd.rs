@@ -270,7 +270,7 @@ pub fn read_bytes(path: &Path, data: &[u8]) -> Result<Cloud, IoError> {
         }
         Data::Ascii => {
             // Every value needs at least one character and a separator.
-            let max = (body.len() as u64 + 1) / 2;
+            let max = (body.len() as u64).div_ceil(2);
             if h.points.checked_mul(values_per_point).is_none_or(|v| v > max) {
                 return Err(implausible(max / values_per_point.max(1)));
             }
