@@ -289,8 +289,11 @@ impl Trajectory {
         self.step * (self.pts.len().saturating_sub(1)) as f64
     }
 
-    /// Position and heading in the plane at time t (linear in time between samples;
-    /// positions interpolated with a cubic Hermite so velocity is continuous).
+    /// Position and heading in the plane at time t. Arc length is linear in time between
+    /// samples; the path through the 0.25 m samples is the corner-cutting quadratic
+    /// B-spline (a quadratic Bézier from mid-segment to mid-segment with the sample as
+    /// control point), so position and heading are continuous and the heading is the
+    /// direction of motion (no side-slip), as for a car.
     fn plane(&self, t: f64) -> (V2, f64) {
         let t = t.clamp(0.0, self.duration());
         let i = match self.times.binary_search_by(|x| x.total_cmp(&t)) {
@@ -299,9 +302,15 @@ impl Trajectory {
         };
         let (t0, t1) = (self.times[i], self.times[i + 1]);
         let u = if t1 > t0 { (t - t0) / (t1 - t0) } else { 0.0 };
-        let s = (i as f64 + u) * self.step;
-        let (p, d) = along(&self.pts, s);
-        (p, d.y.atan2(d.x))
+        let x = i as f64 + u + 0.5;
+        let n = self.pts.len();
+        let v = (x.floor() as usize).clamp(1, n - 2);
+        let w = (x - v as f64).clamp(0.0, 1.0);
+        let p = |k: usize| V2::from(self.pts[k]);
+        let (a, c, b) = ((p(v - 1) + p(v)) * 0.5, p(v), (p(v) + p(v + 1)) * 0.5);
+        let pos = a * (1.0 - w).powi(2) + c * (2.0 * w * (1.0 - w)) + b * (w * w);
+        let d = (c - a) * (2.0 * (1.0 - w)) + (b - c) * (2.0 * w);
+        (pos, d.y.atan2(d.x))
     }
 
     fn pose(&self, scene: &Scene, t: f64) -> (V3, UnitQuaternion<f64>) {
@@ -321,11 +330,14 @@ impl Trajectory {
     /// Pose and derivatives at t (central differences of the pose).
     pub fn state(&self, scene: &Scene, t: f64) -> State {
         let h = 0.005;
-        let (p0, q0) = self.pose(scene, t - h);
+        // Derivatives from inside the route (at its ends, from the nearest full window).
+        let tc = t.clamp(h, (self.duration() - h).max(h));
+        let (p0, q0) = self.pose(scene, tc - h);
         let (p1, q1) = self.pose(scene, t);
-        let (p2, q2) = self.pose(scene, t + h);
+        let (pc, _) = self.pose(scene, tc);
+        let (p2, q2) = self.pose(scene, tc + h);
         let velocity = (p2 - p0) / (2.0 * h);
-        let accel = (p2 - 2.0 * p1 + p0) / (h * h);
+        let accel = (p2 - 2.0 * pc + p0) / (h * h);
         let dq = q0.inverse() * q2;
         let omega = dq.scaled_axis() / (2.0 * h);
         State { t, position: p1, rotation: q1, velocity, accel, omega }
@@ -555,8 +567,16 @@ impl<'a> DriveSim<'a> {
         for t in ticks(self.cfg.imu_rate_hz).collect::<Vec<_>>() {
             let st = self.traj.state(self.scene, t);
             let n = |rng: &mut ChaCha8Rng, s: f64| V3::new(gauss(rng) * s, gauss(rng) * s, gauss(rng) * s);
-            let w = st.omega + self.gyro_bias + n(&mut self.rng, self.cfg.gyro_noise_rad_s);
-            let f = st.rotation.inverse() * (st.accel + V3::new(0.0, 0.0, g));
+            // As an IMU outputs them (delta-angle and delta-velocity over its sample period,
+            // divided by it): the mean rate and specific force over (t - dt, t], so that
+            // integrating the samples reproduces the motion even over bumps and kinks.
+            let dt = 1.0 / self.cfg.imu_rate_hz;
+            let prev = self.traj.state(self.scene, t - dt);
+            let mean_omega = (prev.rotation.inverse() * st.rotation).scaled_axis() / dt;
+            let mid = prev.rotation.slerp(&st.rotation, 0.5);
+            let mean_accel = (st.velocity - prev.velocity) / dt;
+            let w = mean_omega + self.gyro_bias + n(&mut self.rng, self.cfg.gyro_noise_rad_s);
+            let f = mid.inverse() * (mean_accel + V3::new(0.0, 0.0, g));
             let a = f + self.accel_bias + n(&mut self.rng, self.cfg.accel_noise_m_s2);
             let gv = self.cfg.gyro_noise_rad_s.powi(2);
             let av = self.cfg.accel_noise_m_s2.powi(2);
