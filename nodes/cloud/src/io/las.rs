@@ -190,6 +190,98 @@ fn precheck_chunk_table(path: &Path, d: &[u8], offset: u64, count: u64) -> Resul
     Ok(())
 }
 
+/// LAZ 1.4 (point formats 6–10) stores each chunk as layers whose byte sizes precede
+/// them; laz sizes a buffer from each before reading it, so a corrupt size is a
+/// multi-gigabyte allocation. Checked here: the layer sizes of every chunk must fit in
+/// the rest of the file.
+fn precheck_layers(path: &Path, data: &[u8], offset: u64, count: u64) -> Result<(), IoError> {
+    use laz::laszip::{ChunkTable, LazItemType, LazVlr};
+    // The laszip VLR, found by walking the VLRs the header precheck already bounded.
+    let header_size = u64::from(u16_at(data, 94).unwrap_or(0));
+    let n_vlrs = u32_at(data, 100).unwrap_or(0);
+    let mut at = header_size as usize;
+    let mut lazvlr = None;
+    for _ in 0..n_vlrs {
+        let (Some(id), Some(len)) = (u16_at(data, at + 18), u16_at(data, at + 20)) else { break };
+        let user = data.get(at + 2..at + 18).map(cstr).unwrap_or_default();
+        let body = data.get(at + 54..at + 54 + usize::from(len));
+        if user == LazVlr::USER_ID && id == LazVlr::RECORD_ID {
+            lazvlr = body.and_then(|b| LazVlr::read_from(b).ok());
+            break;
+        }
+        at += 54 + usize::from(len);
+    }
+    let Some(vlr) = lazvlr else { return Ok(()) };
+    let mut layers = 0u64;
+    let mut layered = false;
+    for item in vlr.items() {
+        match item.item_type() {
+            LazItemType::Point14 => {
+                layers += 9;
+                layered = true;
+            }
+            LazItemType::RGB14 | LazItemType::WavePacket14 => layers += 1,
+            LazItemType::RGBNIR14 => layers += 2,
+            LazItemType::Byte14(n) => layers += u64::from(n),
+            _ => {}
+        }
+    }
+    if !layered {
+        return Ok(());
+    }
+    let len = data.len() as u64;
+    // Where chunks start: laz reads them one after the other (a chunk ends where its
+    // last layer ends), and the chunk table says where they should be; both are checked.
+    let mut cursor = Cursor::new(data);
+    cursor.set_position(offset);
+    let table = ChunkTable::read_from(&mut cursor, &vlr).ok();
+    let n_chunks = match &table {
+        Some(t) => t.len() as u64,
+        None => count.div_ceil(u64::from(vlr.chunk_size()).max(1)),
+    }
+    .max(1); // laz reads a first chunk even when the table lists none
+             // Returns where the chunk after the one at `start` begins.
+    let check = |start: u64| -> Result<Option<u64>, IoError> {
+        let sizes_at = start + vlr.items_size() + 4;
+        let mut total = 0u64;
+        for k in 0..layers {
+            // Past the end of the file laz fails reading the size, before allocating.
+            let Some(s) = u32_at(data, (sizes_at + 4 * k) as usize) else { return Ok(None) };
+            total += u64::from(s);
+        }
+        let data_at = sizes_at + 4 * layers;
+        let available = len.saturating_sub(data_at);
+        if total > available {
+            return Err(IoError::ImplausibleCount {
+                path: path.to_path_buf(),
+                at: At::Byte(sizes_at),
+                what: "LAZ layer bytes".into(),
+                claimed: total,
+                available,
+                max: available,
+            });
+        }
+        Ok(Some(data_at + total))
+    };
+    let mut at = offset + 8;
+    for _ in 0..n_chunks {
+        match check(at)? {
+            Some(next) if next < len => at = next,
+            _ => break,
+        }
+    }
+    if let Some(t) = &table {
+        let mut at = offset + 8;
+        for e in t.as_ref() {
+            if at >= len || check(at)?.is_none() {
+                break;
+            }
+            at = at.saturating_add(e.byte_count);
+        }
+    }
+    Ok(())
+}
+
 /// One Extra Bytes VLR descriptor, resolved to where its values sit in the extra bytes.
 #[derive(Debug, Clone)]
 struct ExtraDim {
@@ -316,6 +408,12 @@ pub fn read_owned(path: &Path, data: Vec<u8>) -> Result<Cloud, IoError> {
 }
 
 fn decode(path: &Path, data: Vec<u8>) -> Result<Cloud, IoError> {
+    let offset = u64::from(u32_at(&data, 96).unwrap_or(0));
+    let count = match (data.get(25), u64_at(&data, 247)) {
+        (Some(4), Some(n)) if n > 0 => n,
+        _ => u64::from(u32_at(&data, 107).unwrap_or(0)),
+    };
+    precheck_layers(path, &data, offset, count)?;
     let mut reader = las::Reader::new(Cursor::new(data)).map_err(las_err(path))?;
     let header = reader.header().clone();
     let fmt = *header.point_format();
