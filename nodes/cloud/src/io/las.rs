@@ -3,8 +3,8 @@
 //!
 //! Before the crate sees a file, its header is checked against the file's length here:
 //! VLR and EVLR lengths, the point-data offset, and the point count (uncompressed: count
-//! × record length must fit; compressed: at most [`MAX_POINTS_PER_LAZ_BYTE`] points per
-//! byte of point data; the LAZ chunk table's chunk count). Points are then decoded in
+//! × record length must fit; compressed: at most [`MAX_POINTS_PER_LAZ_BYTE`] points and
+//! [`MAX_LAZ_RATIO`] decoded bytes per byte of point data; the LAZ chunk table's chunk count). Points are then decoded in
 //! batches, so nothing is ever reserved from a header count alone. A panic inside the
 //! decoder on corrupt data (the laz crate has some) becomes [`IoError::Corrupt`].
 //!
@@ -41,8 +41,12 @@ use std::path::Path;
 /// identical points can get far below one byte, but not 1/256).
 pub const MAX_POINTS_PER_LAZ_BYTE: u64 = 256;
 
-/// Points decoded per batch.
-const BATCH: u64 = 1 << 16;
+/// A LAZ file whose points would decompress to more than this many times its compressed
+/// bytes is refused before decoding (LASzip reaches 5–15× on real data).
+pub const MAX_LAZ_RATIO: u64 = 1024;
+
+/// Bytes of raw point records decoded per batch (the batch is at least one point).
+const BATCH_BYTES: u64 = 16 << 20;
 
 fn u16_at(d: &[u8], o: usize) -> Option<u16> {
     Some(u16::from_le_bytes(d.get(o..o + 2)?.try_into().ok()?))
@@ -143,7 +147,11 @@ fn precheck(path: &Path, d: &[u8]) -> Result<(), IoError> {
     }
     let point_bytes = points_end.saturating_sub(offset);
     let compressed = format & 0xC0 != 0;
-    let max = if compressed { point_bytes.saturating_mul(MAX_POINTS_PER_LAZ_BYTE) } else { point_bytes / record_len };
+    let max = if compressed {
+        point_bytes.saturating_mul(MAX_POINTS_PER_LAZ_BYTE).min(point_bytes.saturating_mul(MAX_LAZ_RATIO) / record_len)
+    } else {
+        point_bytes / record_len
+    };
     if count > max {
         return Err(IoError::ImplausibleCount {
             path: path.to_path_buf(),
@@ -428,7 +436,8 @@ fn decode(path: &Path, data: Vec<u8>) -> Result<Cloud, IoError> {
     let mut pd = las::PointDataBuilder::new().for_header(&header).build();
     let mut total = 0u64;
     while total < count {
-        let got = reader.fill_points(BATCH.min(count - total), &mut pd).map_err(las_err(path))?;
+        let batch = (BATCH_BYTES / pd.record_len().max(1) as u64).clamp(1, 1 << 16);
+        let got = reader.fill_points(batch.min(count - total), &mut pd).map_err(las_err(path))?;
         if got == 0 {
             break;
         }
