@@ -244,11 +244,14 @@ fn precheck_layers(path: &Path, data: &[u8], offset: u64, count: u64) -> Result<
     cursor.set_position(offset);
     let table = ChunkTable::read_from(&mut cursor, &vlr).ok();
     let n_chunks = match &table {
-        Some(t) => t.len() as u64,
+        // Fixed-size chunks: laz moves to the next chunk every `chunk_size` points,
+        // whatever the table lists.
+        Some(t) if vlr.uses_variable_size_chunks() => t.len() as u64,
+        Some(t) => (t.len() as u64).max(count.div_ceil(u64::from(vlr.chunk_size()).max(1))),
         None => count.div_ceil(u64::from(vlr.chunk_size()).max(1)),
     }
-    .max(1); // laz reads a first chunk even when the table lists none
-             // Returns where the chunk after the one at `start` begins.
+    .clamp(1, 1 << 20); // laz reads a first chunk even when the table lists none
+                        // Returns where the chunk after the one at `start` begins.
     let check = |start: u64| -> Result<Option<u64>, IoError> {
         let sizes_at = start + vlr.items_size() + 4;
         let mut total = 0u64;
