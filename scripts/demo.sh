@@ -7,7 +7,7 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/tjyroad/target}"
-cargo build --release -p tjy
+cargo build --release --workspace --all-targets  # the build the tests use: built once
 tjy="$CARGO_TARGET_DIR/release/tjy"
 
 echo "== the shipped recordings"
@@ -15,15 +15,20 @@ for b in bags/demo_drive bags/demo_flight bags/demo_uav_cloud; do
   [ -d "$b" ] && "$tjy" bag info "$b"
 done
 
-echo "== replaying the demo drive through a launched graph (iceoryx2), measuring its rates"
+echo "== replaying the demo drive through lidar_ingest in a launched graph (iceoryx2)"
 export TJY_SHM_DOMAIN="tjy_demo_$$"
+rm -rf out/demo_lidar
+mkdir -p out
 "$tjy" launch launch_configs/demo_replay.launch.yaml &
 launch_pid=$!
 sleep 1
 "$tjy" topic hz /ips2/scan/rear --type sensor_msgs/msg/LaserScan --transport iceoryx2 --duration 6 --json
 "$tjy" topic hz /ips2/imu --type sensor_msgs/msg/Imu --transport iceoryx2 --duration 4 --json
+sleep 9  # the rest of the 15 s drive, then lidar_ingest flushes its last tile
 kill -TERM "$launch_pid" 2>/dev/null || true
 wait "$launch_pid" || true
+echo "== the georeferenced tiles lidar_ingest published (recorded)"
+"$tjy" bag info out/demo_lidar
 
 for transport in iceoryx2 dds; do
   echo "== 5 clouds of 100k points over $transport"

@@ -159,8 +159,19 @@ struct TopicOut {
     subscribers: Box<dyn Fn() -> usize>,
 }
 
+/// QoS a played topic is offered with: reliable, and transient local for latched topics
+/// (`/tf_static`), as their recorders offered them, so late and transient-local
+/// subscribers (every tf listener) are matched and get them.
+fn play_qos(topic: &str) -> Qos {
+    if topic == "/tf_static" || topic.ends_with("/tf_static") {
+        Qos::transient_local(100)
+    } else {
+        Qos::reliable(100)
+    }
+}
+
 fn typed_publisher<T: RosMessage>(node: &tjy_graph::Node, topic: &str) -> Result<TopicOut> {
-    let p = std::rc::Rc::new(node.publisher::<T>(topic, Qos::reliable(100))?);
+    let p = std::rc::Rc::new(node.publisher::<T>(topic, play_qos(topic))?);
     let q = p.clone();
     Ok(TopicOut {
         publish: Box::new(move |cdr: &[u8], at_due: &mut dyn FnMut()| {
@@ -176,7 +187,7 @@ fn typed_publisher<T: RosMessage>(node: &tjy_graph::Node, topic: &str) -> Result
 /// PointCloud2 without decoding its points: the point bytes go from the bag straight
 /// into the transport's buffer (over iceoryx2 the shared-memory sample itself).
 fn cloud_publisher(node: &tjy_graph::Node, topic: &str) -> Result<TopicOut> {
-    let p = std::rc::Rc::new(node.publisher::<tjy_msgs::PointCloud2>(topic, Qos::reliable(100))?);
+    let p = std::rc::Rc::new(node.publisher::<tjy_msgs::PointCloud2>(topic, play_qos(topic))?);
     let q = p.clone();
     let shm = p.backend() == Backend::Iceoryx2;
     Ok(TopicOut {

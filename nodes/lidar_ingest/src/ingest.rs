@@ -2,9 +2,12 @@
 //! and the offline tools both drive this one type, so live and replayed drives take the
 //! same code path.
 //!
-//! Ordering. Filter inputs (IMU, GNSS, odometry) wait in a reorder buffer until the newest
-//! stamp seen is `reorder_s` past them, then enter the filter in stamp order; one that
-//! arrives after its time was processed is late: counted, logged and dropped. Scans wait
+//! Ordering. Filter inputs (IMU, GNSS, odometry) wait in a reorder buffer until every
+//! live input stream has delivered past them (a watermark: each stream arrives in order,
+//! a stream silent for `reorder_s` stops holding the others), then enter the filter in
+//! stamp order; one that arrives after its time was processed is late: counted, logged
+//! and dropped. So the result depends on the stamps only, not on how transports
+//! interleaved the topics. Scans wait
 //! in a pending set keyed by (stamp, scanner) until the smoothed trajectory covers them, so
 //! a late scan is used as long as its tile has not been emitted. Duplicates (same topic,
 //! same stamp) are dropped. Every buffer is bounded in time (`max_hold_s`), so memory stays
@@ -42,7 +45,8 @@ pub struct IngestConfig {
     pub min_intensity: f32,
     /// Returns inside this base_link box (min, max corners) hit the vehicle: dropped.
     pub body_box: Option<[[f64; 3]; 2]>,
-    /// Filter inputs are processed once the newest stamp is this far past them (s).
+    /// A filter input stream (IMU, GNSS, odometry) this far behind the newest one (s,
+    /// stamp time) no longer holds the others back.
     pub reorder_s: f64,
     /// Smoother lag: points go out once the filter is this far past them (s).
     pub lag_s: f64,
@@ -71,7 +75,7 @@ impl Default for IngestConfig {
             range_max_m: 0.0,
             min_intensity: 0.0,
             body_box: Some([[-2.4, -0.95, 0.35], [2.4, 0.95, 2.45]]),
-            reorder_s: 0.3,
+            reorder_s: 1.0,
             lag_s: 4.0,
             max_hold_s: 30.0,
             gnss_outage_s: 1.0,
@@ -302,12 +306,18 @@ pub struct Ingest {
     seq: u64,
     newest_ns: i64,
     processed_ns: [i64; 3],
+    /// Newest stamp received per filter stream (IMU, GNSS, odometry).
+    last_in_ns: [i64; 3],
     /// Before the filter starts: messages from the first fix on, in order.
     pre: Vec<(i64, FilterMsg)>,
     ins: Option<Ins>,
     last_fix_ns: i64,
     pending: BTreeMap<(i64, u8), PendingScan>,
     tile_start_ns: Option<i64>,
+    tile_ends: std::collections::VecDeque<i64>,
+    tile_dist: f64,
+    last_pos: Option<V3>,
+    out: Vec<Tile>,
     emitted_until_ns: i64,
     pub stats: IngestStats,
     imu_period_ns: Option<i64>,
@@ -328,11 +338,16 @@ impl Ingest {
             seq: 0,
             newest_ns: i64::MIN,
             processed_ns: [i64::MIN; 3],
+            last_in_ns: [i64::MIN; 3],
             pre: Vec::new(),
             ins: None,
             last_fix_ns: i64::MIN,
             pending: BTreeMap::new(),
             tile_start_ns: None,
+            tile_ends: Default::default(),
+            tile_dist: 0.0,
+            last_pos: None,
+            out: Vec::new(),
             emitted_until_ns: i64::MIN,
             stats: IngestStats::default(),
             imu_period_ns: None,
@@ -391,7 +406,8 @@ impl Ingest {
 
     fn enqueue(&mut self, stamp: i64, m: FilterMsg, what: &str) {
         let k = m.kind();
-        if stamp <= self.processed_ns[k as usize] {
+        let processed = self.processed_ns.iter().copied().max().unwrap_or(i64::MIN);
+        if stamp <= self.processed_ns[k as usize] || stamp < processed {
             let why = if stamp == self.processed_ns[k as usize] { Drop::Duplicate } else { Drop::Late };
             self.drop(why, what);
             return;
@@ -402,6 +418,7 @@ impl Ingest {
         }
         self.seq += 1;
         self.queue.insert((stamp, k, self.seq), m);
+        self.last_in_ns[k as usize] = self.last_in_ns[k as usize].max(stamp);
         self.see(stamp);
     }
 
@@ -489,8 +506,20 @@ impl Ingest {
     }
 
     /// Process what is due and return the tiles that are complete.
+    /// Filter inputs are processed up to the oldest of the streams' newest stamps (each
+    /// stream arrives in order, so nothing older can still come from it); a stream silent
+    /// for `reorder_s` (a GNSS outage, an unplugged odometer) stops holding the others.
+    fn watermark(&self) -> i64 {
+        let newest = self.last_in_ns.iter().copied().max().unwrap_or(i64::MIN);
+        if newest == i64::MIN {
+            return i64::MIN;
+        }
+        let stale = (self.cfg.reorder_s * 1e9) as i64;
+        self.last_in_ns.iter().copied().filter(|t| *t != i64::MIN && *t >= newest - stale).min().unwrap_or(newest)
+    }
+
     pub fn poll(&mut self) -> Vec<Tile> {
-        let horizon = self.newest_ns - (self.cfg.reorder_s * 1e9) as i64;
+        let horizon = self.watermark();
         self.process_until(horizon);
         self.emit(false)
     }
@@ -511,6 +540,9 @@ impl Ingest {
             self.queued_keys.remove(&(k, stamp));
             self.processed_ns[k as usize] = stamp;
             self.apply(stamp, m);
+            if k == 0 {
+                self.emit_due();
+            }
         }
     }
 
@@ -544,6 +576,8 @@ impl Ingest {
             FilterMsg::Imu { w, f, wv, fv } => {
                 if let Some(ins) = self.ins.as_mut() {
                     ins.imu(stamp, w, f, wv, fv);
+                    let (t, p) = (ins.time_ns(), ins.state().p);
+                    self.advance_tiles(t, p);
                 }
             }
             FilterMsg::Fix { lat, lon, alt, var, frame } => {
@@ -696,10 +730,88 @@ impl Ingest {
         Some(h.max(tf - hold))
     }
 
-    fn emit(&mut self, flush: bool) -> Vec<Tile> {
-        // Scans that can never be georeferenced: too old without a trajectory.
+    /// Fix tile ends as the filtered track advances (every `tile_distance_m` of travel
+    /// or `tile_max_s`): they depend on the data only, never on when messages arrived.
+    fn advance_tiles(&mut self, t: i64, p: V3) {
+        let start = *self.tile_start_ns.get_or_insert(t);
+        if let Some(last) = self.last_pos {
+            self.tile_dist += (p - last).norm();
+        }
+        self.last_pos = Some(p);
+        let open = self.tile_ends.back().copied().unwrap_or(start);
+        if self.tile_dist >= self.cfg.tile_distance_m || (t - open) as f64 * 1e-9 >= self.cfg.tile_max_s {
+            self.tile_ends.push_back(t);
+            self.tile_dist = 0.0;
+        }
+    }
+
+    /// Emit every tile whose end the horizon has passed, with the smoothed track as it
+    /// is at this message (so the output does not depend on how inputs were batched).
+    fn emit_due(&mut self) {
+        let Some(h) = self.emit_horizon(false) else { return };
+        if !self.tile_ends.front().is_some_and(|e| *e <= h) {
+            return;
+        }
+        let track = self.smoothed_track();
+        while let Some(&end) = self.tile_ends.front() {
+            if end > h {
+                break;
+            }
+            self.tile_ends.pop_front();
+            self.emit_tile(&track, end, true);
+        }
+        self.trim();
+    }
+
+    fn smoothed_track(&mut self) -> PoseTrack {
+        let Some(ins) = self.ins.as_ref() else { return PoseTrack::default() };
+        self.stats.max_window_steps = self.stats.max_window_steps.max(ins.window_len());
+        PoseTrack { poses: ins.smoothed() }
+    }
+
+    /// Georeference the pending scans stamped before `end` into one tile. With
+    /// `complete == false` (the end of input) scans that run past the track are dropped.
+    fn emit_tile(&mut self, track: &PoseTrack, end: i64, complete: bool) {
+        let Some(tile_start) = self.tile_start_ns else { return };
+        let keys: Vec<(i64, u8)> = self.pending.range(..(end, 0)).map(|(k, _)| *k).collect();
+        let last = track.last_ns().unwrap_or(i64::MIN);
+        let mut scans = Vec::with_capacity(keys.len());
+        for k in keys {
+            if let Some(s) = self.pending.remove(&k) {
+                if !complete && s.end_ns > last {
+                    self.drop(Drop::OutsideTrajectory, "a LaserScan");
+                    continue;
+                }
+                scans.push(s);
+            }
+        }
+        let mut mounts = HashMap::new();
+        for s in &scans {
+            if !mounts.contains_key(&s.frame) {
+                mounts.insert(s.frame.clone(), self.mount(&s.frame));
+            }
+        }
+        let no_mount = scans.iter().filter(|s| mounts.get(&s.frame).is_none_or(|m| m.is_none())).count();
+        for _ in 0..no_mount {
+            self.drop(Drop::NoMount, "a LaserScan");
+        }
+        let (points, body) = georeference(&scans, &mounts, track, self.cfg.body_box);
+        self.stats.filtered_body += body;
+        self.stats.points += points.len() as u64;
+        let end_ns = if complete { end } else { scans.last().map_or(tile_start, |s| s.end_ns).max(tile_start) };
+        self.emitted_until_ns = self.emitted_until_ns.max(end_ns);
+        self.tile_start_ns = Some(end_ns);
+        if !points.is_empty() {
+            self.stats.tiles += 1;
+            self.out.push(Tile { start_ns: tile_start, end_ns, points });
+        }
+    }
+
+    /// Drop scans that can never be georeferenced: before the trajectory's window, or
+    /// held too long without a trajectory.
+    fn expire(&mut self, flush: bool) {
         let expire = self.newest_ns - (self.cfg.max_hold_s * 1e9) as i64;
-        let start = self.ins.as_ref().map(|i| i.window_start_ns());
+        let start = self.ins.as_ref().map(|_| self.tile_start_ns.unwrap_or(i64::MIN));
         let mut gone = Vec::new();
         for (k, s) in &self.pending {
             let before_start = start.is_some_and(|w| s.stamp_ns < w);
@@ -711,80 +823,19 @@ impl Ingest {
             self.pending.remove(&k);
             self.drop(if before { Drop::OutsideTrajectory } else { Drop::Expired }, "a LaserScan");
         }
-        let Some(horizon) = self.emit_horizon(flush) else {
-            return Vec::new();
-        };
-        let mut tiles = Vec::new();
-        if self.pending.is_empty() && !flush {
+    }
+
+    fn emit(&mut self, flush: bool) -> Vec<Tile> {
+        self.expire(flush);
+        if flush && self.ins.is_some() {
+            let track = self.smoothed_track();
+            while let Some(end) = self.tile_ends.pop_front() {
+                self.emit_tile(&track, end, true);
+            }
+            self.emit_tile(&track, i64::MAX, false);
             self.trim();
-            return tiles;
         }
-        let track = match self.ins.as_ref() {
-            Some(ins) => PoseTrack { poses: ins.smoothed() },
-            None => return tiles,
-        };
-        if let Some(w) = self.ins.as_ref().map(|i| i.window_len()) {
-            self.stats.max_window_steps = self.stats.max_window_steps.max(w);
-        }
-        loop {
-            let Some((&(first, _), _)) = self.pending.first_key_value() else { break };
-            let tile_start = self.tile_start_ns.unwrap_or(first).min(first);
-            // Tile end: distance or duration, along the smoothed track.
-            let max_end = tile_start + (self.cfg.tile_max_s * 1e9) as i64;
-            let mut end = max_end;
-            let i0 = track.poses.partition_point(|p| p.t_ns < tile_start);
-            let mut dist = 0.0;
-            for w in track.poses[i0.min(track.poses.len())..].windows(2) {
-                dist += (w[1].p - w[0].p).norm();
-                if dist >= self.cfg.tile_distance_m || w[1].t_ns >= max_end {
-                    end = w[1].t_ns.min(max_end);
-                    break;
-                }
-            }
-            let complete = end <= horizon;
-            if !complete && !flush {
-                break;
-            }
-            let end = if complete { end } else { i64::MAX };
-            let keys: Vec<(i64, u8)> = self.pending.range(..(end, 0)).map(|(k, _)| *k).collect();
-            // Only scans whose last ray is inside the trajectory.
-            let last = track.last_ns().unwrap_or(i64::MIN);
-            let mut scans = Vec::with_capacity(keys.len());
-            for k in keys {
-                if let Some(s) = self.pending.remove(&k) {
-                    if s.end_ns > last && !complete {
-                        self.drop(Drop::OutsideTrajectory, "a LaserScan");
-                        continue;
-                    }
-                    scans.push(s);
-                }
-            }
-            let mut mounts = HashMap::new();
-            for s in &scans {
-                if !mounts.contains_key(&s.frame) {
-                    mounts.insert(s.frame.clone(), self.mount(&s.frame));
-                }
-            }
-            let no_mount = scans.iter().filter(|s| mounts.get(&s.frame).is_none_or(|m| m.is_none())).count();
-            for _ in 0..no_mount {
-                self.drop(Drop::NoMount, "a LaserScan");
-            }
-            let (points, body) = georeference(&scans, &mounts, &track, self.cfg.body_box);
-            self.stats.filtered_body += body;
-            self.stats.points += points.len() as u64;
-            let end_ns = if complete { end } else { scans.last().map_or(tile_start, |s| s.end_ns) };
-            self.emitted_until_ns = self.emitted_until_ns.max(end_ns);
-            self.tile_start_ns = Some(end_ns);
-            if !points.is_empty() {
-                self.stats.tiles += 1;
-                tiles.push(Tile { start_ns: tile_start, end_ns, points });
-            }
-            if !complete {
-                break;
-            }
-        }
-        self.trim();
-        tiles
+        std::mem::take(&mut self.out)
     }
 
     fn trim(&mut self) {
