@@ -27,6 +27,9 @@ pub enum BenchCommand {
     /// `tjy bag play` timing: a synthetic bag played at rate 1.0 to a subscriber in
     /// another process; send and receive error against the schedule.
     Play(PlayBenchArgs),
+    /// lidar_ingest throughput on a drive bag: the whole core (filter, backward pass,
+    /// georeferencing, tiles) and georeferencing alone, points per second.
+    Ingest(crate::bench_ingest::IngestBenchArgs),
     /// The subscriber half of `tjy bench play` (started by it).
     #[command(hide = true)]
     PlaySub(PlaySubArgs),
@@ -98,6 +101,7 @@ pub fn run(c: BenchCommand) -> Result<()> {
         }
         BenchCommand::Cdr(a) => cdr(a),
         BenchCommand::Bag(a) => bag_bench(a),
+        BenchCommand::Ingest(a) => crate::bench_ingest::run(a),
         BenchCommand::Play(a) => play_bench(a),
         BenchCommand::PlaySub(a) => play_sub(a),
     }

@@ -3,6 +3,7 @@
 #[macro_use]
 mod bag;
 mod bench;
+mod bench_ingest;
 mod ingest;
 mod launch;
 mod topic;

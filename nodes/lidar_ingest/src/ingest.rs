@@ -308,6 +308,7 @@ pub struct Ingest {
     processed_ns: [i64; 3],
     /// Newest stamp received per filter stream (IMU, GNSS, odometry).
     last_in_ns: [i64; 3],
+    first_in_ns: i64,
     /// Before the filter starts: messages from the first fix on, in order.
     pre: Vec<(i64, FilterMsg)>,
     ins: Option<Ins>,
@@ -339,6 +340,7 @@ impl Ingest {
             newest_ns: i64::MIN,
             processed_ns: [i64::MIN; 3],
             last_in_ns: [i64::MIN; 3],
+            first_in_ns: i64::MAX,
             pre: Vec::new(),
             ins: None,
             last_fix_ns: i64::MIN,
@@ -406,6 +408,9 @@ impl Ingest {
 
     fn enqueue(&mut self, stamp: i64, m: FilterMsg, what: &str) {
         let k = m.kind();
+        // The stream is alive even when this message is late or a duplicate.
+        self.last_in_ns[k as usize] = self.last_in_ns[k as usize].max(stamp);
+        self.first_in_ns = self.first_in_ns.min(stamp);
         let processed = self.processed_ns.iter().copied().max().unwrap_or(i64::MIN);
         if stamp <= self.processed_ns[k as usize] || stamp < processed {
             let why = if stamp == self.processed_ns[k as usize] { Drop::Duplicate } else { Drop::Late };
@@ -418,7 +423,6 @@ impl Ingest {
         }
         self.seq += 1;
         self.queue.insert((stamp, k, self.seq), m);
-        self.last_in_ns[k as usize] = self.last_in_ns[k as usize].max(stamp);
         self.see(stamp);
     }
 
@@ -515,6 +519,11 @@ impl Ingest {
             return i64::MIN;
         }
         let stale = (self.cfg.reorder_s * 1e9) as i64;
+        // A stream not heard from yet holds the others for `reorder_s` from the first
+        // input (it may just be slower to start), then is ignored until it speaks.
+        if self.last_in_ns.contains(&i64::MIN) && newest - self.first_in_ns < stale {
+            return i64::MIN;
+        }
         self.last_in_ns.iter().copied().filter(|t| *t != i64::MIN && *t >= newest - stale).min().unwrap_or(newest)
     }
 
@@ -704,6 +713,7 @@ impl Ingest {
             }
         }
         self.ins = Some(ins);
+        self.tile_start_ns = Some(t0);
         for (t, m) in pre {
             self.filter(t, m);
         }
