@@ -29,6 +29,8 @@ kill -TERM "$launch_pid" 2>/dev/null || true
 wait "$launch_pid" || true
 echo "== the georeferenced tiles lidar_ingest published (recorded)"
 "$tjy" bag info out/demo_lidar
+echo "== the same drive georeferenced offline (the same core) into a LAS file"
+"$tjy" ingest --drive bags/demo_drive --map-origin 31.2865,121.215,4.0 --out out/demo_lidar.las
 
 for transport in iceoryx2 dds; do
   echo "== 5 clouds of 100k points over $transport"

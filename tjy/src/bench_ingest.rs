@@ -5,12 +5,8 @@ use anyhow::{anyhow, Result};
 use clap::Args;
 use std::path::PathBuf;
 use std::time::Instant;
-use tjy_graph::bag::BagReader;
-use tjy_lidar_ingest::ingest::{georeference, PendingScan};
-use tjy_lidar_ingest::ins::{Pose, PoseTrack, Uq, V3};
-use tjy_lidar_ingest::offline::{self, DriveInput, Topics};
-use tjy_lidar_ingest::{Ingest, IngestConfig, IngestStats};
-use tjy_msgs::{Odometry, RosMessage};
+use tjy_lidar_ingest::offline::{self, Topics};
+use tjy_lidar_ingest::IngestConfig;
 
 #[derive(Args, Debug)]
 pub struct IngestBenchArgs {
@@ -45,42 +41,15 @@ pub fn run(a: IngestBenchArgs) -> Result<()> {
         e2e.push(t.elapsed().as_secs_f64());
         points = n;
     }
-    // Georeferencing alone: every scan with the recorded true trajectory as the track.
-    let reader = BagReader::open(&a.bag)?;
-    let poses: Vec<Pose> = reader
-        .messages()
-        .filter(|m| &*m.topic == "/ips2/truth/odom")
-        .filter_map(|m| Odometry::from_cdr(&m.data).ok())
-        .map(|o| {
-            let (p, q) = (&o.pose.pose.position, &o.pose.pose.orientation);
-            Pose {
-                t_ns: o.header.stamp.as_nanos(),
-                p: V3::new(p.x, p.y, p.z),
-                q: Uq::new_normalize(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z)),
-            }
-        })
-        .collect();
-    if poses.len() < 2 {
-        return Err(anyhow!("{}: no /ips2/truth/odom track to georeference with", a.bag.display()));
-    }
-    let track = PoseTrack { poses };
+    // Georeferencing alone (with scan preparation): every scan with the recorded true
+    // trajectory as the track.
+    let track = offline::read_pose_track(&a.bag, "/ips2/truth/odom").map_err(|e| anyhow!(e))?;
     let cfg = IngestConfig::default();
-    let mut core = Ingest::new(cfg.clone()).map_err(|e| anyhow!(e))?;
-    let mut stats = IngestStats::default();
-    let mut scans = Vec::new();
-    for m in &inputs {
-        match m {
-            DriveInput::Tf(t) => core.push_tf(t),
-            DriveInput::Scan(k, s) => scans.push(PendingScan::new(*k, s, &cfg, &mut stats)),
-            _ => {}
-        }
-    }
-    let mounts = scans.iter().map(|s| (s.frame.clone(), core.mount(&s.frame))).collect();
     let mut geo = Vec::new();
     let mut geo_points = 0;
     for _ in 0..repeat {
         let t = Instant::now();
-        let (p, _) = georeference(&scans, &mounts, &track, cfg.body_box);
+        let p = offline::georeference_with_track(&inputs, &cfg, &track).map_err(|e| anyhow!(e))?;
         geo.push(t.elapsed().as_secs_f64());
         geo_points = p.len();
     }

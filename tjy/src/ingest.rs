@@ -22,9 +22,16 @@ use tjy_msgs::{Header, PointCloud2, RosMessage};
 #[derive(Args, Debug)]
 pub struct IngestArgs {
     /// Input files (.las .laz .pcd .ply .bin .npy; the format is read from the magic bytes,
-    /// else the extension).
+    /// else the extension), or with --drive, drive bags.
     #[arg(required = true)]
     pub inputs: Vec<PathBuf>,
+    /// The inputs are drive recordings (IP-S2 scans, GNSS, IMU, odometry, /tf_static):
+    /// georeference them through lidar_ingest's core, as the node would live.
+    #[arg(long)]
+    pub drive: bool,
+    /// With --drive: the map frame's WGS-84 origin `LAT,LON,ALT` (default: the first fix).
+    #[arg(long, value_parser = parse_origin, requires = "drive")]
+    pub map_origin: Option<tjy_lidar_ingest::geo::MapOrigin>,
     /// Output file: .ply, .pcd, .las or .laz.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -70,11 +77,55 @@ pub struct IngestArgs {
     pub json: bool,
 }
 
+fn parse_origin(s: &str) -> Result<tjy_lidar_ingest::geo::MapOrigin, String> {
+    let v: Vec<f64> =
+        s.split(',').map(|x| x.trim().parse::<f64>().map_err(|e| format!("'{x}': {e}"))).collect::<Result<_, _>>()?;
+    match v[..] {
+        [lat, lon, alt] if lat.abs() <= 90.0 && lon.abs() <= 180.0 && alt.is_finite() => {
+            Ok(tjy_lidar_ingest::geo::MapOrigin { latitude_deg: lat, longitude_deg: lon, altitude_m: alt })
+        }
+        _ => Err(format!("'{s}': expected LAT,LON,ALT (degrees, degrees, metres)")),
+    }
+}
+
+/// A drive bag georeferenced into one cloud: x y z (map), intensity, and extras `t`
+/// (seconds since the epoch), `scanner`, `ring`.
+fn read_drive(
+    p: &std::path::Path,
+    origin: Option<tjy_lidar_ingest::geo::MapOrigin>,
+) -> Result<(Cloud, serde_json::Value)> {
+    use tjy_cloud::cloud::{Extra, Scalar};
+    let cfg = tjy_lidar_ingest::IngestConfig { map_origin: origin, ..Default::default() };
+    let (tiles, stats) = tjy_lidar_ingest::offline::ingest_bag(p, cfg, &tjy_lidar_ingest::offline::Topics::default())
+        .map_err(anyhow::Error::msg)?;
+    let pts: Vec<&tjy_lidar_ingest::GeoPoint> = tiles.iter().flat_map(|t| &t.points).collect();
+    if pts.is_empty() {
+        bail!("{}: no point could be georeferenced ({})", p.display(), serde_json::to_string(&stats.dropped)?);
+    }
+    let mut c = Cloud::from_xyz(pts.iter().map(|g| g.xyz).collect());
+    c.intensity = Some(pts.iter().map(|g| g.intensity).collect());
+    let extra = |name: &str, datatype, values| Extra { name: name.into(), datatype, values };
+    c.extra = vec![
+        extra("t", Scalar::F64, pts.iter().map(|g| g.t_ns as f64 * 1e-9).collect()),
+        extra("scanner", Scalar::U8, pts.iter().map(|g| f64::from(g.scanner)).collect()),
+        extra("ring", Scalar::U16, pts.iter().map(|g| f64::from(g.ray)).collect()),
+    ];
+    Ok((c, serde_json::to_value(&stats)?))
+}
+
 pub fn run(a: IngestArgs) -> Result<()> {
     let opts = ReadOptions { bin_columns: a.bin_columns, sidecar_labels: !a.no_sidecar_labels };
     let mut clouds = Vec::with_capacity(a.inputs.len());
     let mut per_input = Vec::new();
     for p in &a.inputs {
+        if a.drive {
+            let (c, stats) = read_drive(p, a.map_origin)?;
+            per_input.push(
+                json!({"path": p.display().to_string(), "points": c.len(), "fields": fields(&c), "ingest": stats}),
+            );
+            clouds.push(c);
+            continue;
+        }
         let c = tjy_cloud::read_with(p, &opts)?;
         per_input.push(json!({"path": p.display().to_string(), "points": c.len(), "fields": fields(&c)}));
         clouds.push(c);

@@ -151,3 +151,37 @@ fn bad_input_is_a_named_error_and_a_failing_exit() {
     assert!(err.contains("bad.pcd: line 8"), "{err}");
     assert!(!tmp("never.ply").exists());
 }
+
+/// `tjy ingest --drive`: a drive bag georeferenced through lidar_ingest's core into a
+/// LAS file that reads back with the same count and the per-point time, scanner and ring.
+#[test]
+fn drive_bag_georeferenced_into_las() {
+    let bag = Path::new(env!("CARGO_MANIFEST_DIR")).join("../bags/demo_drive");
+    let las = tmp("drive.las");
+    let v = ingest_json(&[
+        "--drive".as_ref(),
+        bag.as_os_str(),
+        "--map-origin".as_ref(),
+        "31.2865,121.215,4.0".as_ref(),
+        "--out".as_ref(),
+        las.as_os_str(),
+    ]);
+    let n = v["points"].as_u64().expect("points");
+    assert!(n > 360_000, "{v}");
+    let back = ingest_json(&[las.as_os_str()]);
+    assert_eq!(back["points"].as_u64(), Some(n), "{back}");
+    let fields = back["fields"].to_string();
+    for f in ["intensity", "t", "scanner", "ring"] {
+        assert!(fields.contains(f), "{f} missing from {fields}");
+    }
+    // A bad origin is a named error, not a run.
+    let out = tjy()
+        .args(["ingest", "--drive"])
+        .arg(&bag)
+        .args(["--map-origin", "91,0,0", "--out"])
+        .arg(tmp("never.ply"))
+        .output()
+        .expect("tjy");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("LAT,LON,ALT"), "{}", String::from_utf8_lossy(&out.stderr));
+}

@@ -125,3 +125,54 @@ pub fn ingest_bag(bag: &Path, cfg: IngestConfig, topics: &Topics) -> Result<(Vec
     }
     Ok((tiles, stats))
 }
+
+/// The poses of an `Odometry` topic of `bag` (e.g. the test world's `/ips2/truth/odom`)
+/// as a track, for georeferencing with a known trajectory.
+///
+/// # Errors
+/// The bag cannot be opened, or the topic holds fewer than two poses.
+pub fn read_pose_track(bag: &Path, topic: &str) -> Result<crate::ins::PoseTrack, String> {
+    use crate::ins::{Pose, Uq, V3};
+    let reader = BagReader::open(bag).map_err(|e| format!("{}: {e}", bag.display()))?;
+    let poses: Vec<Pose> = reader
+        .messages()
+        .filter(|m| &*m.topic == topic)
+        .filter_map(|m| Odometry::from_cdr(&m.data).ok())
+        .map(|o| {
+            let (p, q) = (&o.pose.pose.position, &o.pose.pose.orientation);
+            Pose {
+                t_ns: o.header.stamp.as_nanos(),
+                p: V3::new(p.x, p.y, p.z),
+                q: Uq::new_normalize(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z)),
+            }
+        })
+        .collect();
+    if poses.len() < 2 {
+        return Err(format!("{}: {topic} holds {} poses, a track needs two", bag.display(), poses.len()));
+    }
+    Ok(crate::ins::PoseTrack { poses })
+}
+
+/// Every scan of `inputs` georeferenced with a given track (no estimation): the
+/// reference the estimated trajectory is compared against, and the georeferencing bench.
+///
+/// # Errors
+/// An out-of-range parameter.
+pub fn georeference_with_track(
+    inputs: &[DriveInput],
+    cfg: &IngestConfig,
+    track: &crate::ins::PoseTrack,
+) -> Result<Vec<crate::GeoPoint>, String> {
+    let mut core = Ingest::new(cfg.clone())?;
+    let mut stats = IngestStats::default();
+    let mut scans = Vec::new();
+    for m in inputs {
+        match m {
+            DriveInput::Tf(t) => core.push_tf(t),
+            DriveInput::Scan(k, s) => scans.push(crate::ingest::PendingScan::new(*k, s, cfg, &mut stats)),
+            _ => {}
+        }
+    }
+    let mounts = scans.iter().map(|s| (s.frame.clone(), core.mount(&s.frame))).collect();
+    Ok(crate::ingest::georeference(&scans, &mounts, track, cfg.body_box).0)
+}

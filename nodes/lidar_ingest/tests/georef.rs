@@ -6,13 +6,9 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use tjy_drive_sim::common::read_ply;
 use tjy_drive_sim::WorldConfig;
-use tjy_graph::bag::BagReader;
 use tjy_lidar_ingest::geo::MapOrigin;
-use tjy_lidar_ingest::ingest::{georeference, PendingScan};
-use tjy_lidar_ingest::ins::{Pose, PoseTrack, Uq, V3};
 use tjy_lidar_ingest::offline::{self, DriveInput, Topics};
-use tjy_lidar_ingest::{GeoPoint, Ingest, IngestConfig, IngestStats};
-use tjy_msgs::{Odometry, RosMessage};
+use tjy_lidar_ingest::{GeoPoint, IngestConfig};
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
@@ -78,33 +74,8 @@ fn world(truth_dir: &Path) -> WorldConfig {
 /// The same scans georeferenced with the true trajectory (`/ips2/truth/odom`, 50 Hz):
 /// what is left is the scanner's own noise.
 fn with_true_trajectory(bag: &Path, inputs: &[DriveInput], cfg: &IngestConfig) -> Vec<GeoPoint> {
-    let reader = BagReader::open(bag).expect("bag");
-    let poses: Vec<Pose> = reader
-        .messages()
-        .filter(|m| &*m.topic == "/ips2/truth/odom")
-        .map(|m| {
-            let o = Odometry::from_cdr(&m.data).expect("truth odom");
-            let (p, q) = (&o.pose.pose.position, &o.pose.pose.orientation);
-            Pose {
-                t_ns: o.header.stamp.as_nanos(),
-                p: V3::new(p.x, p.y, p.z),
-                q: Uq::new_normalize(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z)),
-            }
-        })
-        .collect();
-    let track = PoseTrack { poses };
-    let mut core = Ingest::new(cfg.clone()).expect("config");
-    let mut stats = IngestStats::default();
-    let mut scans = Vec::new();
-    for m in inputs {
-        match m {
-            DriveInput::Tf(t) => core.push_tf(t),
-            DriveInput::Scan(k, s) => scans.push(PendingScan::new(*k, s, cfg, &mut stats)),
-            _ => {}
-        }
-    }
-    let mounts = scans.iter().map(|s| (s.frame.clone(), core.mount(&s.frame))).collect();
-    georeference(&scans, &mounts, &track, cfg.body_box).0
+    let track = offline::read_pose_track(bag, "/ips2/truth/odom").expect("truth track");
+    offline::georeference_with_track(inputs, cfg, &track).expect("georeference")
 }
 
 #[test]
