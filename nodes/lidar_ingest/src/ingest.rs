@@ -249,6 +249,33 @@ fn finite3(v: &V3) -> bool {
     v.iter().all(|x| x.is_finite())
 }
 
+thread_local! {
+    /// Unit ray directions per scan geometry: a scanner's profiles all share one.
+    static DIRECTIONS: std::cell::RefCell<HashMap<(u32, u32, usize), std::rc::Rc<Vec<[f64; 2]>>>> =
+        std::cell::RefCell::new(HashMap::new());
+}
+
+fn ray_directions(angle_min: f32, increment: f32, n: usize) -> std::rc::Rc<Vec<[f64; 2]>> {
+    DIRECTIONS.with(|c| {
+        let mut c = c.borrow_mut();
+        if c.len() > 64 {
+            c.clear(); // geometries that change every scan: do not grow without bound
+        }
+        c.entry((angle_min.to_bits(), increment.to_bits(), n))
+            .or_insert_with(|| {
+                std::rc::Rc::new(
+                    (0..n)
+                        .map(|i| {
+                            let a = f64::from(angle_min) + i as f64 * f64::from(increment);
+                            [a.cos(), a.sin()]
+                        })
+                        .collect(),
+                )
+            })
+            .clone()
+    })
+}
+
 impl PendingScan {
     /// The valid rays of `m` (finite, inside the range limits, strong enough); what was
     /// filtered out is counted in `stats`.
@@ -263,6 +290,7 @@ impl PendingScan {
         let dt = f64::from(m.time_increment) * 1e9;
         let mut rays = Vec::with_capacity(m.ranges.len());
         let n = m.ranges.len().min(usize::from(u16::MAX));
+        let dirs = ray_directions(m.angle_min, m.angle_increment, n);
         for i in 0..n {
             let r = f64::from(m.ranges[i]);
             if !r.is_finite() {
@@ -278,8 +306,7 @@ impl PendingScan {
                 stats.filtered_intensity += 1;
                 continue;
             }
-            let a = f64::from(m.angle_min) + i as f64 * f64::from(m.angle_increment);
-            rays.push((i as u16, (i as f64 * dt).round() as i64, [a.cos(), a.sin()], r, inten));
+            rays.push((i as u16, (i as f64 * dt).round() as i64, dirs[i], r, inten));
         }
         let end_ns = stamp + (n.saturating_sub(1) as f64 * dt).round() as i64;
         Self { stamp_ns: stamp, scanner, frame: m.header.frame_id.clone(), rays, end_ns }
