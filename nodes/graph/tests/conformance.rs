@@ -89,38 +89,32 @@ fn expect_in_order(got: &[(i32, bool)], want: impl IntoIterator<Item = i32>) {
     assert!(got.iter().all(|g| g.1), "every payload byte-identical");
 }
 
-fn order_and_no_loss(backend: Backend) {
-    let (ctx, topic) = context(backend, "order");
+/// Publish `n` clouds as fast as possible to one reliable subscriber that stalls for
+/// `stall` after the first: every one arrives, in order, byte for byte.
+fn burst(backend: Backend, tag: &str, n: u32, stall: Duration) {
+    let (ctx, topic) = context(backend, tag);
     let (tx, rx) = std::sync::mpsc::channel();
-    let h = receive(&ctx, "sub", &topic, Qos::reliable(10), 200, tx);
+    let h = receive_stalling(&ctx, "sub", &topic, Qos::reliable(10), n as usize, tx, stall);
     rx.recv().ok();
     let node = ctx.node("pub").build().expect("node");
     let p = node.publisher::<PointCloud2>(&topic, Qos::reliable(10)).expect("publisher");
     assert!(p.wait_for_subscribers(1, WAIT), "subscriber matched");
-    for i in 0..200 {
+    for i in 0..n {
         p.publish(cloud(i, 1000)).expect("publish");
     }
     let got = h.join().expect("subscriber thread");
-    expect_in_order(&got, 0..200);
+    expect_in_order(&got, 0..n as i32);
     cleanup(&ctx);
+}
+
+fn order_and_no_loss(backend: Backend) {
+    burst(backend, "order", 200, Duration::ZERO);
 }
 
 /// Reliable delivery survives a subscriber that stops taking messages while a burst of
 /// 300 arrives (the publisher outruns it by far more than `depth`).
 fn slow_subscriber_loses_nothing(backend: Backend) {
-    let (ctx, topic) = context(backend, "slow");
-    let (tx, rx) = std::sync::mpsc::channel();
-    let h = receive_stalling(&ctx, "sub", &topic, Qos::reliable(10), 300, tx, Duration::from_millis(1500));
-    rx.recv().ok();
-    let node = ctx.node("pub").build().expect("node");
-    let p = node.publisher::<PointCloud2>(&topic, Qos::reliable(10)).expect("publisher");
-    assert!(p.wait_for_subscribers(1, WAIT), "subscriber matched");
-    for i in 0..300 {
-        p.publish(cloud(i, 1000)).expect("publish");
-    }
-    let got = h.join().expect("subscriber thread");
-    expect_in_order(&got, 0..300);
-    cleanup(&ctx);
+    burst(backend, "slow", 300, Duration::from_millis(1500));
 }
 
 fn large_payloads(backend: Backend) {
