@@ -335,11 +335,6 @@ impl Ins {
         }
     }
 
-    /// Oldest time the window still covers.
-    pub fn window_start_ns(&self) -> i64 {
-        self.history.front().map_or(self.x.t_ns, |s| s.x.t_ns)
-    }
-
     /// Forget steps before `t_ns` (they are no longer needed by anything pending).
     pub fn trim_before(&mut self, t_ns: i64) {
         while self.history.len() > 1 && self.history[1].x.t_ns <= t_ns {

@@ -1,36 +1,14 @@
-//! Finding the shared real data and the peer Python, the way the rest of the workspace's
-//! tests do (`tjy_graph::testing`), without depending on the middleware crate.
+//! Test helpers: the shared real data and the peer Python come from `tjy_graph::testing`
+//! (a dev-dependency only: the library does not depend on the middleware).
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
 
-pub fn workspace_root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
+pub use tjy_graph::testing::data_dir;
 
-/// `$TJY_DATA`, else the first `shared/data` above the workspace.
-pub fn data_dir() -> PathBuf {
-    if let Ok(p) = std::env::var("TJY_DATA") {
-        return PathBuf::from(p);
-    }
-    let root = workspace_root();
-    for up in root.ancestors() {
-        let d = up.join("shared/data");
-        if d.join("README.md").exists() {
-            return d;
-        }
-    }
-    panic!("no shared/data above {}: set TJY_DATA to the data folder", root.display());
-}
-
-/// `$TJY_PYTHON`, else the workspace's `.venv` (installed by scripts/setup_peers.sh).
+/// The workspace's peer Python (`$TJY_PYTHON`, else `.venv`).
 pub fn python() -> PathBuf {
-    if let Ok(p) = std::env::var("TJY_PYTHON") {
-        return PathBuf::from(p);
-    }
-    let p = workspace_root().join(".venv/bin/python");
-    assert!(p.exists(), "no peer venv at {}: run ./scripts/test.sh (or scripts/setup_peers.sh)", p.display());
-    p
+    tjy_graph::testing::peer_python()
 }
 
 /// Every file under `dir` (recursively) whose extension is one of `exts`, sorted.
