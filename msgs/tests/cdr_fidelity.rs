@@ -14,7 +14,8 @@ use tjy_msgs::registry;
 use tjy_msgs::RosMessage;
 
 fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+    // At run time: a target dir shared between clones may hold this binary from another.
+    PathBuf::from(std::env::var_os("CARGO_MANIFEST_DIR").expect("run under cargo test")).join("..")
 }
 
 fn python() -> PathBuf {

@@ -266,6 +266,15 @@ def cmd_sub(args: argparse.Namespace) -> int:
     deadline = time.monotonic() + args.timeout
     received = 0
     log(f'subscribed to {args.topic} ({cls.__idl_typename__}), waiting for {args.count}')
+    # Tell the publisher once this reader knows its writer: a volatile reliable reader
+    # ignores whatever was written before it matched the writer.
+    while reader.get_subscription_matched_status().current_count < 1:
+        if time.monotonic() >= deadline:
+            emit({'error': 'no writer matched', 'timeout_s': args.timeout})
+            return 2
+        time.sleep(0.02)
+    emit({'event': 'writer_matched'})
+    log('writer matched')
     while received < args.count:
         remaining = deadline - time.monotonic()
         if remaining <= 0:

@@ -156,7 +156,7 @@ fn bad_input_is_a_named_error_and_a_failing_exit() {
 /// LAS file that reads back with the same count and the per-point time, scanner and ring.
 #[test]
 fn drive_bag_georeferenced_into_las() {
-    let bag = Path::new(env!("CARGO_MANIFEST_DIR")).join("../bags/demo_drive");
+    let bag = tjy_graph::testing::workspace_root().join("bags/demo_drive");
     let las = tmp("drive.las");
     let v = ingest_json(&[
         "--drive".as_ref(),

@@ -227,7 +227,7 @@ fn invalid_launch_files_name_file_line_and_key() {
 
 #[test]
 fn shipped_launch_files_are_valid_and_schemas_current() {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    let root = tjy_graph::testing::workspace_root();
     let out = tjy()
         .current_dir(&root)
         .args(["schema", "--check", "--out", "launch_configs/schema"])

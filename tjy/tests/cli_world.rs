@@ -69,7 +69,7 @@ fn files(dir: &std::path::Path, base: &std::path::Path, out: &mut Vec<std::path:
 /// The shipped demo recordings are what `scripts/make_demo_bags.sh` makes, bit for bit.
 #[test]
 fn shipped_demo_bags_regenerate_bit_for_bit() {
-    let root = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    let root = tjy_graph::testing::workspace_root();
     let out = std::env::temp_dir().join(format!("tjy_world_demo_{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
     let st =

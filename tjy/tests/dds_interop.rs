@@ -88,14 +88,19 @@ fn context(chunk_bytes: usize) -> GraphContext {
 }
 
 /// Publish `msgs` to a Cyclone subscriber; return what it printed.
+///
+/// Publishing starts only once both sides have matched: our writer counts the Cyclone
+/// reader, and the peer prints `{"event": "writer_matched"}` once its reader knows our
+/// writer (a volatile reliable reader drops what was written before that).
 fn to_cyclone<T: tjy_msgs::RosMessage>(
     ctx: &GraphContext,
     kind: &str,
     name: &str,
     msgs: Vec<T>,
 ) -> Vec<serde_json::Value> {
+    use std::io::BufRead;
     let t = topic(name);
-    let child = peer()
+    let mut child = peer()
         .args([
             "sub",
             "--type",
@@ -105,27 +110,45 @@ fn to_cyclone<T: tjy_msgs::RosMessage>(
             "--count",
             &msgs.len().to_string(),
             "--timeout",
-            "40",
+            "60",
         ])
         .stdout(Stdio::piped())
         .spawn()
         .expect("start cyclone subscriber");
+    let stdout = child.stdout.take().expect("peer stdout");
+    let (tx, rx) = std::sync::mpsc::channel::<String>();
+    let reader = std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stdout).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
     let node = ctx.node("interop_pub").build().expect("node");
     let p = node.publisher::<T>(&t, Qos::reliable(16)).expect("publisher");
+    let deadline = std::time::Instant::now() + Duration::from_secs(50);
+    let mut printed = Vec::new();
+    loop {
+        let left = deadline.saturating_duration_since(std::time::Instant::now());
+        assert!(!left.is_zero(), "the Cyclone reader never matched our writer");
+        let line = rx.recv_timeout(left).expect("cyclone subscriber ended before matching");
+        if line.contains("writer_matched") {
+            break;
+        }
+        printed.push(line);
+    }
     // Cyclone matches the topic only, not our chunk side-topic, so wait on the topic.
-    let deadline = std::time::Instant::now() + Duration::from_secs(30);
     while p.subscriber_count() < 1 {
-        assert!(std::time::Instant::now() < deadline, "Cyclone reader never matched");
+        assert!(std::time::Instant::now() < deadline, "our writer never matched the Cyclone reader");
         std::thread::sleep(Duration::from_millis(20));
     }
-    // The reader may match our writer a little after we matched it.
-    std::thread::sleep(Duration::from_millis(500));
     for m in msgs {
         p.publish(m).expect("publish");
     }
-    let out = child.wait_with_output().expect("cyclone subscriber");
-    assert!(out.status.success(), "cyclone subscriber failed: {}", String::from_utf8_lossy(&out.stdout));
-    lines(&out.stdout)
+    let status = child.wait().expect("cyclone subscriber");
+    reader.join().expect("stdout reader");
+    printed.extend(rx.try_iter());
+    let out = printed.join("\n");
+    assert!(status.success(), "cyclone subscriber failed: {out}");
+    lines(out.as_bytes())
 }
 
 #[test]

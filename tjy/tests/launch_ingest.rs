@@ -12,7 +12,7 @@ use tjy_lidar_ingest::IngestConfig;
 use tjy_msgs::{PointCloud2, RosMessage};
 
 fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+    tjy_graph::testing::workspace_root()
 }
 
 fn origin() -> MapOrigin {

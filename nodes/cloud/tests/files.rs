@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use tjy_cloud::{label, Cloud};
 
 fn summaries(files: &[PathBuf]) -> BTreeMap<PathBuf, Value> {
-    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/peers/summarise.py");
+    let script = tjy_graph::testing::manifest_dir().join("tests/peers/summarise.py");
     let out = std::process::Command::new(common::python()).arg(&script).args(files).output().expect("run python peer");
     assert!(out.status.success(), "peer failed: {}", String::from_utf8_lossy(&out.stderr));
     let text = String::from_utf8(out.stdout).expect("utf8");

@@ -3,9 +3,24 @@
 
 use std::path::PathBuf;
 
-/// The workspace root (where `.venv` and `scripts/` live).
+/// The workspace root (where `.venv` and `scripts/` live): the nearest folder above the
+/// package under test whose `Cargo.toml` has a `[workspace]` table.
+///
+/// Read from `CARGO_MANIFEST_DIR` at run time (cargo sets it for every test binary), not
+/// at compile time: two clones sharing one `CARGO_TARGET_DIR` reuse each other's
+/// compiled crates, and a path baked in by `env!` would point into the other clone.
 pub fn workspace_root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+    let start = manifest_dir();
+    start
+        .ancestors()
+        .find(|d| std::fs::read_to_string(d.join("Cargo.toml")).is_ok_and(|t| t.contains("[workspace]")))
+        .map_or_else(|| start.join("../.."), PathBuf::from)
+}
+
+/// The package under test's folder: `$CARGO_MANIFEST_DIR` at run time, else where this
+/// crate was compiled.
+pub fn manifest_dir() -> PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR").map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from)
 }
 
 /// The peers' Python: `$TJY_PYTHON`, else `.venv/bin/python`. Panics with the command

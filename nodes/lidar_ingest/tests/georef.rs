@@ -11,7 +11,7 @@ use tjy_lidar_ingest::offline::{self, DriveInput, Topics};
 use tjy_lidar_ingest::{GeoPoint, IngestConfig};
 
 fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+    tjy_graph::testing::workspace_root()
 }
 
 type Key = (u8, u32, u16);
