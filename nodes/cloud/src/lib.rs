@@ -4,7 +4,12 @@
 //!   named extras) and the project's class labels;
 //! - [`io`]: reading LAS/LAZ, PCD, PLY, KITTI/nuScenes `.bin`, SemanticKITTI `.label` and
 //!   `.npy`; writing PLY, PCD and LAS/LAZ; one [`IoError`] naming file and offset;
-//! - [`convert`]: [`Cloud`] ↔ `sensor_msgs/PointCloud2`.
+//! - [`convert`]: [`Cloud`] ↔ `sensor_msgs/PointCloud2`;
+//! - geometry: [`kdtree`] (exact KNN/radius search, [`KdTree`]), [`voxel`] (voxel-grid
+//!   downsampling), [`normals`] (PCA normals and curvature), [`fpfh`] (FPFH descriptors),
+//!   [`cluster`] (Euclidean clustering, region growing), [`filter`] (statistical outlier
+//!   removal), all failing with one [`GeomError`]. Per-point work runs on rayon and every
+//!   result is independent of the thread count.
 //!
 //! No middleware here: nodes and the `tjy` command are the adapters.
 
@@ -13,8 +18,13 @@
 
 pub mod cloud;
 pub mod convert;
+pub mod geom_error;
 pub mod io;
+pub mod kdtree;
+pub mod voxel;
 
 pub use cloud::{label, Cloud, CloudError, Extra, Organised, Scalar};
 pub use convert::{from_pointcloud2, to_pointcloud2, XyzType};
+pub use geom_error::GeomError;
 pub use io::{read, read_with, write, Encoding, Format, IoError, ReadOptions};
+pub use kdtree::{KdTree, KnnTable, Neighbour, RadiusTable};
