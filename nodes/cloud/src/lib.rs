@@ -18,9 +18,11 @@
 
 pub mod cloud;
 pub mod convert;
+pub mod fpfh;
 pub mod geom_error;
 pub mod io;
 pub mod kdtree;
+pub mod normals;
 pub mod voxel;
 
 pub use cloud::{label, Cloud, CloudError, Extra, Organised, Scalar};
