@@ -17,7 +17,9 @@
 #![cfg_attr(test, allow(clippy::unwrap_used))]
 
 pub mod cloud;
+pub mod cluster;
 pub mod convert;
+pub mod filter;
 pub mod fpfh;
 pub mod geom_error;
 pub mod io;
