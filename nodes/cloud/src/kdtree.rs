@@ -20,9 +20,10 @@
 //! - **Precision.** Coordinates are `f32`. [`KdTree::from_f64`] first subtracts the centre
 //!   of the cloud's bounding box (kept as [`KdTree::offset`]), so a tile at UTM-sized
 //!   coordinates keeps millimetres; distances are the same in either frame.
-//! - **Batches.** [`KdTree::knn_batch`] and [`KdTree::radius_batch`] run one query per
-//!   rayon task and store row `i` for query `i`, so their output does not depend on the
-//!   thread count either.
+//! - **Batches.** [`KdTree::knn_batch`] and [`KdTree::radius_batch`] (and the per-point
+//!   loops of the other geometry modules) run queries as rayon tasks scheduled in Morton
+//!   order of the query positions, for cache locality, and store row `i` for query `i`: the
+//!   schedule, like the thread count, cannot change the output.
 
 use std::fmt;
 use std::num::NonZeroUsize;
