@@ -32,6 +32,11 @@ pub struct IngestArgs {
     /// With --drive: the map frame's WGS-84 origin `LAT,LON,ALT` (default: the first fix).
     #[arg(long, value_parser = parse_origin, requires = "drive")]
     pub map_origin: Option<tjy_lidar_ingest::geo::MapOrigin>,
+    /// With --drive: a test-world truth folder (`tjy world generate`'s `truth/`): label
+    /// every point with the class and instance of the surface its ray truly hit, matched
+    /// by (scanner, scan, ray). Makes labelled laser clouds for training the segmenter.
+    #[arg(long, requires = "drive")]
+    pub truth: Option<PathBuf>,
     /// Output file: .ply, .pcd, .las or .laz.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -93,6 +98,7 @@ fn parse_origin(s: &str) -> Result<tjy_lidar_ingest::geo::MapOrigin, String> {
 fn read_drive(
     p: &std::path::Path,
     origin: Option<tjy_lidar_ingest::geo::MapOrigin>,
+    truth: Option<&std::path::Path>,
 ) -> Result<(Cloud, serde_json::Value)> {
     use tjy_cloud::cloud::{Extra, Scalar};
     let cfg = tjy_lidar_ingest::IngestConfig { map_origin: origin, ..Default::default() };
@@ -110,7 +116,47 @@ fn read_drive(
         extra("scanner", Scalar::U8, pts.iter().map(|g| f64::from(g.scanner)).collect()),
         extra("ring", Scalar::U16, pts.iter().map(|g| f64::from(g.ray)).collect()),
     ];
-    Ok((c, serde_json::to_value(&stats)?))
+    let mut stats = serde_json::to_value(&stats)?;
+    if let Some(dir) = truth {
+        let (label, instance, unmatched) = truth_labels(dir, &pts)?;
+        c.label = Some(label);
+        c.extra.push(extra("instance", Scalar::U32, instance));
+        stats["truth_unmatched"] = json!(unmatched);
+    }
+    Ok((c, stats))
+}
+
+/// Class and instance of each point's true hit from a test-world truth folder; points
+/// without a truth ray (none, in a drive of the same world) get label 255.
+fn truth_labels(dir: &std::path::Path, pts: &[&tjy_lidar_ingest::GeoPoint]) -> Result<(Vec<u8>, Vec<f64>, usize)> {
+    let world_path = dir.join("world.json");
+    let text = std::fs::read_to_string(&world_path).with_context(|| format!("{}", world_path.display()))?;
+    let world: tjy_drive_sim::WorldConfig = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not a test-world description", world_path.display()))?;
+    let rays = tjy_drive_sim::common::read_ply(&dir.join("drive_rays.ply"))?;
+    let col =
+        |n: &str| rays.get(n).with_context(|| format!("{}: no '{n}' column", dir.join("drive_rays.ply").display()));
+    let (sc, scan, ray, label, inst) = (col("scanner")?, col("scan")?, col("ray")?, col("label")?, col("instance")?);
+    let truth: std::collections::HashMap<(u8, u32, u16), (u8, u32)> = (0..rays.len())
+        .map(|i| ((sc[i] as u8, scan[i] as u32, ray[i] as u16), (label[i] as u8, inst[i] as u32)))
+        .collect();
+    let rates: Vec<f64> = world.drive.scanners.iter().map(|s| s.rate_hz).collect();
+    let mut unmatched = 0;
+    let (labels, instances) = pts
+        .iter()
+        .map(|g| {
+            let rate = rates.get(usize::from(g.scanner)).copied().unwrap_or(f64::NAN);
+            let scan = ((g.scan_ns - world.drive.start_time_ns) as f64 * 1e-9 * rate).round() as u32;
+            match truth.get(&(g.scanner, scan, g.ray)) {
+                Some(&(l, i)) => (l, f64::from(i)),
+                None => {
+                    unmatched += 1;
+                    (255, 0.0)
+                }
+            }
+        })
+        .unzip();
+    Ok((labels, instances, unmatched))
 }
 
 pub fn run(a: IngestArgs) -> Result<()> {
@@ -119,7 +165,7 @@ pub fn run(a: IngestArgs) -> Result<()> {
     let mut per_input = Vec::new();
     for p in &a.inputs {
         if a.drive {
-            let (c, stats) = read_drive(p, a.map_origin)?;
+            let (c, stats) = read_drive(p, a.map_origin, a.truth.as_deref())?;
             per_input.push(
                 json!({"path": p.display().to_string(), "points": c.len(), "fields": fields(&c), "ingest": stats}),
             );

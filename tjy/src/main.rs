@@ -6,6 +6,7 @@ mod bench;
 mod bench_ingest;
 mod ingest;
 mod launch;
+mod segment;
 mod topic;
 mod world;
 
@@ -43,6 +44,9 @@ enum Command {
     World(world::WorldCommand),
     /// Point-cloud files (LAS/LAZ, PCD, PLY, KITTI .bin, .npy) into one cloud: a file, a bag, a topic.
     Ingest(ingest::IngestArgs),
+    /// TJYRoad-Net segmentation: train, fine-tune, evaluate, infer.
+    #[command(subcommand)]
+    Segment(segment::SegmentCommand),
 }
 
 /// A progress bar on stderr, hidden when stderr is not a terminal (CI, pipes).
@@ -83,6 +87,7 @@ fn main() {
         Command::Schema(a) => launch::run_schema(a),
         Command::World(c) => world::run(c),
         Command::Ingest(a) => ingest::run(a),
+        Command::Segment(c) => segment::run(c),
     };
     if let Err(e) = result {
         eprintln!("tjy: error: {e:#}");

@@ -1,0 +1,131 @@
+//! The `tjy_segmenter` node: each labelled-cloud pipeline (by default `/lidar/cloud` →
+//! `/lidar/cloud_labeled` with the laser model and `/uav/cloud` → `/uav/cloud_labeled`
+//! with the image model) takes every tile as it comes, estimates normals, infers with
+//! overlapping crops and publishes the tile with every input field plus `label` (uint8)
+//! and `confidence` (float32), same header.
+//!
+//! A message that decodes but is not a usable cloud (no x/y/z, inconsistent fields) is
+//! counted, logged (first 5, then every 100th) and skipped; the node keeps running.
+
+use crate::data::Prepared;
+use crate::infer::{infer, InferOptions};
+use crate::io::{load_model, resolve_model};
+use burn::tensor::Device;
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+use std::time::{Duration, Instant};
+use tjy_cloud::cloud::Scalar;
+use tjy_cloud::{from_pointcloud2, to_pointcloud2, XyzType};
+use tjy_graph::launch::{NodeKind, RunError, Stop};
+use tjy_graph::{Node, Qos};
+use tjy_msgs::PointCloud2;
+
+/// One input → output topic pair and its model.
+#[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Stream {
+    pub input: String,
+    pub output: String,
+    /// `laser`, `image`, `kitti` (shipped models) or a model path.
+    pub model: String,
+}
+
+fn streams() -> Vec<Stream> {
+    vec![
+        Stream { input: "/lidar/cloud".into(), output: "/lidar/cloud_labeled".into(), model: "laser".into() },
+        Stream { input: "/uav/cloud".into(), output: "/uav/cloud_labeled".into(), model: "image".into() },
+    ]
+}
+fn points() -> usize {
+    4096
+}
+fn batch() -> usize {
+    4
+}
+fn votes() -> u32 {
+    1
+}
+
+/// Params of the `tjy_segmenter` node.
+#[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SegmenterParams {
+    #[serde(default = "streams")]
+    pub streams: Vec<Stream>,
+    /// Points per inference crop.
+    #[serde(default = "points")]
+    pub points: usize,
+    /// Crops per forward pass.
+    #[serde(default = "batch")]
+    pub batch: usize,
+    /// Predictions each point gets at least.
+    #[serde(default = "votes")]
+    pub votes: u32,
+}
+
+fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
+    let p: SegmenterParams = node.config()?;
+    let name = node.fully_qualified_name();
+    if p.streams.is_empty() {
+        return Err(format!("{name}: streams is empty").into());
+    }
+    if p.points < 256 || p.batch == 0 || p.votes == 0 {
+        return Err(format!("{name}: points ≥ 256, batch ≥ 1 and votes ≥ 1 expected").into());
+    }
+    let device = Device::flex();
+    let mut pipes = Vec::new();
+    for s in &p.streams {
+        let path = resolve_model(&s.model);
+        let (model, cfg) = load_model(&path, &device).map_err(|e| format!("{name}: stream {}: {e}", s.input))?;
+        let sub = node.subscriber::<PointCloud2>(&s.input, Qos::reliable(16))?;
+        let publ = node.publisher::<PointCloud2>(&s.output, Qos::reliable(16))?;
+        pipes.push((s.clone(), model, cfg, sub, publ, 0u64, 0u64));
+    }
+    tracing::info!(parent: node.span(), streams = pipes.len(), "segmenting");
+    let opts = InferOptions { points: p.points, batch: p.batch, min_votes: p.votes, seed: 0 };
+    while !stop.is_stopped() {
+        let mut busy = false;
+        for (s, model, cfg, sub, publ, done, bad) in &mut pipes {
+            let Some(msg) = sub.recv_timeout(Duration::from_millis(if busy { 0 } else { 20 }))? else { continue };
+            busy = true;
+            let msg = msg.into_owned();
+            let t0 = Instant::now();
+            let mut cloud = match from_pointcloud2(&msg) {
+                Ok(c) => c,
+                Err(e) => {
+                    *bad += 1;
+                    if *bad <= 5 || *bad % 100 == 0 {
+                        tracing::warn!(parent: node.span(), topic = %s.input, skipped = *bad, "unusable cloud skipped: {e}");
+                    }
+                    continue;
+                }
+            };
+            let xyz_type = match msg.fields.iter().find(|f| f.name == "x").map(|f| f.datatype) {
+                Some(tjy_msgs::PointField::FLOAT32) => XyzType::F32,
+                _ => XyzType::F64,
+            };
+            let pred = infer(model, cfg, &Prepared::new(&cloud, cfg.num_classes), &opts, &device);
+            if let Some(old) = cloud.label.take() {
+                cloud.set_extra("label_in", Scalar::U8, old.into_iter().map(f64::from).collect());
+            }
+            cloud.label = Some(pred.labels);
+            cloud.set_extra("confidence", Scalar::F32, pred.confidence.into_iter().map(f64::from).collect());
+            publ.publish(to_pointcloud2(&cloud, msg.header.clone(), xyz_type))?;
+            *done += 1;
+            tracing::debug!(parent: node.span(), topic = %s.output, points = cloud.len(), ms = t0.elapsed().as_millis() as u64, "tile labelled");
+        }
+    }
+    for (s, _, _, sub, _, done, bad) in &pipes {
+        tracing::info!(parent: node.span(), topic = %s.input, labelled = done, skipped = bad, malformed = sub.stats().malformed, "stopped");
+    }
+    Ok(())
+}
+
+/// The node kind, for launch files and `tjy node run tjy_segmenter`.
+pub fn kind() -> NodeKind {
+    NodeKind::new::<SegmenterParams>(
+        "tjy_segmenter",
+        "TJYRoad-Net: /lidar/cloud and /uav/cloud tiles → *_labeled with label + confidence",
+        run,
+    )
+}

@@ -1,0 +1,137 @@
+//! The network end to end on a small synthetic scene: shapes, learning, save → load,
+//! named errors for bad model files, fine-tuning's frozen layers.
+
+// A failed unwrap in a test is a failed test.
+#![allow(clippy::unwrap_used)]
+
+use burn::tensor::Device;
+use std::path::PathBuf;
+use tjy_cloud::Cloud;
+use tjy_segmenter::config::NetConfig;
+use tjy_segmenter::data::{collate, make_sample, Augment, Prepared};
+use tjy_segmenter::train::{train, AugmentOptions, TrainOptions, Trainable};
+use tjy_segmenter::{infer, load_model, save_model, InferOptions, ModelError, TjyRoadNet};
+
+/// A ground plane (class 1) with boxes standing on it (class 6) and thin poles (class 4).
+fn scene(seed: u64, n: usize) -> Cloud {
+    let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    let mut r = move || {
+        s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((s >> 33) as f64) / (1u64 << 31) as f64
+    };
+    let mut xyz = Vec::with_capacity(n);
+    let mut label = Vec::with_capacity(n);
+    for _ in 0..n {
+        let u = r();
+        if u < 0.6 {
+            xyz.push([r() * 40.0 - 20.0, r() * 40.0 - 20.0, r() * 0.02]);
+            label.push(1);
+        } else if u < 0.9 {
+            // Box walls at x = ±8 (façades).
+            let side = if r() < 0.5 { -8.0 } else { 8.0 };
+            xyz.push([side + r() * 0.02, r() * 40.0 - 20.0, r() * 6.0]);
+            label.push(6);
+        } else {
+            // Poles at (0, ±5).
+            let y = if r() < 0.5 { -5.0 } else { 5.0 };
+            let a = r() * std::f64::consts::TAU;
+            xyz.push([0.1 * a.cos(), y + 0.1 * a.sin(), r() * 5.0]);
+            label.push(4);
+        }
+    }
+    let mut c = Cloud::from_xyz(xyz);
+    c.label = Some(label);
+    c
+}
+
+fn tiny() -> NetConfig {
+    NetConfig { k: 8, msns_k: vec![4, 8], dilations: vec![2, 3], ..NetConfig::laser(7) }.scaled(0.25)
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("tjy_seg_{name}_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn forward_shapes_for_every_variant() {
+    let device = Device::flex();
+    let cloud = scene(1, 3000);
+    for cfg in [
+        tiny(),
+        NetConfig { cau: false, ..tiny() },
+        NetConfig::baseline(7).scaled(0.25),
+        NetConfig::image(7).scaled(0.25),
+    ] {
+        let p = Prepared::new(&cloud, cfg.num_classes);
+        device.seed(3);
+        let model = TjyRoadNet::new(&cfg, &device);
+        let samples: Vec<_> =
+            (0..2).map(|i| make_sample(&p, p.xyz[i * 100], 1024, &cfg, Augment::NONE, i as u64)).collect();
+        let out = model.forward(&collate(&samples, &cfg, &device));
+        assert_eq!(out.dims(), [2, 1024, 7], "{cfg:?}");
+    }
+}
+
+#[test]
+fn learns_save_load_identical_and_named_errors() {
+    let cfg = tiny();
+    let train_cloud = Prepared::new(&scene(1, 20_000), cfg.num_classes);
+    let val_cloud = Prepared::new(&scene(2, 8_000), cfg.num_classes);
+    let out = tmp("train");
+    let opts = TrainOptions {
+        net: cfg.clone(),
+        points: 1024,
+        batch: 2,
+        steps_per_epoch: 8,
+        epochs: 3,
+        lr: 0.01,
+        lr_decay: 0.95,
+        seed: 7,
+        augment: AugmentOptions::default(),
+        val_crops: 4,
+        trainable: Trainable::All,
+        class_names: vec![],
+    };
+    let device = Device::flex();
+    device.seed(1);
+    let model = TjyRoadNet::new(&cfg, &device);
+    let log =
+        train(model, &opts, std::slice::from_ref(&train_cloud), std::slice::from_ref(&val_cloud), &out, false).unwrap();
+    assert_eq!(log.len(), 3);
+    assert!(log[2].loss < log[0].loss, "loss did not fall: {:?}", log.iter().map(|l| l.loss).collect::<Vec<_>>());
+    assert!(out.join("metrics.csv").exists());
+
+    // Save → load gives identical outputs.
+    let (m1, c1) = load_model(&out.join("model"), &device).unwrap();
+    let iopts = InferOptions { points: 1024, batch: 2, min_votes: 1, seed: 0 };
+    let a = infer(&m1, &c1, &val_cloud, &iopts, &device);
+    save_model(&m1, &c1, &out.join("copy")).unwrap();
+    let (m2, c2) = load_model(&out.join("copy"), &device).unwrap();
+    let b = infer(&m2, &c2, &val_cloud, &iopts, &device);
+    assert_eq!(a, b);
+    assert_eq!(a.labels.len(), val_cloud.len());
+
+    // Weights of another shape: a named error.
+    let other = NetConfig { dims: vec![8, 16, 32, 64], ..cfg.clone() };
+    save_model(&TjyRoadNet::new(&other, &device), &other, &out.join("other")).unwrap();
+    std::fs::copy(out.join("other.bpk"), out.join("copy.bpk")).unwrap();
+    match load_model(&out.join("copy"), &device) {
+        Err(ModelError::Shape { path, .. }) => assert!(path.ends_with("copy.bpk")),
+        other => panic!("expected a shape error, got {other:?}"),
+    }
+    // A corrupt file: a named error.
+    let mut bytes = std::fs::read(out.join("model.bpk")).unwrap();
+    bytes.truncate(bytes.len() / 2);
+    std::fs::write(out.join("copy.bpk"), &bytes).unwrap();
+    std::fs::copy(out.join("model.json"), out.join("copy.json")).unwrap();
+    match load_model(&out.join("copy"), &device) {
+        Err(ModelError::Record { .. } | ModelError::Shape { .. }) => {}
+        other => panic!("expected a record error, got {other:?}"),
+    }
+    std::fs::write(out.join("copy.json"), b"{\"format\": 3}").unwrap();
+    assert!(matches!(load_model(&out.join("copy"), &device), Err(ModelError::Meta { .. })));
+    let _ = std::fs::remove_dir_all(&out);
+}
