@@ -318,6 +318,7 @@ fn run_infer(a: InferArgs) -> Result<()> {
     }
     let summary = json!({
         "points": cloud.len(), "crops": pred.crops, "seconds": secs,
+        "crop_seconds": pred.crop_s, "network_seconds": pred.network_s,
         "points_per_s": cloud.len() as f64 / secs.max(1e-9),
         "class_counts": counts, "model": path.display().to_string(),
     });

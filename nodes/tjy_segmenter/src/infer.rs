@@ -33,12 +33,15 @@ impl Default for InferOptions {
 }
 
 /// Labels and confidences for every point of the scene.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 pub struct Prediction {
     pub labels: Vec<u8>,
     pub confidence: Vec<f32>,
     /// Crops inferred.
     pub crops: usize,
+    /// Seconds spent building crops (KNN pyramid) and in the network.
+    pub crop_s: f64,
+    pub network_s: f64,
 }
 
 /// Segments every point of `p`.
@@ -46,7 +49,7 @@ pub fn infer(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOpti
     let n = p.len();
     let c = cfg.num_classes;
     if n == 0 {
-        return Prediction { labels: Vec::new(), confidence: Vec::new(), crops: 0 };
+        return Prediction { labels: Vec::new(), confidence: Vec::new(), crops: 0, crop_s: 0.0, network_s: 0.0 };
     }
     let mut order: Vec<u32> = (0..n as u32).collect();
     order.shuffle(&mut ChaCha8Rng::seed_from_u64(opts.seed));
@@ -55,6 +58,7 @@ pub fn infer(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOpti
     let mut cursor = 0;
     let mut crops = 0usize;
     let min_votes = opts.min_votes.max(1);
+    let (mut crop_s, mut network_s) = (0.0, 0.0);
     loop {
         // Choose a batch of centres, marking coverage as each crop is placed.
         let mut batch = Vec::new();
@@ -75,6 +79,7 @@ pub fn infer(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOpti
         if batch.is_empty() {
             break;
         }
+        let t0 = std::time::Instant::now();
         let samples: Vec<_> = batch
             .par_iter()
             .map(|&(centre, k)| {
@@ -90,9 +95,12 @@ pub fn infer(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOpti
             .collect();
         crops += samples.len();
         let input = collate(&samples, cfg, device);
+        let t1 = std::time::Instant::now();
+        crop_s += (t1 - t0).as_secs_f64();
         let logits = model.forward(&input);
         let [b, m, _] = logits.dims();
         let prob = softmax(logits.reshape([b * m, c]), 1).into_data().try_to_vec::<f32>().unwrap_or_default();
+        network_s += t1.elapsed().as_secs_f64();
         for (s, sample) in samples.iter().enumerate() {
             for (j, &pt) in sample.points.iter().enumerate() {
                 let row = &prob[(s * m + j) * c..(s * m + j + 1) * c];
@@ -115,5 +123,5 @@ pub fn infer(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOpti
         labels.push(best as u8);
         confidence.push(if total > 0.0 { row[best] / total } else { 0.0 });
     }
-    Prediction { labels, confidence, crops }
+    Prediction { labels, confidence, crops, crop_s, network_s }
 }

@@ -111,7 +111,7 @@ fn learns_save_load_identical_and_named_errors() {
     save_model(&m1, &c1, &out.join("copy")).unwrap();
     let (m2, c2) = load_model(&out.join("copy"), &device).unwrap();
     let b = infer(&m2, &c2, &val_cloud, &iopts, &device);
-    assert_eq!(a, b);
+    assert_eq!((&a.labels, &a.confidence, a.crops), (&b.labels, &b.confidence, b.crops));
     assert_eq!(a.labels.len(), val_cloud.len());
 
     // Weights of another shape: a named error.

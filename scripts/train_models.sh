@@ -1,0 +1,66 @@
+#!/usr/bin/env bash
+# Trains the shipped segmentation models (models/laser, models/image, models/kitti) on
+# this machine (2 cores: each training run is sized to finish within 60 minutes).
+#
+#   scripts/train_models.sh [laser|image|kitti|eval|all]   (default: all)
+#
+# Data: test-world scenes of the `small` preset, seeds 11-13 for training, 14 for
+# validation (best-epoch selection); seed 99 is the held-out test scene and is never
+# seen in training. Laser clouds are the drive bags georeferenced by lidar_ingest's core,
+# labelled from the per-ray truth (`tjy ingest --drive --truth`); image clouds are the
+# photogrammetry-like UAV clouds with their truth labels. kitti fine-tunes the laser
+# model on SemanticKITTI 000700 (decoder layer 4 + a new head) and is evaluated on 000750.
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/tjyroad/target}"
+cargo build --release -p tjy
+TJY="$CARGO_TARGET_DIR/release/tjy"
+WORK="${TJY_TRAIN_DIR:-out/train}"
+DATA="${TJY_DATA:-../shared/data}"
+what="${1:-all}"
+mkdir -p "$WORK" models
+
+world() { # seed → $WORK/wSEED with laser and image clouds
+    local s=$1 d="$WORK/w$1"
+    if [ ! -f "$d/laser.ply" ]; then
+        "$TJY" world generate --preset small --seed "$s" --out "$d" >/dev/null
+        "$TJY" ingest --drive "$d/drive" --truth "$d/truth" --out "$d/laser.ply"
+        cp "$d/truth/uav_cloud.ply" "$d/image.ply"
+    fi
+}
+for s in 11 12 13 14 99; do world "$s"; done
+
+ship() { # run dir → models/NAME
+    cp "$1/model.json" "models/$2.json"
+    cp "$1/model.bpk" "models/$2.bpk"
+    cp "$1/metrics.csv" "models/$2.metrics.csv"
+}
+
+if [ "$what" = laser ] || [ "$what" = all ]; then
+    /usr/bin/time -v "$TJY" segment train --variant laser \
+        --data "$WORK"/w1{1,2,3}/laser.ply --val "$WORK/w14/laser.ply" --out "$WORK/laser" \
+        --points 4096 --batch 4 --epochs 14 --steps 50 --val-crops 8 --seed 1 2> "$WORK/laser.time"
+    ship "$WORK/laser" laser
+fi
+if [ "$what" = image ] || [ "$what" = all ]; then
+    /usr/bin/time -v "$TJY" segment train --variant image \
+        --data "$WORK"/w1{1,2,3}/image.ply --val "$WORK/w14/image.ply" --out "$WORK/image" \
+        --points 4096 --batch 4 --epochs 14 --steps 50 --val-crops 8 --seed 1 2> "$WORK/image.time"
+    ship "$WORK/image" image
+fi
+if [ "$what" = kitti ] || [ "$what" = all ]; then
+    "$TJY" segment finetune --model models/laser --classes 7 --decoder-layers 4 --lr 0.001 \
+        --data "$DATA/semantickitti/points/000700.npy" --out "$WORK/kitti" \
+        --points 4096 --batch 4 --epochs 15 --steps 20 --seed 1
+    ship "$WORK/kitti" kitti
+fi
+if [ "$what" = eval ] || [ "$what" = all ]; then
+    for m in laser image; do
+        "$TJY" segment infer --model "models/$m" --in "$WORK/w99/$m.ply" --out "$WORK/w99_$m.pred.ply" --points 4096
+        "$TJY" segment eval --pred "$WORK/w99_$m.pred.ply" --truth "$WORK/w99/$m.ply" --json > "models/$m.eval_w99.json"
+    done
+    "$TJY" segment infer --model models/kitti --in "$DATA/semantickitti/points/000750.npy" --out "$WORK/k750.pred.ply" --points 4096
+    "$TJY" ingest "$DATA/semantickitti/points/000750.npy" --out "$WORK/k750.truth.ply"
+    "$TJY" segment eval --pred "$WORK/k750.pred.ply" --truth "$WORK/k750.truth.ply" --json > models/kitti.eval_000750.json
+    cat models/*.eval_*.json
+fi
