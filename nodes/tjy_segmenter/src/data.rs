@@ -193,8 +193,13 @@ pub fn level_sizes(n: usize, cfg: &NetConfig) -> Vec<usize> {
 /// Builds the crop of the `n` points nearest `centre` (all of them, repeated at random
 /// when the cloud has fewer), permuted by `seed`, augmented, with its pyramid.
 pub fn make_sample(p: &Prepared, centre: [f32; 3], n: usize, cfg: &NetConfig, aug: Augment, seed: u64) -> Sample {
+    let idx = p.tree.knn(centre, n).into_iter().map(|nb| nb.index).collect();
+    make_sample_from(p, idx, n, cfg, aug, seed)
+}
+
+/// As [`make_sample`], for a crop whose members (indices into `p`) are already known.
+pub fn make_sample_from(p: &Prepared, mut idx: Vec<u32>, n: usize, cfg: &NetConfig, aug: Augment, seed: u64) -> Sample {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut idx: Vec<u32> = p.tree.knn(centre, n).into_iter().map(|nb| nb.index).collect();
     if idx.is_empty() {
         idx.push(0);
     }

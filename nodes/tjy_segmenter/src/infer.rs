@@ -5,7 +5,7 @@
 //! confidence the mean winning probability.
 
 use crate::config::NetConfig;
-use crate::data::{collate, make_sample, Augment, Prepared};
+use crate::data::{collate, make_sample_from, Augment, Prepared};
 use crate::model::TjyRoadNet;
 use burn::tensor::activation::softmax;
 use burn::tensor::Device;
@@ -61,6 +61,7 @@ pub fn infer(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOpti
     let (mut crop_s, mut network_s) = (0.0, 0.0);
     loop {
         // Choose a batch of centres, marking coverage as each crop is placed.
+        let t0 = std::time::Instant::now();
         let mut batch = Vec::new();
         while batch.len() < opts.batch.max(1) {
             while cursor < n && votes[order[cursor] as usize] >= min_votes {
@@ -74,23 +75,16 @@ pub fn infer(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOpti
             for &m in &members {
                 votes[m as usize] += 1;
             }
-            batch.push((centre, crops + batch.len()));
+            batch.push((members, crops + batch.len()));
         }
         if batch.is_empty() {
             break;
         }
-        let t0 = std::time::Instant::now();
         let samples: Vec<_> = batch
-            .par_iter()
-            .map(|&(centre, k)| {
-                make_sample(
-                    p,
-                    centre,
-                    opts.points,
-                    cfg,
-                    Augment::NONE,
-                    opts.seed ^ (k as u64).wrapping_mul(0x2545_F491_4F6C_DD1D),
-                )
+            .into_par_iter()
+            .map(|(members, k)| {
+                let seed = opts.seed ^ (k as u64).wrapping_mul(0x2545_F491_4F6C_DD1D);
+                make_sample_from(p, members, opts.points, cfg, Augment::NONE, seed)
             })
             .collect();
         crops += samples.len();

@@ -112,54 +112,63 @@ impl SharedMlp {
 }
 
 /// RCE, the regional coordinate encoder, for one neighbourhood.
+///
+/// Eq. 4's encoding `MLP(P_i ⊕ P_j ⊕ (P_i − P_j) ⊕ ‖P_i − P_j‖ ⊕ N_i ⊕ w_ij)` starts with
+/// a linear map of the concatenation; since `P_j = P_i − (P_i − P_j)`, that map equals
+/// `A·[P_i, N_i] + B·[P_i − P_j, ‖·‖, w_ij]` for some A, B. The per-point part is computed
+/// once per point and broadcast over the K neighbours (K× less work and no K-fold copies of
+/// `P_i` and `N_i`); the function class is exactly eq. 4's.
 #[derive(Module, Debug)]
 pub struct Rce {
-    mlp: SharedMlp,
+    point: Linear,
+    pair: Linear,
+    bn: BatchNorm,
     /// DWM's `f`: (distance[, cos angle]) → score.
     dwm: Option<(SharedMlp, SharedMlp)>,
     normals: bool,
+    d_out: usize,
 }
 
 impl Rce {
     fn new(d_out: usize, normals: bool, dwm: bool, device: &Device) -> Self {
-        let d_in = 10 + if normals { 3 } else { 0 } + usize::from(dwm);
         let g = if normals { 2 } else { 1 };
         Self {
-            mlp: SharedMlp::new(d_in, d_out, true, true, device),
+            point: LinearConfig::new(if normals { 6 } else { 3 }, d_out).with_bias(false).init(device),
+            pair: LinearConfig::new(4 + usize::from(dwm), d_out).with_bias(false).init(device),
+            bn: BatchNormConfig::new(d_out).init(device),
             dwm: dwm.then(|| (SharedMlp::new(g, 8, false, true, device), SharedMlp::new(8, 1, false, false, device))),
             normals,
+            d_out,
         }
     }
 
-    /// Encodes each point's neighbourhood: `P_i ⊕ P_j ⊕ (P_i − P_j) ⊕ ‖P_i − P_j‖ ⊕ N_i ⊕ w_ij`
-    /// → MLP, with `w_ij = softmax_j f(‖P_i − P_j‖, cos∠(N_i, P_j − P_i))`.
+    /// Encodes each point's neighbourhood, with `w_ij = softmax_j f(‖P_i − P_j‖,
+    /// cos∠(N_i, P_j − P_i))` (DWM).
     ///
     /// # Shapes
     /// - `xyz`, `normal`: `[B, n, 3]`; `idx`: `[B·n·k]`
     /// - output: `[B, n, k, d_out]`
     pub fn forward(&self, xyz: &Tensor<3>, normal: &Tensor<3>, idx: &Tensor<1, Int>, k: usize) -> Tensor<4> {
-        let [_, n, _] = xyz.dims();
+        let [b, n, _] = xyz.dims();
         let pj = gather(xyz.clone(), idx, n, k);
-        let pi = xyz.clone().unsqueeze_dim::<4>(2).repeat_dim(2, k);
-        let diff = pi.clone() - pj.clone();
+        let diff = xyz.clone().unsqueeze_dim::<4>(2) - pj; // [B,n,k,3], P_i broadcast
         let dist = (diff.clone().powi_scalar(2).sum_dim(3) + 1e-12).sqrt();
-        let mut parts = vec![pi, pj, diff.clone(), dist.clone()];
-        let ni = self.normals.then(|| normal.clone().unsqueeze_dim::<4>(2).repeat_dim(2, k));
-        if let Some(ni) = &ni {
-            parts.push(ni.clone());
-        }
+        let mut pair = vec![diff.clone(), dist.clone()];
         if let Some((f1, f2)) = &self.dwm {
-            let g = match &ni {
+            let g = if self.normals {
                 // cos of the angle between the centre normal and the offset P_j − P_i.
-                Some(ni) => {
-                    let cos = (ni.clone() * diff.neg()).sum_dim(3) / (dist.clone() + 1e-6);
-                    Tensor::cat(vec![dist.clone(), cos], 3)
-                }
-                None => dist.clone(),
+                let ni = normal.clone().unsqueeze_dim::<4>(2);
+                let cos = (diff.neg() * ni).sum_dim(3) / (dist.clone() + 1e-6);
+                Tensor::cat(vec![dist, cos], 3)
+            } else {
+                dist
             };
-            parts.push(softmax(f2.forward(f1.forward(g)), 2));
+            pair.push(softmax(f2.forward(f1.forward(g)), 2));
         }
-        self.mlp.forward(Tensor::cat(parts, 3))
+        let point_in = if self.normals { Tensor::cat(vec![xyz.clone(), normal.clone()], 2) } else { xyz.clone() };
+        let h = self.pair.forward(Tensor::cat(pair, 3)) + self.point.forward(point_in).unsqueeze_dim::<4>(2);
+        let h = self.bn.forward(h.reshape([b * n * k, self.d_out])).reshape([b, n, k, self.d_out]);
+        leaky_relu(h, 0.2)
     }
 }
 
