@@ -128,32 +128,31 @@ fn train_infer_eval_finetune() {
         .args(["--decoder-layers", "4", "--epochs", "1", "--steps", "2", "--batch", "2", "--points", "512"]));
     assert!(ft.join("model.bpk").exists());
 
-    // Named errors.
-    let o = tjy()
-        .args(["segment", "infer", "--model"])
-        .arg(dir.join("nope"))
-        .arg("--in")
-        .arg(&val)
-        .arg("--out")
-        .arg(&pred)
-        .output()
-        .unwrap();
-    assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("nope.json"), "{}", String::from_utf8_lossy(&o.stderr));
-    let o = tjy()
-        .args(["segment", "finetune", "--model"])
-        .arg(run.join("model"))
-        .arg("--data")
-        .arg(&train)
-        .arg("--out")
-        .arg(&ft)
-        .args(["--decoder-layers", "9"])
-        .output()
-        .unwrap();
-    assert!(
-        String::from_utf8_lossy(&o.stderr).contains("decoder layers 1..=4"),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
+    // Named errors: a missing model, a decoder layer the network lacks.
+    let fails = |args: &[&std::ffi::OsStr], want: &str| {
+        let o = tjy().arg("segment").args(args).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(want), "expected '{want}' in: {err}");
+    };
+    let (nope, model) = (dir.join("nope"), run.join("model"));
+    let os = |s: &'static str| std::ffi::OsStr::new(s);
+    fails(
+        &[os("infer"), os("--model"), nope.as_os_str(), os("--in"), val.as_os_str(), os("--out"), pred.as_os_str()],
+        "nope.json",
+    );
+    fails(
+        &[
+            os("finetune"),
+            os("--model"),
+            model.as_os_str(),
+            os("--data"),
+            train.as_os_str(),
+            os("--out"),
+            ft.as_os_str(),
+            os("--decoder-layers"),
+            os("9"),
+        ],
+        "decoder layers 1..=4",
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
