@@ -2,7 +2,7 @@
 //! late messages, gaps and invalid values. The output depends on the stamps only, and
 //! every dropped input is counted under its reason.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use tjy_lidar_ingest::geo::MapOrigin;
 use tjy_lidar_ingest::offline::{self, DriveInput, Topics};
 use tjy_lidar_ingest::{GeoPoint, IngestConfig};
