@@ -4,6 +4,7 @@
 mod bag;
 mod bench;
 mod bench_ingest;
+mod fuse;
 mod ingest;
 mod launch;
 mod segment;
@@ -47,6 +48,8 @@ enum Command {
     /// TJYRoad-Net segmentation: train, fine-tune, evaluate, infer.
     #[command(subcommand)]
     Segment(segment::SegmentCommand),
+    /// Register an image cloud onto a laser cloud (coarse RANSAC, per-class ICP) and fuse them.
+    Fuse(fuse::FuseArgs),
 }
 
 /// A progress bar on stderr, hidden when stderr is not a terminal (CI, pipes).
@@ -88,6 +91,7 @@ fn main() {
         Command::World(c) => world::run(c),
         Command::Ingest(a) => ingest::run(a),
         Command::Segment(c) => segment::run(c),
+        Command::Fuse(a) => fuse::run(a),
     };
     if let Err(e) = result {
         eprintln!("tjy: error: {e:#}");
