@@ -359,12 +359,15 @@ fn crops(
     seed: u64,
 ) -> Vec<crate::data::Sample> {
     use rayon::prelude::*;
+    if clouds.is_empty() {
+        return Vec::new();
+    }
     (0..count)
         .into_par_iter()
         .filter_map(|i| {
             let s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(i as u64);
             let mut rng = ChaCha8Rng::seed_from_u64(s);
-            let (p, sampler) = &clouds[rng.random_range(0..clouds.len().max(1)).min(clouds.len().saturating_sub(1))];
+            let (p, sampler) = &clouds[rng.random_range(0..clouds.len())];
             let centre = sampler.centre(p, &mut rng)?;
             Some(make_sample(p, centre, opts.points, &opts.net, aug, s ^ 0x5555))
         })
