@@ -313,8 +313,11 @@ fn run_infer(a: InferArgs) -> Result<()> {
     cloud.set_extra("confidence", Scalar::F32, pred.confidence.iter().map(|&c| f64::from(c)).collect());
     tjy_cloud::write(&a.out, &cloud, Encoding::Binary)?;
     let mut counts = vec![0usize; cfg.num_classes];
+    // Non-finite input points come back unlabelled (255) and are not counted.
     for &l in &pred.labels {
-        counts[usize::from(l)] += 1;
+        if let Some(c) = counts.get_mut(usize::from(l)) {
+            *c += 1;
+        }
     }
     let summary = json!({
         "points": cloud.len(), "crops": pred.crops, "seconds": secs,

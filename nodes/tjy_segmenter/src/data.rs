@@ -269,7 +269,17 @@ pub fn pyramid(xyz: &[[f32; 3]], cfg: &NetConfig) -> Vec<SampleLevel> {
         .map(|l| {
             let n = sizes[l];
             let pts = &xyz[..n];
-            let knn = if l < cfg.stages() { trees[l].knn_batch(pts, span).indices } else { Vec::new() };
+            let knn = if l < cfg.stages() {
+                // A row without any neighbour (a non-finite point) points at itself.
+                let t = trees[l].knn_batch(pts, span);
+                t.indices
+                    .iter()
+                    .enumerate()
+                    .map(|(j, &i)| if i == tjy_cloud::KnnTable::MISSING { (j / span) as u32 } else { i })
+                    .collect()
+            } else {
+                Vec::new()
+            };
             let up = if l < cfg.stages() {
                 pts.iter().map(|&q| trees[l + 1].nearest(q).map_or(0, |nb| nb.index)).collect()
             } else {

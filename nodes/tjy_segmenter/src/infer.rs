@@ -72,6 +72,11 @@ pub fn infer(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOpti
             }
             let centre = p.xyz[order[cursor] as usize];
             let members: Vec<u32> = p.tree.knn(centre, opts.points).into_iter().map(|nb| nb.index).collect();
+            if members.is_empty() {
+                // A non-finite point: the tree never returns it, so no crop can hold it.
+                votes[order[cursor] as usize] = min_votes;
+                continue;
+            }
             for &m in &members {
                 votes[m as usize] += 1;
             }
@@ -114,7 +119,8 @@ pub fn infer(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOpti
                 best = j;
             }
         }
-        labels.push(best as u8);
+        // No vote (a non-finite point): unlabelled.
+        labels.push(if total > 0.0 { best as u8 } else { crate::data::IGNORE });
         confidence.push(if total > 0.0 { row[best] / total } else { 0.0 });
     }
     Prediction { labels, confidence, crops, crop_s, network_s }

@@ -135,3 +135,19 @@ fn learns_save_load_identical_and_named_errors() {
     assert!(matches!(load_model(&out.join("copy"), &device), Err(ModelError::Meta { .. })));
     let _ = std::fs::remove_dir_all(&out);
 }
+
+#[test]
+fn non_finite_points_end_unlabelled_and_inference_terminates() {
+    let cfg = tiny();
+    let device = Device::flex();
+    device.seed(2);
+    let model = TjyRoadNet::new(&cfg, &device);
+    let mut cloud = scene(4, 2000);
+    cloud.xyz[7] = [f64::NAN, 0.0, 0.0];
+    cloud.xyz[900] = [1.0, f64::INFINITY, 0.0];
+    let p = Prepared::new(&cloud, cfg.num_classes);
+    let pred = infer(&model, &cfg, &p, &InferOptions { points: 512, batch: 2, min_votes: 1, seed: 0 }, &device);
+    assert_eq!(pred.labels.len(), 2000);
+    assert_eq!((pred.labels[7], pred.labels[900]), (255, 255));
+    assert!(pred.labels.iter().enumerate().all(|(i, &l)| i == 7 || i == 900 || l < 7));
+}
