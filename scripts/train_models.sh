@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Trains the shipped segmentation models (models/laser, models/image, models/kitti) on
-# this machine (2 cores: each training run is sized to finish within 60 minutes).
+# this machine (2 cores: each training run is sized to finish within ~40 minutes).
 #
 #   scripts/train_models.sh [laser|image|kitti|eval|all]   (default: all)
 #
@@ -39,13 +39,13 @@ ship() { # run dir → models/NAME
 if [ "$what" = laser ] || [ "$what" = all ]; then
     /usr/bin/time -v "$TJY" segment train --variant laser \
         --data "$WORK"/w1{1,2,3}/laser.ply --val "$WORK/w14/laser.ply" --out "$WORK/laser" \
-        --points 4096 --batch 4 --epochs 14 --steps 50 --val-crops 8 --seed 1 2> "$WORK/laser.time"
+        --points 4096 --batch 4 --epochs 10 --steps 50 --val-crops 8 --seed 1 2> "$WORK/laser.time"
     ship "$WORK/laser" laser
 fi
 if [ "$what" = image ] || [ "$what" = all ]; then
     /usr/bin/time -v "$TJY" segment train --variant image \
         --data "$WORK"/w1{1,2,3}/image.ply --val "$WORK/w14/image.ply" --out "$WORK/image" \
-        --points 4096 --batch 4 --epochs 14 --steps 50 --val-crops 8 --seed 1 2> "$WORK/image.time"
+        --points 4096 --batch 4 --epochs 10 --steps 50 --val-crops 8 --seed 1 2> "$WORK/image.time"
     ship "$WORK/image" image
 fi
 if [ "$what" = kitti ] || [ "$what" = all ]; then

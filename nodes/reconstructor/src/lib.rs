@@ -1,0 +1,13 @@
+//! `tjy_reconstructor`: lightweight road models from a labelled cloud (paper §5).
+//!
+//! - [`mesh`]: the triangle mesh type and the OBJ/MTL writer;
+//! - [`error`]: [`ReconError`].
+
+// Unit tests may unwrap: a failed unwrap there is a failed test.
+#![cfg_attr(test, allow(clippy::unwrap_used))]
+
+pub mod error;
+pub mod mesh;
+
+pub use error::{ReconError, Result};
+pub use mesh::Mesh;
