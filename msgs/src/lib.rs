@@ -30,5 +30,5 @@ pub use types::sensor_msgs::{
 pub use types::shape_msgs::{Mesh, MeshTriangle};
 pub use types::std_msgs::{ColorRGBA, Header};
 pub use types::tf2_msgs::TFMessage;
-pub use types::tjy_msgs::MessageChunk;
+pub use types::tjy_msgs::{MessageChunk, RegistrationReport};
 pub use types::visualization_msgs::{Marker, MarkerArray, MeshFile, UVCoordinate};

@@ -78,6 +78,7 @@ static ALL: &[TypeEntry] = entries![
     MarkerArray,
     Clock,
     MessageChunk,
+    RegistrationReport,
 ];
 
 /// Every type this crate defines.
