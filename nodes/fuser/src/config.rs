@@ -6,12 +6,12 @@ use tjy_cloud::label;
 
 use crate::coarse::{CoarseOptions, Prior};
 use crate::features::{MatchOptions, NormalSign};
-use crate::icp::{IcpOptions, Method};
+use crate::icp::{Directions, IcpOptions, Method};
 use crate::transform::from_row_major;
 use crate::FuseError;
 
 /// Configuration of [`crate::fuse()`].
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct FuseConfig {
     /// ICP variant of every fine step.
@@ -51,7 +51,7 @@ impl Default for FuseConfig {
 }
 
 /// Bounds of a prior around the initial transform.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PriorConfig {
     pub max_rotation_deg: f64,
@@ -59,7 +59,7 @@ pub struct PriorConfig {
 }
 
 /// The coarse step (FPFH + RANSAC, [`crate::coarse`]).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct CoarseConfig {
     /// Off: the fine steps start from the initial transform.
@@ -103,7 +103,7 @@ impl Default for CoarseConfig {
 }
 
 /// The fine steps (ICP, [`crate::icp`]).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct FineConfig {
     /// Voxel of both clouds in the all-class step, and of the target in the class steps (m).
@@ -135,7 +135,7 @@ impl Default for FineConfig {
 }
 
 /// The road step: which classes are road, and how far the source road is thinned.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct RoadConfig {
     pub classes: Vec<u8>,
@@ -144,16 +144,25 @@ pub struct RoadConfig {
     pub keep_fraction: f64,
     /// Fewest road points (each cloud, after thinning) for the step to run.
     pub min_points: usize,
+    /// What the step estimates; the rest keeps the all-class value. A road fixes roll,
+    /// pitch and height only (`vertical`); its crown and slopes give yaw and the
+    /// horizontal shift too little, and biased, information.
+    pub free: Directions,
 }
 
 impl Default for RoadConfig {
     fn default() -> Self {
-        RoadConfig { classes: vec![label::ROAD_MARKING, label::ROAD_SURFACE], keep_fraction: 0.05, min_points: 100 }
+        RoadConfig {
+            classes: vec![label::ROAD_MARKING, label::ROAD_SURFACE],
+            keep_fraction: 0.05,
+            min_points: 100,
+            free: Directions::Vertical,
+        }
     }
 }
 
 /// The façade step: region growing on the building class, vertical planes kept.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct FacadeConfig {
     pub classes: Vec<u8>,
@@ -168,6 +177,10 @@ pub struct FacadeConfig {
     pub max_normal_z: f64,
     /// Fewest façade points (each cloud) for the step to run.
     pub min_points: usize,
+    /// What the step estimates; the rest keeps the value it starts from (the road step's).
+    /// Vertical walls fix yaw and the horizontal shift (`horizontal`); height only through
+    /// window recesses and the edges of the walls, which the two sensors see differently.
+    pub free: Directions,
 }
 
 impl Default for FacadeConfig {
@@ -181,6 +194,7 @@ impl Default for FacadeConfig {
             min_region_points: 50,
             max_normal_z: 0.26,
             min_points: 100,
+            free: Directions::Horizontal,
         }
     }
 }
@@ -238,6 +252,7 @@ impl FuseConfig {
             neighbours: self.fine.neighbours,
             degenerate_ratio: self.fine.degenerate_ratio,
             robust_kernel_m: self.fine.robust_kernel_m,
+            free: Directions::All,
         }
     }
 

@@ -26,7 +26,7 @@ use crate::feature_tree::FeatureTree;
 use crate::FuseError;
 
 /// How the normals under the descriptors are signed (FPFH depends on the sign).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum NormalSign {
     /// `n_z >= 0`: consistent between two outdoor clouds that are both roughly level
@@ -110,7 +110,7 @@ pub fn compute_features(points: &[[f64; 3]], opts: &FeatureOptions) -> Result<Fe
 }
 
 /// Parameters of [`match_features`].
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct MatchOptions {
     /// Keep only mutual nearest neighbours.

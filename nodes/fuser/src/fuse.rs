@@ -14,10 +14,15 @@
 //!    constrain (one plane) means a degenerate scene: both make the report degenerate.
 //! 4. **Fine, per class** (`per_class` and both clouds labelled), each starting from step 3:
 //!    - road (`road.classes`): the source road thinned by a voxel grid to `keep_fraction` of
-//!      its points, ICP onto the full target road. A road fixes only height, roll and pitch;
-//!      the other three directions are held at step 3's values (see [`crate::icp`]), which
-//!      is why the class steps start from the all-class result rather than the coarse one;
-//!    - façades ([`crate::facade`]) extracted from the building class of both clouds, ICP;
+//!      its points, ICP onto the full target road. A road fixes only height, roll and pitch,
+//!      so only those move (`road.free`, default `vertical`); yaw and the horizontal shift
+//!      keep step 3's values (see [`crate::icp`]), which is why the class steps start from
+//!      the all-class result rather than the coarse one. (Left free, a crowned road's weak
+//!      yaw information moved the test world's road by 0.07° and 5 cm.);
+//!    - façades ([`crate::facade`]) extracted from the building class of both clouds, ICP
+//!      from the road result moving only yaw and the horizontal shift (`facade.free`,
+//!      default `horizontal`: walls say little about height, and the two sensors see their
+//!      feet and tops differently; left free, the test world's façades moved 4–9 cm in z);
 //!    - the road transform moves the source road points, the façade transform every other
 //!      source point (poles, trees and vegetation are too few or irregular to register on
 //!      their own). A class step that cannot run, or pairs too little, leaves its points on
@@ -39,7 +44,7 @@ use tjy_cloud::{Cloud, Scalar};
 use crate::coarse::coarse_register;
 use crate::config::FuseConfig;
 use crate::facade::extract_facades;
-use crate::icp::{icp, IcpOptions, IcpTarget};
+use crate::icp::{icp, Directions, IcpOptions, IcpTarget};
 use crate::report::{ClassTransforms, CoarseReport, Dropped, FineReport, FuseReport, Points};
 use crate::transform::{apply, from_local_frame, to_local_frame, to_rows};
 use crate::{CloudRole, FuseError};
@@ -202,8 +207,16 @@ pub fn fuse(source: &Cloud, target: &Cloud, config: &FuseConfig, clock: &dyn Sto
         let classes = &config.road.classes;
         let src_road = thin_to_fraction(&pick(&src, &src_index, src_labels, classes), config.road.keep_fraction)?;
         let tgt_road = pick(&tgt, &tgt_index, tgt_labels, classes);
-        let (report, t) =
-            class_step("road_surface", &src_road, &tgt_road, config.road.min_points, &t_all, config, offset)?;
+        let (report, t) = class_step(
+            "road_surface",
+            &src_road,
+            &tgt_road,
+            config.road.min_points,
+            config.road.free,
+            &t_all,
+            config,
+            offset,
+        )?;
         fine.push(report);
         t_road = t;
         timings.mark("fine_road");
@@ -217,7 +230,8 @@ pub fn fuse(source: &Cloud, target: &Cloud, config: &FuseConfig, clock: &dyn Sto
             &src_f.points,
             &tgt_f.points,
             config.facade.min_points,
-            &t_all,
+            config.facade.free,
+            &t_road,
             config,
             offset,
         )?;
@@ -283,19 +297,21 @@ fn is_finite_point(c: &Cloud, i: usize) -> bool {
     c.xyz[i].iter().all(|v| v.is_finite())
 }
 
-/// One class step from the all-class transform `t_all` (points and transforms in the
-/// working frame, shifted by `-offset`): its report (transform in the input frame) and the
-/// transform its points get.
+/// One class step from `t_all` (points and transforms in the working frame, shifted by
+/// `-offset`), moving only the `free` directions: its report (transform in the input
+/// frame) and the transform its points get (`t_all` when the step cannot run).
+#[allow(clippy::too_many_arguments)]
 fn class_step(
     class: &str,
     src: &[[f64; 3]],
     tgt: &[[f64; 3]],
     min_points: usize,
+    free: Directions,
     t_all: &Isometry3<f64>,
     config: &FuseConfig,
     offset: [f64; 3],
 ) -> Result<(FineReport, Isometry3<f64>), FuseError> {
-    let opts: IcpOptions = config.icp_options();
+    let opts = IcpOptions { free, ..config.icp_options() };
     let min_points = min_points.max(3);
     if src.len() < min_points || tgt.len() < min_points {
         let why = format!(

@@ -25,6 +25,11 @@
 //! geometry does not constrain keep their initial value instead of drifting with noise;
 //! their number is reported as [`IcpResult::unconstrained`].
 //!
+//! **Held directions.** [`IcpOptions::free`] can also hold directions by choice: the
+//! per-class steps estimate only what their class fixes (a road: roll, pitch and height;
+//! façades: yaw and the horizontal shift), so the rest keeps the start value exactly
+//! instead of being fitted to weak, biased information (a road's crown for yaw).
+//!
 //! **Stopping.** After `max_iterations` updates, or when an update moves less than
 //! `rotation_eps_rad` and `translation_eps_m`, or when fewer than 6 pairs are left.
 //!
@@ -57,7 +62,7 @@ pub const GICP_EPSILON: f64 = 1e-3;
 const MIN_PAIRS: usize = 6;
 
 /// The ICP variant (see the module docs).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Method {
     PointToPoint,
@@ -97,7 +102,7 @@ impl FromStr for Method {
 }
 
 /// Parameters of [`icp`].
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct IcpOptions {
     pub method: Method,
@@ -115,6 +120,33 @@ pub struct IcpOptions {
     /// Scale `κ` (m) of a Geman–McClure weight `(κ² / (κ² + |d|²))²` on each pair
     /// (iteratively reweighted); 0 disables it (every pair weighs 1).
     pub robust_kernel_m: f64,
+    /// Which of the six unknowns the solver may move: rotations about the pivot's x, y, z
+    /// and translations along x, y, z; the others are held (see the module docs).
+    pub free: Directions,
+}
+
+/// Unknowns an ICP may move.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Directions {
+    /// All six.
+    #[default]
+    All,
+    /// Roll, pitch and height (what a road plane fixes).
+    Vertical,
+    /// Yaw and the horizontal shift (what vertical façades fix).
+    Horizontal,
+}
+
+impl Directions {
+    /// Free flags of `(ωx, ωy, ωz, vx, vy, vz)`.
+    pub fn mask(self) -> [bool; 6] {
+        match self {
+            Directions::All => [true; 6],
+            Directions::Vertical => [true, true, false, false, false, true],
+            Directions::Horizontal => [false, false, true, true, true, false],
+        }
+    }
 }
 
 impl Default for IcpOptions {
@@ -128,6 +160,7 @@ impl Default for IcpOptions {
             neighbours: 20,
             degenerate_ratio: 1e-3,
             robust_kernel_m: 0.0,
+            free: Directions::All,
         }
     }
 }
@@ -367,7 +400,7 @@ pub fn icp(
         if iterations >= opts.max_iterations || converged || sums.pairs < MIN_PAIRS {
             break;
         }
-        let Some((step, held)) = solve(&sums, radius, opts.degenerate_ratio) else { break };
+        let Some((step, held)) = solve(&sums, radius, opts.degenerate_ratio, opts.free.mask()) else { break };
         unconstrained = held;
         let (omega, v) = (Vector3::new(step[0], step[1], step[2]), Vector3::new(step[3], step[4], step[5]));
         let pivot = (t * Point3::from(centroid)).coords;
@@ -401,9 +434,10 @@ fn rmse(s: &Sums) -> f64 {
     }
 }
 
-/// The Gauss–Newton step `(ω, v)` in the constrained subspace and the number of held
-/// directions; `None` when the reduced system cannot be solved.
-fn solve(s: &Sums, radius: f64, degenerate_ratio: f64) -> Option<(Vector6<f64>, usize)> {
+/// The Gauss–Newton step `(ω, v)` in the constrained subspace of the `free` unknowns and
+/// the number of free directions held as unconstrained; `None` when the reduced system
+/// cannot be solved.
+fn solve(s: &Sums, radius: f64, degenerate_ratio: f64, free: [bool; 6]) -> Option<(Vector6<f64>, usize)> {
     // Scaled unknowns (radius·ω, v).
     let scale = Vector6::new(1.0 / radius, 1.0 / radius, 1.0 / radius, 1.0, 1.0, 1.0);
     let sm = Matrix6::from_diagonal(&scale);
@@ -412,13 +446,21 @@ fn solve(s: &Sums, radius: f64, degenerate_ratio: f64) -> Option<(Vector6<f64>, 
     // The information that decides which directions are constrained: the geometric one
     // where normals exist, else the system itself.
     let info = if s.info.amax() > 0.0 { s.info } else { h };
-    let eig = SymmetricEigen::new(info);
+    let idx: Vec<usize> = (0..6).filter(|&i| free[i]).collect();
+    let info_free = DMatrix::from_fn(idx.len(), idx.len(), |r, c| info[(idx[r], idx[c])]);
+    let eig = SymmetricEigen::new(info_free);
     let max = eig.eigenvalues.max();
     if !max.is_finite() || max <= 0.0 {
         return None;
     }
-    let keep: Vec<usize> = (0..6).filter(|&i| eig.eigenvalues[i] >= degenerate_ratio * max).collect();
-    let q = DMatrix::from_fn(6, keep.len(), |r, c| eig.eigenvectors[(r, keep[c])]);
+    let keep: Vec<usize> = (0..idx.len()).filter(|&i| eig.eigenvalues[i] >= degenerate_ratio * max).collect();
+    // The kept eigenvectors, with zeros in the held unknowns.
+    let mut q = DMatrix::zeros(6, keep.len());
+    for (c, &k) in keep.iter().enumerate() {
+        for (r, &i) in idx.iter().enumerate() {
+            q[(i, c)] = eig.eigenvectors[(r, k)];
+        }
+    }
     let hd = DMatrix::from_fn(6, 6, |r, c| h[(r, c)]);
     let gd = DVector::from_fn(6, |r, _| g[r]);
     let hr = q.transpose() * &hd * &q;
@@ -426,7 +468,7 @@ fn solve(s: &Sums, radius: f64, degenerate_ratio: f64) -> Option<(Vector6<f64>, 
     let y = hr.cholesky()?.solve(&(-gr));
     let x = q * y;
     let step = Vector6::from_fn(|r, _| x[r] * scale[r]);
-    step.iter().all(|v| v.is_finite()).then_some((step, 6 - keep.len()))
+    step.iter().all(|v| v.is_finite()).then_some((step, idx.len() - keep.len()))
 }
 
 #[cfg(test)]
@@ -473,6 +515,31 @@ mod tests {
             assert!(r.rmse_m < 1e-5 && r.fitness > 0.99, "{method}: {r:?}");
             assert_eq!(r.unconstrained, 0);
         }
+    }
+
+    #[test]
+    fn held_directions_keep_their_start_value() {
+        let target = corner();
+        let t = truth();
+        let source: Vec<[f64; 3]> = target.iter().map(|&p| apply(&t.inverse(), p)).collect();
+        let base = IcpOptions { max_correspondence_m: 0.5, max_iterations: 100, ..Default::default() };
+        // Vertical: roll, pitch and z move; the pivot (the source centroid) keeps x and y,
+        // and yaw stays but for the second-order yaw of composed roll and pitch steps.
+        let v = register(&source, &target, &Isometry3::identity(), &IcpOptions { free: Directions::Vertical, ..base })
+            .unwrap();
+        let (_, _, yaw) = v.target_from_source.rotation.euler_angles();
+        assert!(yaw.abs() < 1e-5, "yaw moved: {yaw}");
+        let c = source.iter().map(|p| Vector3::from(*p)).sum::<Vector3<f64>>() / source.len() as f64;
+        let moved = v.target_from_source * Point3::from(c);
+        assert!((moved.x - c.x).abs() < 1e-9 && (moved.y - c.y).abs() < 1e-9, "{moved} from {c}");
+        assert!(v.iterations > 0 && v.unconstrained == 0);
+        // Horizontal from the vertical result: tilt stays, the fit improves.
+        let h = register(&source, &target, &v.target_from_source, &IcpOptions { free: Directions::Horizontal, ..base })
+            .unwrap();
+        let (roll0, pitch0, _) = v.target_from_source.rotation.euler_angles();
+        let (roll1, pitch1, _) = h.target_from_source.rotation.euler_angles();
+        assert!((roll0 - roll1).abs() < 1e-4 && (pitch0 - pitch1).abs() < 1e-4, "tilt moved");
+        assert!(h.rmse_m < v.rmse_m, "{} !< {}", h.rmse_m, v.rmse_m);
     }
 
     #[test]

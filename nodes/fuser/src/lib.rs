@@ -15,7 +15,8 @@
 //! Transforms are named `target_from_source`: `p_target = target_from_source * p_source`.
 //! Every step is deterministic: seeded RNG streams per RANSAC hypothesis, exact searches,
 //! parallel sums in a fixed order — the same inputs give the same output bit for bit on any
-//! number of threads. No middleware here: the `tjy fuse` command and the node are adapters.
+//! number of threads. No middleware outside [`node`] (the graph adapter, like the `tjy fuse`
+//! command an adapter of [`fuse()`]).
 
 // Unit tests may unwrap: a failed unwrap there is a failed test.
 #![cfg_attr(test, allow(clippy::unwrap_used))]
@@ -28,6 +29,7 @@ pub mod feature_tree;
 pub mod features;
 pub mod fuse;
 pub mod icp;
+pub mod node;
 pub mod report;
 pub mod surface;
 pub mod transform;
