@@ -1,0 +1,138 @@
+//! Road surface accuracy on the shipped test-world drive (`bags/demo_drive`, 1 cm range
+//! noise): the drive georeferenced by lidar_ingest, its road points (road surface and
+//! marking, by the per-ray truth labels) reconstructed at a 12 cm voxel, and compared with
+//! (a) the true analytic road surface of the scene and (b) the reconstruction from every
+//! point (the paper's measure, Figure 18: downsampled model vs full-density reference).
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use tjy_drive_sim::common::read_ply;
+use tjy_drive_sim::{Scene, WorldConfig};
+use tjy_lidar_ingest::geo::MapOrigin;
+use tjy_lidar_ingest::offline::{self, Topics};
+use tjy_lidar_ingest::IngestConfig;
+use tjy_reconstructor::distance::{mesh_error, samples, ErrorStats};
+use tjy_reconstructor::surface::{reconstruct_surface, SurfaceConfig};
+
+struct Drive {
+    /// Road points (class 0 or 1) georeferenced with the estimated trajectory.
+    estimated: Vec<[f64; 3]>,
+    /// The same rays georeferenced with the true trajectory (scanner noise only).
+    true_track: Vec<[f64; 3]>,
+    scene: Scene,
+}
+
+fn drive() -> Drive {
+    let repo = tjy_graph::testing::workspace_root();
+    let bag = repo.join("bags/demo_drive");
+    let tdir = repo.join("bags/demo_truth");
+    let wc: WorldConfig =
+        serde_json::from_str(&std::fs::read_to_string(tdir.join("world.json")).expect("world.json")).expect("parses");
+    let g = wc.geo;
+    let cfg = IngestConfig {
+        map_origin: Some(MapOrigin {
+            latitude_deg: g.latitude_deg,
+            longitude_deg: g.longitude_deg,
+            altitude_m: g.altitude_m,
+        }),
+        ..IngestConfig::default()
+    };
+    let labels = ray_labels(&tdir, &wc);
+    let (inputs, bad) = offline::read_drive(&bag, &Topics::default()).expect("bag");
+    assert!(bad.is_empty(), "{bad:?}");
+    let mut est = Vec::new();
+    offline::run(&inputs, cfg.clone(), |tile| est.extend(tile.points)).expect("run");
+    let track = offline::read_pose_track(&bag, "/ips2/truth/odom").expect("truth track");
+    let tru = offline::georeference_with_track(&inputs, &cfg, &track).expect("georeference");
+    let road = |pts: &[tjy_lidar_ingest::GeoPoint]| -> Vec<[f64; 3]> {
+        pts.iter()
+            .filter(|p| {
+                let scan =
+                    ((p.scan_ns - wc.drive.start_time_ns) as f64 * 1e-9 * wc.drive.scanners[0].rate_hz).round() as u32;
+                matches!(labels.get(&(p.scanner, scan, p.ray)), Some(0 | 1))
+            })
+            .map(|p| p.xyz)
+            .collect()
+    };
+    let scene = Scene::generate(wc.seed, &wc.scene).expect("scene");
+    Drive { estimated: road(&est), true_track: road(&tru), scene }
+}
+
+fn ray_labels(dir: &Path, _wc: &WorldConfig) -> HashMap<(u8, u32, u16), u8> {
+    let ply = read_ply(&dir.join("drive_rays.ply")).expect("drive_rays.ply");
+    let col = |n: &str| ply.get(n).unwrap_or_else(|| panic!("truth column {n}"));
+    let (sc, scan, ray, label) = (col("scanner"), col("scan"), col("ray"), col("label"));
+    (0..ply.len()).map(|i| ((sc[i] as u8, scan[i] as u32, ray[i] as u16), label[i] as u8)).collect()
+}
+
+/// On the carriageway at least 30 cm from its edge: where the analytic height function is
+/// the surface (the curbs, 15 cm boxes at the edge, are labelled road too but are not part
+/// of the function).
+fn carriageway(scene: &Scene, p: &[f64; 3]) -> bool {
+    scene.road_at(tjy_drive_sim::geom::V2::new(p[0], p[1]), -0.3).is_some()
+}
+
+/// Vertical distance of the mesh samples from the true height function (the road is
+/// within 2° of level, so this is the normal distance to 0.1%).
+fn vs_truth(mesh: &tjy_reconstructor::Mesh, scene: &Scene) -> ErrorStats {
+    let d: Vec<f64> =
+        samples(mesh).iter().filter(|p| carriageway(scene, p)).map(|p| p[2] - scene.height(p[0], p[1])).collect();
+    ErrorStats::from_distances(&d)
+}
+
+#[test]
+fn road_surface_accuracy_on_the_demo_drive() {
+    let d = drive();
+    assert!(d.estimated.len() > 50_000, "{} road points", d.estimated.len());
+    let cfg = SurfaceConfig::default();
+    let mut figures = Vec::new();
+    for (name, pts) in [("true trajectory", &d.true_track), ("estimated trajectory", &d.estimated)] {
+        let model = reconstruct_surface(pts, &cfg).expect("surface");
+        // The full-density reference: every point, the same grid.
+        let reference =
+            reconstruct_surface(pts, &SurfaceConfig { voxel_m: 0.0, cell_m: Some(cfg.voxel_m), ..cfg.clone() })
+                .expect("reference");
+        // The lightweight level of detail scene.glb carries.
+        let lod = reconstruct_surface(pts, &SurfaceConfig { simplify_m: 0.01, ..cfg.clone() }).expect("lod");
+        let truth = vs_truth(&model.mesh, &d.scene);
+        let paper = mesh_error(&model.mesh, &reference.mesh).expect("error");
+        let ref_truth = vs_truth(&reference.mesh, &d.scene);
+        let lod_truth = vs_truth(&lod.mesh, &d.scene);
+        eprintln!(
+            "{name}: {} road points -> {} voxels, {} triangles, {:.2} s, CG {} its\n  \
+             vs analytic: rmse {:.2} mm mean {:.2} p95 {:.2} max {:.2}\n  \
+             vs full-density reference: mean {:.2} mm p95 {:.2} rmse {:.2}; reference vs analytic rmse {:.2} mm\n  \
+             LOD (1 cm simplification): {} triangles, vs analytic rmse {:.2} mm p95 {:.2}",
+            pts.len(),
+            model.stats.voxel_points,
+            model.stats.triangles,
+            model.stats.seconds,
+            model.stats.cg_iterations,
+            truth.rmse_m * 1e3,
+            truth.mean_m * 1e3,
+            truth.p95_m * 1e3,
+            truth.max_m * 1e3,
+            paper.mean_m * 1e3,
+            paper.p95_m * 1e3,
+            paper.rmse_m * 1e3,
+            ref_truth.rmse_m * 1e3,
+            lod.stats.triangles,
+            lod_truth.rmse_m * 1e3,
+            lod_truth.p95_m * 1e3,
+        );
+        figures.push((truth, paper, lod.stats.triangles as f64 / model.stats.triangles as f64, lod_truth));
+    }
+    // Scanner noise only (1 cm range noise, true trajectory): the issue's figures.
+    let (truth, paper, lod_ratio, lod_truth) = figures[0];
+    assert!(truth.rmse_m <= 0.005, "RMSE vs the analytic surface {:.2} mm > 5 mm", truth.rmse_m * 1e3);
+    assert!(paper.mean_m <= 0.00183, "mean vs full-density reference {:.2} mm > 1.83 mm", paper.mean_m * 1e3);
+    assert!(paper.p95_m <= 0.0063, "p95 vs full-density reference {:.2} mm > 6.3 mm", paper.p95_m * 1e3);
+    assert!(lod_ratio <= 0.15, "LOD keeps {:.0}% of the triangles", lod_ratio * 100.0);
+    assert!(lod_truth.rmse_m <= 0.008, "LOD RMSE {:.2} mm", lod_truth.rmse_m * 1e3);
+    // Through lidar_ingest's estimated trajectory the georeferencing error (~1.4x the
+    // scanner noise, issue 5) adds to it: the surface cannot be better than its points.
+    let (truth, paper, _, _) = figures[1];
+    assert!(truth.rmse_m <= 0.010, "estimated trajectory: RMSE {:.2} mm > 10 mm", truth.rmse_m * 1e3);
+    assert!(paper.mean_m <= 0.00183, "estimated trajectory: mean vs reference {:.2} mm", paper.mean_m * 1e3);
+}
