@@ -3,6 +3,10 @@
 //! - [`mesh`]: the triangle mesh type and the OBJ/MTL writer;
 //! - [`surface`]: the road surface (height-field screened Poisson, quadtree simplification);
 //! - [`distance`]: MeshLab-style distance from a reference mesh;
+//! - [`markings`]: marking meshes draped on the road;
+//! - [`assets`]: plants, poles and buildings as assets;
+//! - [`gltf`]: the GLB writer;
+//! - [`reconstruct()`]: the whole scene and its output folder;
 //! - [`error`]: [`ReconError`].
 
 // Unit tests may unwrap: a failed unwrap there is a failed test.
@@ -11,8 +15,12 @@
 pub mod assets;
 pub mod distance;
 pub mod error;
+pub mod gltf;
+pub mod markings;
 pub mod mesh;
+pub mod reconstruct;
 pub mod surface;
 
 pub use error::{ReconError, Result};
 pub use mesh::Mesh;
+pub use reconstruct::{reconstruct, ReconConfig, Reconstruction};

@@ -1,0 +1,256 @@
+//! The whole reconstruction of a labelled cloud, and its output folder.
+//!
+//! Per class: road surface + marking points → [`surface`](crate::surface) (the accurate
+//! model in `road.obj`, a plane-fitted level of detail in `scene.glb`); marking points →
+//! [`markings`](crate::markings); trees → plant assets, traffic poles → pole assets,
+//! buildings → extruded footprints ([`assets`](crate::assets)). Green belt and car points
+//! are counted, not modelled (cars move; the green belt is ground under the plants).
+
+use std::path::Path;
+use std::time::Instant;
+
+use serde_json::json;
+use tjy_cloud::{label, Cloud};
+
+use crate::assets::{self, Asset, BuildingConfig, PoleConfig, VegetationConfig};
+use crate::error::{ReconError, Result};
+use crate::gltf::{write_glb, GlbPart};
+use crate::markings::{markings, MarkingConfig, Markings};
+use crate::mesh::{write_atomic, write_obj, Mesh, ObjPart};
+use crate::surface::{reconstruct_surface, Surface, SurfaceConfig};
+
+/// Every parameter of [`reconstruct`].
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ReconConfig {
+    pub surface: SurfaceConfig,
+    /// Simplification tolerance of the road's level of detail in `scene.glb` (m RMS).
+    pub lod_simplify_m: LodTolerance,
+    pub markings: MarkingConfig,
+    pub vegetation: VegetationConfig,
+    pub poles: PoleConfig,
+    pub buildings: BuildingConfig,
+    /// Grid cell of the road's level of detail (m).
+    pub lod_cell_m: f64,
+    /// In a fused cloud, image-cloud road points are used only in cells of this size (m)
+    /// that hold no laser road point.
+    pub image_ground_cell_m: f64,
+}
+
+impl Default for ReconConfig {
+    fn default() -> Self {
+        Self {
+            surface: SurfaceConfig::default(),
+            lod_simplify_m: LodTolerance::default(),
+            markings: MarkingConfig::default(),
+            vegetation: VegetationConfig::default(),
+            poles: PoleConfig::default(),
+            buildings: BuildingConfig::default(),
+            image_ground_cell_m: 1.0,
+            lod_cell_m: 0.48,
+        }
+    }
+}
+
+/// The LOD tolerance (a newtype so its default is not 0).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(transparent)]
+pub struct LodTolerance(pub f64);
+
+impl Default for LodTolerance {
+    fn default() -> Self {
+        Self(0.005)
+    }
+}
+
+/// A reconstructed scene.
+#[derive(Debug, Clone)]
+pub struct Reconstruction {
+    pub road: Option<Surface>,
+    pub road_lod: Mesh,
+    pub markings: Markings,
+    pub vegetation: Mesh,
+    pub poles: Mesh,
+    pub buildings: Mesh,
+    pub assets: Vec<Asset>,
+    pub report: serde_json::Value,
+}
+
+/// Class colours (linear RGBA) and material names, by label.
+pub const CLASS_COLOURS: [(&str, [f32; 4]); 7] = [
+    ("road_marking", [0.90, 0.90, 0.88, 1.0]),
+    ("road_surface", [0.12, 0.12, 0.13, 1.0]),
+    ("green_belt", [0.20, 0.45, 0.15, 1.0]),
+    ("car", [0.60, 0.10, 0.10, 1.0]),
+    ("traffic_pole", [0.45, 0.47, 0.50, 1.0]),
+    ("tree", [0.10, 0.35, 0.08, 1.0]),
+    ("building", [0.72, 0.66, 0.58, 1.0]),
+];
+
+/// Reconstructs a labelled cloud (`label` column required; label 255 = unlabelled is
+/// skipped and counted).
+///
+/// # Errors
+/// [`ReconError::Input`] when the cloud has no labels; a parameter error names the
+/// parameter. A class with too few points is left empty, not an error.
+pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
+    let t0 = Instant::now();
+    let labels = cloud.label.as_ref().ok_or_else(|| {
+        ReconError::input("input cloud", "has no 'label' column: segment it first (tjy segment infer)")
+    })?;
+    // A fused cloud says where each point came from (`fused_from`: 0 laser, 1 image).
+    let from = cloud.extra("fused_from").map(|e| &e.values);
+    let mut by_class: Vec<Vec<[f64; 3]>> = vec![Vec::new(); 7];
+    let mut image_ground: Vec<[f64; 3]> = Vec::new();
+    let mut unlabelled = 0usize;
+    let mut non_finite = 0usize;
+    for (i, (p, &l)) in cloud.xyz.iter().zip(labels).enumerate() {
+        if !p.iter().all(|c| c.is_finite()) {
+            non_finite += 1;
+        } else if (l as usize) < 7 {
+            let image = from.is_some_and(|f| f[i] != 0.0);
+            if image && (l == label::ROAD_SURFACE || l == label::ROAD_MARKING) {
+                image_ground.push(*p);
+            } else {
+                by_class[l as usize].push(*p);
+            }
+        } else {
+            unlabelled += 1;
+        }
+    }
+    // The road surface takes the laser's points (cm-accurate) wherever the laser saw the
+    // road, and the image cloud's only where it did not (coverage beyond the drive).
+    let image_ground_total = image_ground.len();
+    let image_ground_kept = {
+        let cell = cfg.image_ground_cell_m;
+        let key = |p: &[f64; 3]| ((p[0] / cell).floor() as i64, (p[1] / cell).floor() as i64);
+        let laser: std::collections::HashSet<(i64, i64)> = by_class[label::ROAD_SURFACE as usize]
+            .iter()
+            .chain(&by_class[label::ROAD_MARKING as usize])
+            .map(key)
+            .collect();
+        let mut kept = 0usize;
+        for p in image_ground {
+            if !laser.contains(&key(&p)) {
+                kept += 1;
+                by_class[label::ROAD_SURFACE as usize].push(p);
+            }
+        }
+        kept
+    };
+    let mut timings = serde_json::Map::new();
+    let mut tick = |name: &str, t: Instant| {
+        timings.insert(name.to_string(), json!(t.elapsed().as_secs_f64()));
+    };
+
+    let t = Instant::now();
+    let mut ground: Vec<[f64; 3]> = by_class[label::ROAD_SURFACE as usize].clone();
+    ground.extend_from_slice(&by_class[label::ROAD_MARKING as usize]);
+    let road = if ground.len() >= 3 { Some(reconstruct_surface(&ground, &cfg.surface)?) } else { None };
+    // The level of detail: the same points solved on a coarser grid (more points averaged
+    // per node, so the planar stretches merge), then simplified.
+    let road_lod = match &road {
+        Some(_) => {
+            let lod_cfg = SurfaceConfig {
+                depth: None,
+                cell_m: Some(cfg.lod_cell_m),
+                simplify_m: cfg.lod_simplify_m.0,
+                close_cells: cfg.surface.close_cells.div_ceil(2),
+                ..cfg.surface.clone()
+            };
+            reconstruct_surface(&ground, &lod_cfg)?.mesh
+        }
+        None => Mesh::default(),
+    };
+    tick("road_s", t);
+
+    let t = Instant::now();
+    let marks = markings(&by_class[label::ROAD_MARKING as usize], road.as_ref().map(|s| &s.grid), &cfg.markings)?;
+    tick("markings_s", t);
+
+    let t = Instant::now();
+    let (mut veg_assets, vegetation) = assets::vegetation(&by_class[label::TREE as usize], &cfg.vegetation)?;
+    tick("vegetation_s", t);
+    let t = Instant::now();
+    let (mut pole_assets, poles) = assets::poles(&by_class[label::TRAFFIC_POLE as usize], &cfg.poles)?;
+    tick("poles_s", t);
+    let t = Instant::now();
+    let (mut bld_assets, buildings) = assets::buildings(&by_class[label::BUILDING as usize], &cfg.buildings)?;
+    tick("buildings_s", t);
+
+    let mut all = Vec::new();
+    for part in [&mut veg_assets, &mut pole_assets, &mut bld_assets] {
+        assets::renumber(part, all.len() as u32);
+        all.append(part);
+    }
+    let count = |k: &str| all.iter().filter(|a| a.kind.starts_with(k)).count();
+    let report = json!({
+        "input_points": cloud.len(),
+        "non_finite": non_finite,
+        "unlabelled": unlabelled,
+        "image_road_points": {"total": image_ground_total, "used": image_ground_kept},
+        "class_points": by_class.iter().map(Vec::len).collect::<Vec<_>>(),
+        "not_modelled": {"green_belt": by_class[label::GREEN_BELT as usize].len(), "car": by_class[label::CAR as usize].len()},
+        "road": road.as_ref().map(|s| serde_json::to_value(&s.stats).unwrap_or_default()),
+        "road_lod_triangles": road_lod.triangles.len(),
+        "markings": marks.stats,
+        "assets": {"trees": count("tree"), "shrubs": count("shrub"), "poles": count("pole"), "buildings": count("building")},
+        "triangles": {
+            "road": road.as_ref().map(|s| s.mesh.triangles.len()).unwrap_or(0),
+            "markings": marks.mesh.triangles.len(),
+            "vegetation": vegetation.triangles.len(),
+            "poles": poles.triangles.len(),
+            "buildings": buildings.triangles.len(),
+        },
+        "timings_s": timings,
+        "total_s": t0.elapsed().as_secs_f64(),
+    });
+    Ok(Reconstruction { road, road_lod, markings: marks, vegetation, poles, buildings, assets: all, report })
+}
+
+impl Reconstruction {
+    /// Writes the output folder: `road.obj`, `markings.obj`, `buildings.obj`,
+    /// `vegetation.obj`, `poles.obj` (each with its `.mtl`), `scene.glb`, `assets.json`,
+    /// `report.json`. Every file goes through a temporary name and a rename, so a failure
+    /// (a full disk) leaves no half-written file under a final name. Returns the report
+    /// with the bytes of each file added.
+    pub fn write(&self, dir: &Path) -> Result<serde_json::Value> {
+        std::fs::create_dir_all(dir).map_err(|source| ReconError::Write { path: dir.to_path_buf(), source })?;
+        let empty = Mesh::default();
+        let road = self.road.as_ref().map(|s| &s.mesh).unwrap_or(&empty);
+        let c = |l: u8| CLASS_COLOURS[l as usize];
+        let obj = |name: &str, l: u8, mesh: &Mesh| -> Result<u64> {
+            let (mat, col) = c(l);
+            write_obj(
+                &dir.join(format!("{name}.obj")),
+                &[ObjPart { name, material: mat, colour: [col[0], col[1], col[2]], mesh }],
+            )
+        };
+        let mut bytes = serde_json::Map::new();
+        bytes.insert("road.obj".into(), json!(obj("road", label::ROAD_SURFACE, road)?));
+        bytes.insert("markings.obj".into(), json!(obj("markings", label::ROAD_MARKING, &self.markings.mesh)?));
+        bytes.insert("buildings.obj".into(), json!(obj("buildings", label::BUILDING, &self.buildings)?));
+        bytes.insert("vegetation.obj".into(), json!(obj("vegetation", label::TREE, &self.vegetation)?));
+        bytes.insert("poles.obj".into(), json!(obj("poles", label::TRAFFIC_POLE, &self.poles)?));
+        let parts = [
+            ("road", label::ROAD_SURFACE, &self.road_lod),
+            ("markings", label::ROAD_MARKING, &self.markings.mesh),
+            ("buildings", label::BUILDING, &self.buildings),
+            ("vegetation", label::TREE, &self.vegetation),
+            ("poles", label::TRAFFIC_POLE, &self.poles),
+        ];
+        let glb: Vec<GlbPart<'_>> =
+            parts.iter().map(|&(name, l, mesh)| GlbPart { name, material: c(l).0, colour: c(l).1, mesh }).collect();
+        bytes.insert("scene.glb".into(), json!(write_glb(&dir.join("scene.glb"), &glb)?));
+        let js = |v: &serde_json::Value| serde_json::to_vec_pretty(v).unwrap_or_default();
+        let assets = js(&serde_json::to_value(&self.assets).unwrap_or_default());
+        write_atomic(&dir.join("assets.json"), &assets)
+            .map_err(|source| ReconError::Write { path: dir.join("assets.json"), source })?;
+        bytes.insert("assets.json".into(), json!(assets.len()));
+        let mut report = self.report.clone();
+        report["bytes"] = serde_json::Value::Object(bytes);
+        write_atomic(&dir.join("report.json"), &js(&report))
+            .map_err(|source| ReconError::Write { path: dir.join("report.json"), source })?;
+        Ok(report)
+    }
+}
