@@ -139,9 +139,12 @@ impl Default for FineConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct RoadConfig {
     pub classes: Vec<u8>,
-    /// The source road is voxel-downsampled to about this fraction of its points (the
-    /// paper: the image cloud has ~20× more ground points, so 1/20).
-    pub keep_fraction: f64,
+    /// The source road is voxel-downsampled to about this fraction of its points. `None`
+    /// (the default): to as many points as the target road has, never more than it has
+    /// itself — the paper's intent (its image cloud had ~20× more ground points than the
+    /// laser, so it kept 1/20) for any density. A fixed 1/20 of the test world's 20 pts/m²
+    /// image road left 2.5 k points and 0.03° of roll noise.
+    pub keep_fraction: Option<f64>,
     /// Fewest road points (each cloud, after thinning) for the step to run.
     pub min_points: usize,
     /// What the step estimates; the rest keeps the all-class value. A road fixes roll,
@@ -154,7 +157,7 @@ impl Default for RoadConfig {
     fn default() -> Self {
         RoadConfig {
             classes: vec![label::ROAD_MARKING, label::ROAD_SURFACE],
-            keep_fraction: 0.05,
+            keep_fraction: None,
             min_points: 100,
             free: Directions::Vertical,
         }
@@ -218,7 +221,9 @@ impl FuseConfig {
         if let Some(m) = self.fine.max_correspondence_m {
             FuseError::check_positive("fine.max_correspondence_m", m)?;
         }
-        FuseError::check_range("road.keep_fraction", self.road.keep_fraction, 1e-6, 1.0, "in (0, 1]")?;
+        if let Some(f) = self.road.keep_fraction {
+            FuseError::check_range("road.keep_fraction", f, 1e-6, 1.0, "in (0, 1]")?;
+        }
         FuseError::check_range("min_fitness", self.min_fitness, 0.0, 1.0, "in [0, 1]")?;
         FuseError::check_range("facade.max_normal_z", self.facade.max_normal_z, 0.0, 1.0, "in [0, 1]")?;
         if let Some(v) = self.facade.voxel_m {

@@ -14,7 +14,8 @@
 //!    constrain (one plane) means a degenerate scene: both make the report degenerate.
 //! 4. **Fine, per class** (`per_class` and both clouds labelled), each starting from step 3:
 //!    - road (`road.classes`): the source road thinned by a voxel grid to `keep_fraction` of
-//!      its points, ICP onto the full target road. A road fixes only height, roll and pitch,
+//!      its points (default: to the target road's count when it has more), ICP onto the
+//!      full target road. A road fixes only height, roll and pitch,
 //!      so only those move (`road.free`, default `vertical`); yaw and the horizontal shift
 //!      keep step 3's values (see [`crate::icp`]), which is why the class steps start from
 //!      the all-class result rather than the coarse one. (Left free, a crowned road's weak
@@ -205,8 +206,13 @@ pub fn fuse(source: &Cloud, target: &Cloud, config: &FuseConfig, clock: &dyn Sto
             pts.iter().zip(idx).filter(|(_, &i)| classes.contains(&labels[i])).map(|(p, _)| *p).collect()
         };
         let classes = &config.road.classes;
-        let src_road = thin_to_fraction(&pick(&src, &src_index, src_labels, classes), config.road.keep_fraction)?;
+        let src_road = pick(&src, &src_index, src_labels, classes);
         let tgt_road = pick(&tgt, &tgt_index, tgt_labels, classes);
+        let fraction = config
+            .road
+            .keep_fraction
+            .unwrap_or_else(|| (tgt_road.len() as f64 / src_road.len().max(1) as f64).clamp(1e-6, 1.0));
+        let src_road = thin_to_fraction(&src_road, fraction)?;
         let (report, t) = class_step(
             "road_surface",
             &src_road,
