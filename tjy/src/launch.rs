@@ -13,6 +13,7 @@ pub fn kinds() -> Vec<NodeKind> {
     k.push(tjy_drive_sim::node::kind());
     k.push(tjy_lidar_ingest::node::kind());
     k.push(tjy_segmenter::node::kind());
+    k.push(tjy_fuser::node::kind());
     k
 }
 
