@@ -1,0 +1,297 @@
+//! Vegetation assets (paper §5): voxel filter → projection density filter → Euclidean
+//! clusters → touching crowns split into plants → a box per plant → the closest template.
+//!
+//! **Projection density, at any density.** The paper keeps the 10 cm xy cells holding more
+//! than T = 500 points, a number tied to its own cloud's density. Here the cells count
+//! voxels (after the voxel filter, as in the paper) and the threshold is relative: T =
+//! `density_ratio` × the median count over occupied cells (`density_threshold` overrides it
+//! with an absolute count, `Some(500.0)` being the paper's rule). A cell keeps its voxels
+//! when its count is ≥ T. Doubling the sampling density doubles every column count and the
+//! median alike, so the same cells survive at any density: sparse stray columns (fewer
+//! than `density_ratio` of a typical column) go, crowns and trunks stay.
+//!
+//! **Cluster sizes.** `min_points` counts *input* points (the evidence behind a plant, the
+//! same at any voxel size), `max_voxels` counts voxels, as the paper's 250 000 applies to
+//! its voxel-filtered cloud.
+//!
+//! **Touching crowns.** Euclidean clustering at 1 m merges crowns closer than 1 m. Each
+//! cluster is split like a marker-controlled watershed on its canopy height model: the
+//! highest point per 10 cm cell, holes closed by a max filter (`fill_m`), smoothed by a
+//! mean filter (`smooth_m`); tree tops are the local maxima within `seed_radius_m` standing
+//! at least `min_tree_height_m` above the cluster's lowest point; two tops whose straight
+//! line never dips more than `valley_m` below the lower one are one crown (the lower top
+//! is dropped). Cells are flooded from the tops in decreasing height, so a boundary forms
+//! in the valley between crowns, whatever their sizes; points take their cell's plant.
+//! Trunks stand under their crown and go with it.
+
+use std::cmp::Reverse;
+use std::collections::{BinaryHeap, HashMap};
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::grid::Raster;
+use super::library::closest_plant;
+use super::{bottom_center, boxes_of, check_positive, check_range, clusters_of, prepare, Asset, AssetStats};
+use crate::error::Result;
+use crate::mesh::Mesh;
+
+/// Parameters of [`vegetation`]; [`Default`] gives the paper's values where it has them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct VegetationConfig {
+    /// Voxel filter leaf (m).
+    pub voxel_m: f64,
+    /// Projection grid cell (m; paper: 0.1).
+    pub cell_m: f64,
+    /// Relative density threshold: fraction of the median occupied-cell count.
+    pub density_ratio: f64,
+    /// Absolute density threshold (voxels per cell), overriding `density_ratio`.
+    pub density_threshold: Option<f64>,
+    /// Euclidean cluster tolerance (m; paper: 1).
+    pub tolerance_m: f64,
+    /// Fewest input points in a cluster, and in a split plant (paper: 100).
+    pub min_points: usize,
+    /// Most voxels in a cluster (paper: 250 000).
+    pub max_voxels: usize,
+    /// Split clusters of touching crowns into plants.
+    pub split_touching: bool,
+    /// Canopy model: hole filling (max filter) and smoothing (mean filter) radii (m).
+    pub fill_m: f64,
+    pub smooth_m: f64,
+    /// Tree tops: local maxima within this radius (m).
+    pub seed_radius_m: f64,
+    /// Tree tops stand at least this high above the cluster's lowest point (m).
+    pub min_tree_height_m: f64,
+    /// Two tops are two crowns when the canopy dips at least this much between them (m).
+    pub valley_m: f64,
+}
+
+impl Default for VegetationConfig {
+    fn default() -> Self {
+        Self {
+            voxel_m: 0.05,
+            cell_m: 0.1,
+            density_ratio: 0.25,
+            density_threshold: None,
+            tolerance_m: 1.0,
+            min_points: 100,
+            max_voxels: 250_000,
+            split_touching: true,
+            fill_m: 0.3,
+            smooth_m: 0.4,
+            seed_radius_m: 1.0,
+            min_tree_height_m: 1.5,
+            valley_m: 0.5,
+        }
+    }
+}
+
+impl VegetationConfig {
+    /// Every parameter in range, or a [`crate::ReconError::Param`] naming the first that
+    /// is not.
+    pub fn validate(&self) -> Result<()> {
+        check_positive("voxel_m", self.voxel_m)?;
+        check_positive("cell_m", self.cell_m)?;
+        check_range("density_ratio", self.density_ratio, 0.0, 100.0)?;
+        if let Some(t) = self.density_threshold {
+            check_range("density_threshold", t, 0.0, 1e12)?;
+        }
+        check_positive("tolerance_m", self.tolerance_m)?;
+        if self.max_voxels == 0 {
+            return Err(crate::ReconError::param("max_voxels", 0, "must be > 0"));
+        }
+        check_range("fill_m", self.fill_m, 0.0, 10.0)?;
+        check_range("smooth_m", self.smooth_m, 0.0, 10.0)?;
+        check_positive("seed_radius_m", self.seed_radius_m)?;
+        check_range("min_tree_height_m", self.min_tree_height_m, 0.0, 1000.0)?;
+        check_range("valley_m", self.valley_m, 0.0, 1000.0)?;
+        // Rasters are per cluster; a cell this small against the tolerance would make
+        // them huge.
+        if self.cell_m < 0.01 {
+            return Err(crate::ReconError::param("cell_m", self.cell_m, "must be ≥ 0.01"));
+        }
+        Ok(())
+    }
+}
+
+/// Plants from tree points: their assets and the template meshes (see the module docs).
+///
+/// # Errors
+/// A parameter out of range ([`VegetationConfig::validate`]); a finite point too far from
+/// the origin for the voxel grid.
+pub fn vegetation(points: &[[f64; 3]], cfg: &VegetationConfig) -> Result<(Vec<Asset>, Mesh)> {
+    vegetation_with_stats(points, cfg).map(|(a, m, _)| (a, m))
+}
+
+/// [`vegetation`], with what it saw and did.
+pub fn vegetation_with_stats(points: &[[f64; 3]], cfg: &VegetationConfig) -> Result<(Vec<Asset>, Mesh, AssetStats)> {
+    cfg.validate()?;
+    let mut stats = AssetStats::default();
+    let prep = prepare(points, cfg.voxel_m, &mut stats)?;
+    let vox = &prep.voxels;
+
+    // Projection density: voxels per xy cell, hashed.
+    let cell_of = |p: &[f64; 3]| ((p[0] / cfg.cell_m).floor() as i64, (p[1] / cfg.cell_m).floor() as i64);
+    let mut counts: HashMap<(i64, i64), u32> = HashMap::new();
+    for p in &vox.points {
+        *counts.entry(cell_of(p)).or_insert(0) += 1;
+    }
+    let threshold = cfg.density_threshold.unwrap_or_else(|| {
+        let mut c: Vec<u32> = counts.values().copied().collect();
+        c.sort_unstable();
+        c.get(c.len() / 2).map_or(0.0, |&m| cfg.density_ratio * f64::from(m))
+    });
+    stats.density_threshold = threshold;
+    let kept: Vec<u32> =
+        (0..vox.len() as u32).filter(|&v| f64::from(counts[&cell_of(&vox.points[v as usize])]) >= threshold).collect();
+    stats.density_dropped = vox.len() - kept.len();
+
+    let clusters = clusters_of(&prep, &kept, cfg.tolerance_m, cfg.min_points, cfg.max_voxels, &mut stats)?;
+
+    // Plants: per cluster, the split pieces (voxel lists), in cluster order.
+    let pieces: Vec<Vec<Vec<u32>>> = clusters
+        .par_iter()
+        .map(|c| if cfg.split_touching { split_crowns(&vox.points, c, cfg) } else { vec![c.clone()] })
+        .collect();
+    stats.clusters_split = pieces.iter().filter(|p| p.len() > 1).count();
+    let mut label = vec![u32::MAX; vox.len()];
+    let mut n = 0u32;
+    for piece in pieces.iter().flatten() {
+        let weight: usize = piece.iter().map(|&v| vox.counts[v as usize] as usize).sum();
+        if weight < cfg.min_points {
+            stats.pieces_too_small += 1;
+            continue;
+        }
+        for &v in piece {
+            label[v as usize] = n;
+        }
+        n += 1;
+    }
+
+    let boxes = boxes_of(&prep, &label, n as usize);
+    let mut assets = Vec::with_capacity(boxes.len());
+    let mut mesh = Mesh::default();
+    for (min, max, _) in boxes {
+        let size: [f64; 3] = std::array::from_fn(|k| max[k] - min[k]);
+        let t = closest_plant(size);
+        mesh.append(&t.fit(min, max));
+        assets.push(Asset {
+            id: assets.len() as u32,
+            class: 5,
+            kind: t.species.kind().into(),
+            min,
+            max,
+            bottom_center: bottom_center(min, max),
+            template: t.name.into(),
+        });
+    }
+    stats.assets = assets.len();
+    stats.triangles = mesh.triangles.len();
+    Ok((assets, mesh, stats))
+}
+
+/// A total order on raster values for the flood queue (values are never NaN there).
+#[derive(PartialEq, PartialOrd)]
+struct Height(f64);
+impl Eq for Height {}
+impl Ord for Height {
+    fn cmp(&self, o: &Self) -> std::cmp::Ordering {
+        self.0.total_cmp(&o.0)
+    }
+}
+
+/// Splits one cluster (voxel indices into `pts`) into plants (see the module docs).
+fn split_crowns(pts: &[[f64; 3]], cluster: &[u32], cfg: &VegetationConfig) -> Vec<Vec<u32>> {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for &v in cluster {
+        for k in 0..3 {
+            lo[k] = lo[k].min(pts[v as usize][k]);
+            hi[k] = hi[k].max(pts[v as usize][k]);
+        }
+    }
+    let cells = |m: f64| (m / cfg.cell_m).round() as usize;
+    let mut chm = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], cfg.cell_m, cells(cfg.fill_m) + 1);
+    let cell_of: Vec<usize> = cluster.iter().map(|&v| chm.index(pts[v as usize])).collect();
+    for (&v, &c) in cluster.iter().zip(&cell_of) {
+        let z = pts[v as usize][2];
+        if chm.v[c].is_nan() || z > chm.v[c] {
+            chm.v[c] = z;
+        }
+    }
+    // Close holes (empty cells take the highest value near them; occupied cells keep
+    // theirs, so valleys stay as deep as they are), then smooth.
+    let filled = chm.max_filter(cells(cfg.fill_m));
+    let closed =
+        Raster { v: chm.v.iter().zip(&filled.v).map(|(&a, &b)| if a.is_nan() { b } else { a }).collect(), ..chm };
+    let h = closed.mean_filter(cells(cfg.smooth_m));
+    let win = h.max_filter(cells(cfg.seed_radius_m).max(1));
+
+    // Tree tops, highest first (ties: smaller cell index first).
+    let mut tops: Vec<usize> = (0..h.v.len())
+        .filter(|&c| !h.v[c].is_nan() && h.v[c] >= win.v[c] && h.v[c] - lo[2] >= cfg.min_tree_height_m)
+        .collect();
+    tops.sort_by(|&a, &b| h.v[b].total_cmp(&h.v[a]).then(a.cmp(&b)));
+    let mut seeds: Vec<usize> = Vec::new();
+    'top: for &t in &tops {
+        for &s in &seeds {
+            if !valley_between(&h, s, t, cfg.valley_m) {
+                continue 'top;
+            }
+        }
+        seeds.push(t);
+    }
+    if seeds.len() < 2 {
+        return vec![cluster.to_vec()];
+    }
+
+    // Flood from the tops in decreasing height.
+    let mut owner = vec![u32::MAX; h.v.len()];
+    let mut queue = BinaryHeap::new();
+    for (k, &s) in seeds.iter().enumerate() {
+        owner[s] = k as u32;
+        queue.push((Height(h.v[s]), Reverse(s)));
+    }
+    while let Some((_, Reverse(c))) = queue.pop() {
+        let o = owner[c];
+        for nb in h.neighbours(c) {
+            if owner[nb] == u32::MAX && !h.v[nb].is_nan() {
+                owner[nb] = o;
+                queue.push((Height(h.v[nb]), Reverse(nb)));
+            }
+        }
+    }
+    let mut out = vec![Vec::new(); seeds.len()];
+    for (&v, &c) in cluster.iter().zip(&cell_of) {
+        let o = if owner[c] != u32::MAX {
+            owner[c]
+        } else {
+            // A cell no flood reached: the nearest top in xy.
+            let p = pts[v as usize];
+            let d2 = |s: usize| {
+                let q = h.center(s);
+                (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)
+            };
+            (0..seeds.len()).min_by(|&a, &b| d2(seeds[a]).total_cmp(&d2(seeds[b]))).unwrap_or(0) as u32
+        };
+        out[o as usize].push(v);
+    }
+    out.retain(|p| !p.is_empty());
+    out
+}
+
+/// Whether the canopy `h` dips at least `valley_m` below the lower of cells `a` and `b`
+/// (or has a gap) on the straight line between them.
+fn valley_between(h: &Raster, a: usize, b: usize, valley_m: f64) -> bool {
+    let (pa, pb) = (h.center(a), h.center(b));
+    let floor = h.v[a].min(h.v[b]) - valley_m;
+    let len = ((pb[0] - pa[0]).powi(2) + (pb[1] - pa[1]).powi(2)).sqrt();
+    let steps = (len / (0.5 * h.cell_m)).ceil().max(1.0) as usize;
+    (0..=steps).any(|s| {
+        let t = s as f64 / steps as f64;
+        let p = [pa[0] + t * (pb[0] - pa[0]), pa[1] + t * (pb[1] - pa[1]), 0.0];
+        let v = h.v[h.index(p)];
+        v.is_nan() || v <= floor
+    })
+}
