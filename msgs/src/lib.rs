@@ -28,7 +28,7 @@ pub use types::sensor_msgs::{
     RegionOfInterest,
 };
 pub use types::shape_msgs::{Mesh, MeshTriangle};
-pub use types::std_msgs::{ColorRGBA, Header};
+pub use types::std_msgs::{ColorRGBA, Header, StringMsg};
 pub use types::tf2_msgs::TFMessage;
-pub use types::tjy_msgs::{MessageChunk, RegistrationReport};
+pub use types::tjy_msgs::{Asset, AssetArray, LabeledMesh, Lane, LaneArray, MessageChunk, RegistrationReport};
 pub use types::visualization_msgs::{Marker, MarkerArray, MeshFile, UVCoordinate};

@@ -48,6 +48,7 @@ static ALL: &[TypeEntry] = entries![
     Duration,
     Header,
     ColorRGBA,
+    StringMsg,
     Point,
     Vector3,
     Quaternion,
@@ -79,6 +80,11 @@ static ALL: &[TypeEntry] = entries![
     Clock,
     MessageChunk,
     RegistrationReport,
+    LabeledMesh,
+    Asset,
+    AssetArray,
+    Lane,
+    LaneArray,
 ];
 
 /// Every type this crate defines.
