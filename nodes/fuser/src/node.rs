@@ -228,19 +228,22 @@ fn drain(sub: &mut Subscriber<PointCloud2>, max: usize, mut f: impl FnMut(&Point
     Ok(n)
 }
 
-/// Adds `m` to `input` (and its stamp to the latest), or counts and logs why not.
-fn accept(node: &Node, input: &mut Input, m: &PointCloud2, max_points: usize, stamp: &mut Time) {
+/// Adds `m` to `input` (and its stamp to the latest), or counts and logs why not; whether
+/// it was added.
+fn accept(node: &Node, input: &mut Input, m: &PointCloud2, max_points: usize, stamp: &mut Time) -> bool {
     match input.push(m, max_points) {
         Ok(()) => {
             if m.header.stamp.as_nanos() > stamp.as_nanos() {
                 *stamp = m.header.stamp.clone();
             }
+            true
         }
         Err(e) => {
             input.skipped += 1;
             if input.skipped <= 5 || input.skipped % 100 == 0 {
                 tracing::warn!(parent: node.span(), topic = %input.topic, skipped = input.skipped, "unusable cloud skipped: {e}");
             }
+            false
         }
     }
 }
@@ -272,12 +275,14 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
     let mut job: Option<(Job, Instant, [usize; 2])> = None;
     let (mut fusions, mut failures) = (0u64, 0u64);
     while !stop.is_stopped() {
-        let mut n = 0;
+        // Messages received, and tiles added (an unusable message does not restart the idle
+        // period nor trigger another fusion).
+        let (mut n, mut added) = (0, 0);
         for (k, sub) in subs.iter_mut().enumerate() {
             let input = &mut inputs[k];
-            n += drain(sub, 64, |m| accept(node, input, m, p.max_points, &mut stamp))?;
+            n += drain(sub, 64, |m| added += usize::from(accept(node, input, m, p.max_points, &mut stamp)))?;
         }
-        if n > 0 {
+        if added > 0 {
             last_tile = Instant::now();
             dirty = true;
         }
@@ -330,9 +335,10 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
         if n == 0 {
             // Nothing came: wait a little on the laser input (the one that streams).
             if let Some(m) = subs[0].recv_timeout(Duration::from_millis(20))? {
-                accept(node, &mut inputs[0], &m.into_owned(), p.max_points, &mut stamp);
-                last_tile = Instant::now();
-                dirty = true;
+                if accept(node, &mut inputs[0], &m.into_owned(), p.max_points, &mut stamp) {
+                    last_tile = Instant::now();
+                    dirty = true;
+                }
             }
         }
     }

@@ -1,7 +1,8 @@
 //! The `fuser` node in a graph (inproc): laser and image tiles in (with unusable messages
 //! among them), after the idle period one fusion out — the fused cloud, the report and
 //! `map → uav_map` on `/tf`, identical to the library's `fuse()` on the same points — and
-//! late subscribers still get all three (transient local).
+//! late subscribers still get all three (transient local); a later unusable message starts
+//! nothing, a later tile a new fusion of everything.
 
 #![allow(clippy::unwrap_used)]
 
@@ -91,8 +92,15 @@ fn fuses_tiles_once_idle_publishes_latched_outputs_and_skips_bad_input() {
     let mut tf_sub = me.subscriber::<TFMessage>("/tf", Qos::transient_local(1)).unwrap();
     let fused = cloud_sub.recv_timeout(Duration::from_secs(10)).unwrap().expect("the fused cloud").into_owned();
     let tf = tf_sub.recv_timeout(Duration::from_secs(10)).unwrap().expect("the transform").into_owned();
-    // Nothing more comes: one fusion for one idle period.
-    assert!(report_sub.recv_timeout(Duration::from_millis(1500)).unwrap().is_none(), "a second fusion");
+    // An unusable message later starts nothing: one fusion for one idle period.
+    laser.publish(CloudLayout::new().with("x", PointField::FLOAT32, 1).zeroed_cloud(stamp(30), 3)).unwrap();
+    assert!(report_sub.recv_timeout(Duration::from_millis(2500)).unwrap().is_none(), "a second fusion");
+    // A tile arriving later is fused with everything before it.
+    laser.publish(to_pointcloud2(&laser_tiles[0], stamp(20), XyzType::F64)).unwrap();
+    let again = report_sub.recv_timeout(Duration::from_secs(300)).unwrap().expect("a second report").into_owned();
+    assert_eq!(again.header, stamp(20));
+    let json: serde_json::Value = serde_json::from_str(&again.report_json).unwrap();
+    assert_eq!(json["points"]["target"], target.len() + laser_tiles[0].len());
     stop.stop();
     let rep = h.join().unwrap();
     assert_eq!(rep.last_exit, "ok");
