@@ -7,6 +7,8 @@
 //! - [`assets`]: plants, poles and buildings as assets;
 //! - [`gltf`]: the GLB writer;
 //! - [`reconstruct()`]: the whole scene and its output folder;
+//! - [`node`]: the `reconstructor` node (labelled cloud tiles in, meshes, assets, lanes and
+//!   a report out);
 //! - [`error`]: [`ReconError`].
 
 // Unit tests may unwrap: a failed unwrap there is a failed test.
@@ -18,6 +20,7 @@ pub mod error;
 pub mod gltf;
 pub mod markings;
 pub mod mesh;
+pub mod node;
 pub mod reconstruct;
 pub mod surface;
 

@@ -14,7 +14,7 @@ use crate::mesh::Mesh;
 use crate::surface::HeightGrid;
 
 /// Parameters of [`markings`].
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct MarkingConfig {
     /// Raster cell (m).

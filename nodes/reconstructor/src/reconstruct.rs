@@ -20,7 +20,7 @@ use crate::mesh::{write_atomic, write_obj, Mesh, ObjPart};
 use crate::surface::{reconstruct_surface, Surface, SurfaceConfig};
 
 /// Every parameter of [`reconstruct`].
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct ReconConfig {
     pub surface: SurfaceConfig,
@@ -53,7 +53,7 @@ impl Default for ReconConfig {
 }
 
 /// The LOD tolerance (a newtype so its default is not 0).
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
 #[serde(transparent)]
 pub struct LodTolerance(pub f64);
 

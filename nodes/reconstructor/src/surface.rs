@@ -46,7 +46,7 @@ use crate::error::{ReconError, Result};
 use crate::mesh::Mesh;
 
 /// Parameters of [`reconstruct_surface`].
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct SurfaceConfig {
     /// Voxel side for downsampling the input (m); 0 keeps every point.
