@@ -37,9 +37,10 @@
 //! A message that decodes but is not a usable labelled cloud (no x/y/z, no `label` field,
 //! fields that overrun the point step, data shorter than the points need), or whose frame
 //! differs from the first tile's, is counted, logged (first 5, then every 100th) and
-//! skipped; so is a tile that would take the cloud past `max_points`. A message the
-//! transport already rejects (a PointCloud2 whose layout is inconsistent) is counted by
-//! the subscriber and reported as `malformed`. A reconstruction that fails, or an output
+//! skipped (it neither restarts the idle period nor triggers a reconstruction); so is a
+//! tile that would take the cloud past `max_points`. A message the transport already
+//! rejects (a PointCloud2 whose layout is inconsistent) is counted by the subscriber and
+//! reported as `malformed`. A reconstruction that fails, or an output
 //! folder that cannot be written, is logged and counted; the node keeps running.
 
 use std::path::PathBuf;
@@ -244,13 +245,17 @@ impl Input {
     }
 }
 
-/// Adds `m` to `input`, or counts and logs why not.
-fn accept(node: &Node, input: &mut Input, m: &PointCloud2, max_points: usize) {
+/// Adds `m` to `input`, or counts and logs why not; whether it was added.
+fn accept(node: &Node, input: &mut Input, m: &PointCloud2, max_points: usize) -> bool {
     input.received += 1;
-    if let Err(e) = input.push(m, max_points) {
-        input.skipped += 1;
-        if input.skipped <= 5 || input.skipped % 100 == 0 {
-            tracing::warn!(parent: node.span(), topic = %input.topic, skipped = input.skipped, "unusable cloud skipped: {e}");
+    match input.push(m, max_points) {
+        Ok(()) => true,
+        Err(e) => {
+            input.skipped += 1;
+            if input.skipped <= 5 || input.skipped % 100 == 0 {
+                tracing::warn!(parent: node.span(), topic = %input.topic, skipped = input.skipped, "unusable cloud skipped: {e}");
+            }
+            false
         }
     }
 }
@@ -387,8 +392,11 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
     let mut job: Option<(Job, Instant, usize)> = None;
     let (mut runs, mut failures) = (0u64, 0u64);
     while !stop.is_stopped() {
-        let n = drain(&mut sub, 64, |m| accept(node, &mut input, m, p.max_points))?;
-        if n > 0 {
+        // Messages received, and tiles added (an unusable message does not restart the idle
+        // period nor trigger another reconstruction).
+        let mut added = 0;
+        let n = drain(&mut sub, 64, |m| added += usize::from(accept(node, &mut input, m, p.max_points)))?;
+        if added > 0 {
             last_tile = Instant::now();
             dirty = true;
         }
@@ -452,9 +460,10 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
         }
         if n == 0 {
             if let Some(m) = sub.recv_timeout(Duration::from_millis(20))? {
-                accept(node, &mut input, &m.into_owned(), p.max_points);
-                last_tile = Instant::now();
-                dirty = true;
+                if accept(node, &mut input, &m.into_owned(), p.max_points) {
+                    last_tile = Instant::now();
+                    dirty = true;
+                }
             }
         }
     }

@@ -251,6 +251,43 @@ fn reconstructs_tiles_once_idle_publishes_latched_outputs_and_skips_bad_input() 
 }
 
 #[test]
+fn keep_after_flush_adds_later_tiles_and_a_bad_message_starts_nothing() {
+    let text = "transport: inproc\ncomposition: single_process\nnodes:\n  - node: reconstructor\n    name: recon\n    \
+                params: { idle_flush_s: 0.5, keep_after_flush: true }\n";
+    let kinds = [tjy_reconstructor::node::kind()];
+    let l = launch::parse(&std::env::temp_dir().join("recon_keep.launch.yaml"), text, &kinds).unwrap();
+    let ctx = l.context();
+    let stop = Stop::new();
+    let (node_ctx, node_stop, resolved, kind) = (ctx.clone(), stop.clone(), l.nodes[0].clone(), kinds[0]);
+    let h = std::thread::spawn(move || launch::run_single_node(&kind, &resolved, &node_ctx, &node_stop));
+    let me = ctx.node("tester").build().unwrap();
+    let cloud_pub = me.publisher::<PointCloud2>("/fused/cloud_labeled", Qos::reliable(16)).unwrap();
+    let mut report_sub = me.subscriber::<StringMsg>("/recon/report", Qos::transient_local(1)).unwrap();
+    wait_for("the node's subscription", 30, || (cloud_pub.subscriber_count() >= 1).then_some(()));
+    let header = Header { stamp: Time { sec: 1, nanosec: 0 }, frame_id: "map".into() };
+    let next = |sub: &mut tjy_graph::Subscriber<StringMsg>, secs: u64| {
+        let m = sub.recv_timeout(Duration::from_secs(secs)).unwrap()?.into_owned();
+        Some(serde_json::from_str::<serde_json::Value>(&m.data).unwrap())
+    };
+    let (road, objects) = (road(), objects());
+    cloud_pub.publish(to_pointcloud2(&road, header.clone(), XyzType::F64)).unwrap();
+    let first = next(&mut report_sub, 300).expect("a report");
+    assert_eq!((first["input"]["tiles"].as_u64(), first["assets"]["buildings"].as_u64()), (Some(1), Some(0)));
+    // No x/y/z: skipped, and no new reconstruction of the same tiles.
+    let no_xyz = CloudLayout::new().with("label", PointField::UINT8, 1).zeroed_cloud(header.clone(), 10);
+    cloud_pub.publish(no_xyz).unwrap();
+    assert!(next(&mut report_sub, 2).is_none(), "a bad message started a reconstruction");
+    cloud_pub.publish(to_pointcloud2(&objects, header, XyzType::F64)).unwrap();
+    let second = next(&mut report_sub, 300).expect("a second report");
+    assert_eq!(second["input"]["tiles"], 2);
+    assert_eq!(second["input"]["points"], road.len() + objects.len());
+    assert_eq!(second["input"]["skipped"], 1);
+    assert_eq!(second["assets"]["buildings"], 1);
+    stop.stop();
+    assert_eq!(h.join().unwrap().last_exit, "ok");
+}
+
+#[test]
 fn bad_params_are_refused_at_start() {
     let kinds = [tjy_reconstructor::node::kind()];
     for (params, what) in [("idle_flush_s: 0.0", "idle_flush_s"), ("recon: { surface: { voxel_m: -1.0 } }", "voxel_m")]
