@@ -14,6 +14,7 @@ pub fn kinds() -> Vec<NodeKind> {
     k.push(tjy_lidar_ingest::node::kind());
     k.push(tjy_segmenter::node::kind());
     k.push(tjy_fuser::node::kind());
+    k.push(tjy_reconstructor::node::kind());
     k
 }
 
