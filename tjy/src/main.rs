@@ -5,6 +5,7 @@ mod bag;
 mod bench;
 mod bench_ingest;
 mod fuse;
+mod reconstruct;
 mod ingest;
 mod launch;
 mod segment;
@@ -50,6 +51,8 @@ enum Command {
     Segment(segment::SegmentCommand),
     /// Register an image cloud onto a laser cloud (coarse RANSAC, per-class ICP) and fuse them.
     Fuse(fuse::FuseArgs),
+    /// A labelled cloud into the lightweight road model (OBJ meshes, scene.glb, assets.json).
+    Reconstruct(reconstruct::ReconstructArgs),
 }
 
 /// A progress bar on stderr, hidden when stderr is not a terminal (CI, pipes).
@@ -92,6 +95,7 @@ fn main() {
         Command::Ingest(a) => ingest::run(a),
         Command::Segment(c) => segment::run(c),
         Command::Fuse(a) => fuse::run(a),
+        Command::Reconstruct(a) => reconstruct::run(a),
     };
     if let Err(e) = result {
         eprintln!("tjy: error: {e:#}");

@@ -4,51 +4,20 @@
 //! and passes the Khronos glTF validator with 0 errors, the OBJ files load in Python
 //! `trimesh` with the reported counts, the run is deterministic, and bad input is named.
 
-use std::collections::HashMap;
+mod common;
+
 use std::process::Command;
 
 use tjy_cloud::Cloud;
-use tjy_drive_sim::common::read_ply;
-use tjy_drive_sim::WorldConfig;
-use tjy_lidar_ingest::geo::MapOrigin;
-use tjy_lidar_ingest::offline::{self, Topics};
-use tjy_lidar_ingest::IngestConfig;
 use tjy_reconstructor::{reconstruct, ReconConfig};
 
-/// The demo drive as a labelled cloud, and its size as a PointCloud2 would carry it
-/// (x, y, z float64, intensity float32, label uint8: 29 bytes a point).
+/// The demo scene as the fuser hands it over, and its size as a PointCloud2 would carry
+/// it.
 fn demo_cloud() -> (Cloud, u64) {
-    let repo = tjy_graph::testing::workspace_root();
-    let tdir = repo.join("bags/demo_truth");
-    let wc: WorldConfig =
-        serde_json::from_str(&std::fs::read_to_string(tdir.join("world.json")).expect("world.json")).expect("parses");
-    let g = wc.geo;
-    let cfg = IngestConfig {
-        map_origin: Some(MapOrigin {
-            latitude_deg: g.latitude_deg,
-            longitude_deg: g.longitude_deg,
-            altitude_m: g.altitude_m,
-        }),
-        ..IngestConfig::default()
-    };
-    let ply = read_ply(&tdir.join("drive_rays.ply")).expect("drive_rays.ply");
-    let col = |n: &str| ply.get(n).unwrap_or_else(|| panic!("truth column {n}"));
-    let (sc, scan, ray, label) = (col("scanner"), col("scan"), col("ray"), col("label"));
-    let labels: HashMap<(u8, u32, u16), u8> =
-        (0..ply.len()).map(|i| ((sc[i] as u8, scan[i] as u32, ray[i] as u16), label[i] as u8)).collect();
-    let (inputs, _) = offline::read_drive(&repo.join("bags/demo_drive"), &Topics::default()).expect("bag");
-    let mut pts = Vec::new();
-    offline::run(&inputs, cfg, |tile| pts.extend(tile.points)).expect("run");
-    let mut cloud = Cloud::from_xyz(pts.iter().map(|p| p.xyz).collect());
-    cloud.label = Some(
-        pts.iter()
-            .map(|p| {
-                let s =
-                    ((p.scan_ns - wc.drive.start_time_ns) as f64 * 1e-9 * wc.drive.scanners[0].rate_hz).round() as u32;
-                labels.get(&(p.scanner, s, p.ray)).copied().unwrap_or(255)
-            })
-            .collect(),
-    );
+    let d = common::demo_drive();
+    let tdir = d.truth_dir.clone();
+    let mut cloud = Cloud::from_xyz(d.estimated.iter().map(|(p, _)| p.xyz).collect());
+    cloud.label = Some(d.estimated.iter().map(|(_, l)| *l).collect());
     // The UAV cloud moved into the map with the true transform: the fused cloud the fuser
     // hands over, with its `fused_from` column (0 laser, 1 image).
     let uav = tjy_cloud::read(tdir.join("uav_cloud.ply")).expect("uav_cloud.ply");

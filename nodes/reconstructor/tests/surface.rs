@@ -4,66 +4,27 @@
 //! (a) the true analytic road surface of the scene and (b) the reconstruction from every
 //! point (the paper's measure, Figure 18: downsampled model vs full-density reference).
 
-use std::collections::HashMap;
-use std::path::Path;
+mod common;
 
-use tjy_drive_sim::common::read_ply;
-use tjy_drive_sim::{Scene, WorldConfig};
-use tjy_lidar_ingest::geo::MapOrigin;
-use tjy_lidar_ingest::offline::{self, Topics};
-use tjy_lidar_ingest::IngestConfig;
+use tjy_drive_sim::Scene;
 use tjy_reconstructor::distance::{mesh_error, samples, ErrorStats};
 use tjy_reconstructor::surface::{reconstruct_surface, SurfaceConfig};
 
 struct Drive {
-    /// Road points (class 0 or 1) georeferenced with the estimated trajectory.
     estimated: Vec<[f64; 3]>,
-    /// The same rays georeferenced with the true trajectory (scanner noise only).
     true_track: Vec<[f64; 3]>,
     scene: Scene,
 }
 
+/// Road points (class 0 or 1) of the demo drive, both georeferencings.
 fn drive() -> Drive {
-    let repo = tjy_graph::testing::workspace_root();
-    let bag = repo.join("bags/demo_drive");
-    let tdir = repo.join("bags/demo_truth");
-    let wc: WorldConfig =
-        serde_json::from_str(&std::fs::read_to_string(tdir.join("world.json")).expect("world.json")).expect("parses");
-    let g = wc.geo;
-    let cfg = IngestConfig {
-        map_origin: Some(MapOrigin {
-            latitude_deg: g.latitude_deg,
-            longitude_deg: g.longitude_deg,
-            altitude_m: g.altitude_m,
-        }),
-        ..IngestConfig::default()
-    };
-    let labels = ray_labels(&tdir, &wc);
-    let (inputs, bad) = offline::read_drive(&bag, &Topics::default()).expect("bag");
-    assert!(bad.is_empty(), "{bad:?}");
-    let mut est = Vec::new();
-    offline::run(&inputs, cfg.clone(), |tile| est.extend(tile.points)).expect("run");
-    let track = offline::read_pose_track(&bag, "/ips2/truth/odom").expect("truth track");
-    let tru = offline::georeference_with_track(&inputs, &cfg, &track).expect("georeference");
-    let road = |pts: &[tjy_lidar_ingest::GeoPoint]| -> Vec<[f64; 3]> {
-        pts.iter()
-            .filter(|p| {
-                let scan =
-                    ((p.scan_ns - wc.drive.start_time_ns) as f64 * 1e-9 * wc.drive.scanners[0].rate_hz).round() as u32;
-                matches!(labels.get(&(p.scanner, scan, p.ray)), Some(0 | 1))
-            })
-            .map(|p| p.xyz)
-            .collect()
-    };
-    let scene = Scene::generate(wc.seed, &wc.scene).expect("scene");
-    Drive { estimated: road(&est), true_track: road(&tru), scene }
-}
-
-fn ray_labels(dir: &Path, _wc: &WorldConfig) -> HashMap<(u8, u32, u16), u8> {
-    let ply = read_ply(&dir.join("drive_rays.ply")).expect("drive_rays.ply");
-    let col = |n: &str| ply.get(n).unwrap_or_else(|| panic!("truth column {n}"));
-    let (sc, scan, ray, label) = (col("scanner"), col("scan"), col("ray"), col("label"));
-    (0..ply.len()).map(|i| ((sc[i] as u8, scan[i] as u32, ray[i] as u16), label[i] as u8)).collect()
+    let d = common::demo_drive();
+    let scene = Scene::generate(d.world.seed, &d.world.scene).expect("scene");
+    Drive {
+        estimated: common::of_class(&d.estimated, &[0, 1]),
+        true_track: common::of_class(&d.true_track, &[0, 1]),
+        scene,
+    }
 }
 
 /// On the carriageway at least 30 cm from its edge: where the analytic height function is
