@@ -20,9 +20,12 @@
 //! mean filter (`smooth_m`); tree tops are the local maxima within `seed_radius_m` standing
 //! at least `min_tree_height_m` above the cluster's lowest point; two tops whose straight
 //! line never dips more than `valley_m` below the lower one are one crown (the lower top
-//! is dropped). Cells are flooded from the tops in decreasing height, so a boundary forms
-//! in the valley between crowns, whatever their sizes; points take their cell's plant.
-//! Trunks stand under their crown and go with it.
+//! is dropped). Cells are flooded from the seeds in decreasing height, so a boundary
+//! forms in the valley between crowns; points take their cell's plant.
+//! Trunks seen near the ground (compact upright groups in a band above the local ground)
+//! are seeds too, first: a small crown leaning on a tall one has no top of its own, but it
+//! has a trunk; a top is then only a new plant when the canopy dips between it and every
+//! trunk. Trunks stand under their crown and go with it.
 
 use std::cmp::Reverse;
 use std::collections::{BinaryHeap, HashMap};
@@ -65,6 +68,11 @@ pub struct VegetationConfig {
     pub min_tree_height_m: f64,
     /// Two tops are two crowns when the canopy dips at least this much between them (m).
     pub valley_m: f64,
+    /// Trunks: the height band above the local ground searched for them, and their
+    /// widest xy extent (m).
+    pub trunk_low_m: f64,
+    pub trunk_high_m: f64,
+    pub trunk_max_width_m: f64,
 }
 
 impl Default for VegetationConfig {
@@ -83,6 +91,9 @@ impl Default for VegetationConfig {
             seed_radius_m: 1.0,
             min_tree_height_m: 1.5,
             valley_m: 0.5,
+            trunk_low_m: 0.3,
+            trunk_high_m: 1.1,
+            trunk_max_width_m: 0.8,
         }
     }
 }
@@ -106,6 +117,9 @@ impl VegetationConfig {
         check_positive("seed_radius_m", self.seed_radius_m)?;
         check_range("min_tree_height_m", self.min_tree_height_m, 0.0, 1000.0)?;
         check_range("valley_m", self.valley_m, 0.0, 1000.0)?;
+        check_range("trunk_low_m", self.trunk_low_m, 0.0, 100.0)?;
+        check_range("trunk_high_m", self.trunk_high_m, self.trunk_low_m, 100.0)?;
+        check_positive("trunk_max_width_m", self.trunk_max_width_m)?;
         // Rasters are per cluster; a cell this small against the tolerance would make
         // them huge.
         if self.cell_m < 0.01 {
@@ -233,7 +247,17 @@ fn split_crowns(pts: &[[f64; 3]], cluster: &[u32], cfg: &VegetationConfig) -> Ve
         .filter(|&c| !h.v[c].is_nan() && h.v[c] >= win.v[c] && h.v[c] - lo[2] >= cfg.min_tree_height_m)
         .collect();
     tops.sort_by(|&a, &b| h.v[b].total_cmp(&h.v[a]).then(a.cmp(&b)));
+    // Trunks are tree positions whatever the crowns do (a small crown leaning on a tall
+    // one has no top of its own); tops far from every trunk add the trees whose trunks
+    // were not seen.
     let mut seeds: Vec<usize> = Vec::new();
+    for t in trunks(pts, cluster, lo, hi, cfg) {
+        let c = h.index([t[0], t[1], 0.0]);
+        if !h.v[c].is_nan() && !seeds.contains(&c) {
+            seeds.push(c);
+        }
+    }
+    seeds.sort_by(|&a, &b| h.v[b].total_cmp(&h.v[a]).then(a.cmp(&b)));
     'top: for &t in &tops {
         for &s in &seeds {
             if !valley_between(&h, s, t, cfg.valley_m) {
@@ -246,7 +270,7 @@ fn split_crowns(pts: &[[f64; 3]], cluster: &[u32], cfg: &VegetationConfig) -> Ve
         return vec![cluster.to_vec()];
     }
 
-    // Flood from the tops in decreasing height.
+    // Flood from the seeds in decreasing height.
     let mut owner = vec![u32::MAX; h.v.len()];
     let mut queue = BinaryHeap::new();
     for (k, &s) in seeds.iter().enumerate() {
@@ -278,6 +302,63 @@ fn split_crowns(pts: &[[f64; 3]], cluster: &[u32], cfg: &VegetationConfig) -> Ve
         out[o as usize].push(v);
     }
     out.retain(|p| !p.is_empty());
+    out
+}
+
+/// Trunk positions (xy) in one cluster: compact upright groups of points in the band
+/// `trunk_low_m..trunk_high_m` above the local ground (the lowest point within ±2 cells
+/// of 2 m), below every crown. A slice through a crown's underside is wider than
+/// `trunk_max_width_m` and is not a trunk.
+fn trunks(pts: &[[f64; 3]], cluster: &[u32], lo: [f64; 3], hi: [f64; 3], cfg: &VegetationConfig) -> Vec<[f64; 2]> {
+    let mut ground = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], 2.0, 0);
+    for &v in cluster {
+        let p = pts[v as usize];
+        let c = ground.index(p);
+        if ground.v[c].is_nan() || -p[2] > ground.v[c] {
+            ground.v[c] = -p[2];
+        }
+    }
+    let ground = ground.max_filter(2);
+    let band: Vec<[f64; 3]> = cluster
+        .iter()
+        .map(|&v| pts[v as usize])
+        .filter(|p| {
+            let above = p[2] + ground.v[ground.index(*p)];
+            (cfg.trunk_low_m..=cfg.trunk_high_m).contains(&above)
+        })
+        .collect();
+    if band.is_empty() {
+        return Vec::new();
+    }
+    let flat: Vec<[f64; 3]> = band.iter().map(|p| [p[0], p[1], 0.0]).collect();
+    let tree = tjy_cloud::KdTree::from_f64(&flat);
+    let opts = tjy_cloud::cluster::EuclideanOptions { tolerance_m: 0.25, min_size: 5, max_size: usize::MAX };
+    let Ok(groups) = tjy_cloud::cluster::euclidean_clusters(&tree, opts) else { return Vec::new() };
+    let mut out: Vec<[f64; 2]> = Vec::new();
+    for g in &groups.clusters {
+        let mut b =
+            [f64::INFINITY, f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
+        let (mut sx, mut sy) = (0.0, 0.0);
+        for &i in g {
+            let p = band[i as usize];
+            for k in 0..3 {
+                b[k] = b[k].min(p[k]);
+                b[k + 3] = b[k + 3].max(p[k]);
+            }
+            sx += p[0];
+            sy += p[1];
+        }
+        let wide = (b[3] - b[0]).max(b[4] - b[1]);
+        let tall = b[5] - b[2];
+        let c = [sx / g.len() as f64, sy / g.len() as f64];
+        // Two sides of one trunk seen apart are one trunk.
+        if wide <= cfg.trunk_max_width_m
+            && tall >= 0.5 * (cfg.trunk_high_m - cfg.trunk_low_m)
+            && out.iter().all(|o| (o[0] - c[0]).hypot(o[1] - c[1]) > cfg.trunk_max_width_m)
+        {
+            out.push(c);
+        }
+    }
     out
 }
 
