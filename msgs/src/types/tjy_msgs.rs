@@ -84,7 +84,7 @@ impl LabeledMesh {
     /// The first rule broken, in words.
     pub fn check(&self) -> Result<(), String> {
         let n = self.vertex_count();
-        if self.positions.len() % 3 != 0 {
+        if !self.positions.len().is_multiple_of(3) {
             return Err(format!("positions has {} values, not a multiple of 3", self.positions.len()));
         }
         if !self.normals.is_empty() && self.normals.len() != self.positions.len() {
@@ -93,7 +93,7 @@ impl LabeledMesh {
         if !self.colors.is_empty() && self.colors.len() != 4 * n {
             return Err(format!("colors has {} bytes for {n} vertices (want 0 or {})", self.colors.len(), 4 * n));
         }
-        if self.indices.len() % 3 != 0 {
+        if !self.indices.len().is_multiple_of(3) {
             return Err(format!("indices has {} values, not a multiple of 3", self.indices.len()));
         }
         if let Some(i) = self.indices.iter().find(|&&i| i as usize >= n) {
@@ -143,6 +143,7 @@ ros_message! {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use crate::types::builtin_interfaces::Time;

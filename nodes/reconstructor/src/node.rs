@@ -252,7 +252,7 @@ fn accept(node: &Node, input: &mut Input, m: &PointCloud2, max_points: usize) ->
         Ok(()) => true,
         Err(e) => {
             input.skipped += 1;
-            if input.skipped <= 5 || input.skipped % 100 == 0 {
+            if input.skipped <= 5 || input.skipped.is_multiple_of(100) {
                 tracing::warn!(parent: node.span(), topic = %input.topic, skipped = input.skipped, "unusable cloud skipped: {e}");
             }
             false
