@@ -22,7 +22,7 @@ use std::time::Instant;
 
 use tjy_cloud::KdTree;
 use tjy_drive_sim::Scene;
-use tjy_reconstructor::distance::{mesh_error, samples, ErrorStats};
+use tjy_reconstructor::distance::{samples, ErrorStats, MeshDistance};
 use tjy_reconstructor::surface::{reconstruct_surface, SurfaceConfig};
 use tjy_reconstructor::Mesh;
 
@@ -31,16 +31,20 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-fn scored(mesh: &Mesh, scene: &Scene, tree: &KdTree) -> ErrorStats {
-    let d: Vec<f64> = samples(mesh)
-        .iter()
+/// Mesh samples on the carriageway within 25 cm of an input point.
+fn scored_samples(mesh: &Mesh, scene: &Scene, tree: &KdTree) -> Vec<[f64; 3]> {
+    samples(mesh)
+        .into_iter()
         .filter(|p| scene.road_at(tjy_drive_sim::geom::V2::new(p[0], p[1]), -0.3).is_some())
         .filter(|p| {
             let q = tree.to_local([p[0], p[1], p[2]]);
             tree.nearest(q).is_some_and(|n| n.dist2 <= 0.0625)
         })
-        .map(|p| p[2] - scene.height(p[0], p[1]))
-        .collect();
+        .collect()
+}
+
+fn scored(mesh: &Mesh, scene: &Scene, tree: &KdTree) -> ErrorStats {
+    let d: Vec<f64> = scored_samples(mesh, scene, tree).iter().map(|p| p[2] - scene.height(p[0], p[1])).collect();
     ErrorStats::from_distances(&d)
 }
 
@@ -102,7 +106,15 @@ fn sweep(out: &std::path::Path, pts: &[[f64; 3]], scene: &Scene, tree: &KdTree, 
             times.push(t.elapsed().as_secs_f64());
         }
         let s = last.expect("ran");
-        let e = mesh_error(&s.mesh, &reference.mesh).expect("error");
+        // Distance from the reference over the same scored region (a coarser grid's
+        // footprint reaches past the reference's trimmed edges and closes holes the
+        // reference leaves open: only samples over the reference's footprint count).
+        let md = MeshDistance::new(&reference.mesh).expect("reference");
+        let inside: Vec<[f64; 3]> = scored_samples(&s.mesh, scene, tree)
+            .into_iter()
+            .filter(|p| reference.grid.height(p[0], p[1]).is_some())
+            .collect();
+        let e = ErrorStats::from_distances(&md.distances(&inside));
         let t = scored(&s.mesh, scene, tree);
         csv += &format!(
             "{v},{},{},{},{:.4},{:.3},{:.3},{:.3},{:.3},{:.3}\n",

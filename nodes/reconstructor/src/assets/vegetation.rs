@@ -206,9 +206,14 @@ pub fn vegetation_with_stats(points: &[[f64; 3]], cfg: &VegetationConfig) -> Res
 }
 
 /// A total order on raster values for the flood queue (values are never NaN there).
-#[derive(PartialEq, PartialOrd)]
+#[derive(PartialEq)]
 struct Height(f64);
 impl Eq for Height {}
+impl PartialOrd for Height {
+    fn partial_cmp(&self, o: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(o))
+    }
+}
 impl Ord for Height {
     fn cmp(&self, o: &Self) -> std::cmp::Ordering {
         self.0.total_cmp(&o.0)
