@@ -151,3 +151,22 @@ fn non_finite_points_end_unlabelled_and_inference_terminates() {
     assert_eq!((pred.labels[7], pred.labels[900]), (255, 255));
     assert!(pred.labels.iter().enumerate().all(|(i, &l)| i == 7 || i == 900 || l < 7));
 }
+
+/// The shipped weights (`models/*.json` + `.bpk`, made by `scripts/train_models.sh`) load
+/// into the network their metadata describes: a retrained or edited network that no longer
+/// matches them fails here, not in a user's graph.
+#[test]
+fn shipped_models_load() {
+    let manifest =
+        std::env::var_os("CARGO_MANIFEST_DIR").map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from);
+    let models = manifest.join("../../models");
+    let device = Device::flex();
+    for name in ["laser", "kitti"] {
+        let base = models.join(name);
+        if !base.with_extension("json").exists() {
+            panic!("shipped model {} missing: run scripts/train_models.sh {name}", base.display());
+        }
+        let (_model, net) = load_model(&base, &device).unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_eq!(net.num_classes, 7, "{name}");
+    }
+}
