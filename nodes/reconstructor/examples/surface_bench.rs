@@ -35,7 +35,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 fn scored_samples(mesh: &Mesh, scene: &Scene, tree: &KdTree) -> Vec<[f64; 3]> {
     samples(mesh)
         .into_iter()
-        .filter(|p| scene.road_at(tjy_drive_sim::geom::V2::new(p[0], p[1]), -0.3).is_some())
+        .filter(|p| common::carriageway(scene, p))
         .filter(|p| {
             let q = tree.to_local([p[0], p[1], p[2]]);
             tree.nearest(q).is_some_and(|n| n.dist2 <= 0.0625)

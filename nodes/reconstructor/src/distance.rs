@@ -38,11 +38,16 @@ impl ErrorStats {
 /// Sample points of `mesh`: its vertices, then its face centroids.
 pub fn samples(mesh: &Mesh) -> Vec<[f64; 3]> {
     let mut out = mesh.vertices.clone();
-    out.extend(mesh.triangles.iter().map(|t| {
+    out.extend(face_centroids(mesh));
+    out
+}
+
+/// The centroid of every face, in face order.
+pub fn face_centroids(mesh: &Mesh) -> impl Iterator<Item = [f64; 3]> + '_ {
+    mesh.triangles.iter().map(|t| {
         let [a, b, c] = mesh.tri(t);
         [(a[0] + b[0] + c[0]) / 3.0, (a[1] + b[1] + c[1]) / 3.0, (a[2] + b[2] + c[2]) / 3.0]
-    }));
-    out
+    })
 }
 
 /// Closest-point queries against a fixed triangle mesh.
@@ -65,7 +70,7 @@ impl<'a> MeshDistance<'a> {
         if mesh.triangles.is_empty() {
             return Err(ReconError::input("reference mesh", "has no triangles"));
         }
-        let centroids: Vec<[f64; 3]> = samples(mesh).split_off(mesh.vertices.len());
+        let centroids: Vec<[f64; 3]> = face_centroids(mesh).collect();
         // The longest centroid-to-corner distance bounds how far a triangle's closest
         // point can be from its centroid.
         let radius = mesh

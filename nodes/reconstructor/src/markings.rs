@@ -11,7 +11,7 @@ use std::collections::HashMap;
 
 use crate::error::{ReconError, Result};
 use crate::mesh::Mesh;
-use crate::surface::HeightGrid;
+use crate::surface::{close_mask, HeightGrid};
 
 /// Parameters of [`markings`].
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
@@ -93,7 +93,9 @@ pub fn markings(points: &[[f64; 3]], surface: Option<&HeightGrid>, cfg: &Marking
     for &(x, y) in occ.keys() {
         mask[(y - y0) as usize * w + (x - x0) as usize] = true;
     }
-    let mask = closing(&mask, w, h, cfg.close_cells);
+    // The window keeps r + 1 empty cells around the points, so the closing never meets
+    // its border.
+    let mask = close_mask(&mask, w, h, cfg.close_cells);
     // Connected pieces (4-neighbour), specks dropped.
     let min_cells = (cfg.min_area_m2 / (c * c)).ceil() as usize;
     let mut keep = vec![false; w * h];
@@ -188,39 +190,6 @@ pub fn markings(points: &[[f64; 3]], surface: Option<&HeightGrid>, cfg: &Marking
     }
     stats.triangles = mesh.triangles.len();
     Ok(Markings { mesh, cells, stats })
-}
-
-fn closing(mask: &[bool], w: usize, h: usize, r: usize) -> Vec<bool> {
-    if r == 0 {
-        return mask.to_vec();
-    }
-    let morph = |src: &[bool], grow: bool| -> Vec<bool> {
-        let mut out = vec![false; src.len()];
-        for j in 0..h {
-            for i in 0..w {
-                let mut acc = !grow;
-                for dj in -(r as i64)..=(r as i64) {
-                    for di in -(r as i64)..=(r as i64) {
-                        let (a, b) = (i as i64 + di, j as i64 + dj);
-                        let v = a >= 0
-                            && b >= 0
-                            && (a as usize) < w
-                            && (b as usize) < h
-                            && src[b as usize * w + a as usize];
-                        if grow {
-                            acc |= v;
-                        } else {
-                            acc &= v;
-                        }
-                    }
-                }
-                out[j * w + i] = acc;
-            }
-        }
-        out
-    };
-    let d = morph(mask, true);
-    morph(&d, false)
 }
 
 #[cfg(test)]

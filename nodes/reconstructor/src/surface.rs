@@ -482,7 +482,7 @@ fn bounds2(pts: &[[f64; 3]]) -> ([f64; 2], [f64; 2]) {
 }
 
 /// Morphological closing (dilate then erode by a square of radius `r` cells).
-fn close_mask(mask: &[bool], w: usize, h: usize, r: usize) -> Vec<bool> {
+pub(crate) fn close_mask(mask: &[bool], w: usize, h: usize, r: usize) -> Vec<bool> {
     if r == 0 {
         return mask.to_vec();
     }

@@ -27,18 +27,14 @@ fn drive() -> Drive {
     }
 }
 
-/// On the carriageway at least 30 cm from its edge: where the analytic height function is
-/// the surface (the curbs, 15 cm boxes at the edge, are labelled road too but are not part
-/// of the function).
-fn carriageway(scene: &Scene, p: &[f64; 3]) -> bool {
-    scene.road_at(tjy_drive_sim::geom::V2::new(p[0], p[1]), -0.3).is_some()
-}
-
 /// Vertical distance of the mesh samples from the true height function (the road is
 /// within 2° of level, so this is the normal distance to 0.1%).
 fn vs_truth(mesh: &tjy_reconstructor::Mesh, scene: &Scene) -> ErrorStats {
-    let d: Vec<f64> =
-        samples(mesh).iter().filter(|p| carriageway(scene, p)).map(|p| p[2] - scene.height(p[0], p[1])).collect();
+    let d: Vec<f64> = samples(mesh)
+        .iter()
+        .filter(|p| common::carriageway(scene, p))
+        .map(|p| p[2] - scene.height(p[0], p[1]))
+        .collect();
     ErrorStats::from_distances(&d)
 }
 

@@ -62,3 +62,10 @@ pub fn demo_drive() -> DemoDrive {
 pub fn of_class(pts: &[(GeoPoint, u8)], classes: &[u8]) -> Vec<[f64; 3]> {
     pts.iter().filter(|(_, l)| classes.contains(l)).map(|(p, _)| p.xyz).collect()
 }
+
+/// On the carriageway at least 30 cm from its edge: where the analytic height function is
+/// the surface (the curbs, 15 cm boxes at the edge, are labelled road too but are not part
+/// of the function).
+pub fn carriageway(scene: &tjy_drive_sim::Scene, p: &[f64; 3]) -> bool {
+    scene.road_at(tjy_drive_sim::geom::V2::new(p[0], p[1]), -0.3).is_some()
+}
