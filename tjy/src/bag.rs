@@ -29,7 +29,12 @@ macro_rules! known_types {
             PoseStamped,
             Mesh,
             MessageChunk,
-            Clock
+            Clock,
+            StringMsg,
+            RegistrationReport,
+            LabeledMesh,
+            AssetArray,
+            LaneArray
         )
     };
 }

@@ -94,7 +94,7 @@ pub fn run_launch(a: LaunchArgs) -> Result<()> {
             .collect();
         let v = serde_json::json!({"file": a.file.display().to_string(), "transport": l.spec.transport,
             "composition": l.spec.composition, "nodes": nodes,
-            "bag_play": l.bag_play_path.as_ref().map(|p| p.display().to_string()),
+            "bag_play": l.bag_play_paths.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
             "bag_record": l.bag_record_dir.as_ref().map(|p| p.display().to_string())});
         if a.json {
             println!("{}", serde_json::to_string_pretty(&v)?);

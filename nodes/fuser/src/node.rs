@@ -114,6 +114,15 @@ pub struct FuserParams {
     /// Most points kept per input (a memory guard); tiles beyond it are skipped.
     #[serde(default = "max_points")]
     pub max_points: usize,
+    /// After every fusion also write the fused cloud to each of these files (the format
+    /// by extension: `.ply`, `.las`, `.laz`, `.pcd`; each written atomically, as
+    /// `tjy fuse --out` writes it); empty: none.
+    #[serde(default)]
+    pub out_files: Vec<String>,
+    /// After every fusion also write the whole registration report here (the
+    /// `tjy fuse --report` JSON), atomically; empty: none.
+    #[serde(default)]
+    pub report_file: String,
     /// The registration (`tjy_fuser::FuseConfig`; the `tjy fuse --config` JSON). Default:
     /// the library's defaults with the per-class road and façade steps on.
     #[serde(default = "fuse_config")]
@@ -172,6 +181,22 @@ struct Outputs {
     cloud: PointCloud2,
     report: RegistrationReport,
     tf: TFMessage,
+    /// Why `out_files` / `report_file` were not (all) written.
+    write_error: Option<String>,
+}
+
+/// Writes the fused cloud to every file of `files` and the report to `report` (when not
+/// empty); the first failure, naming its file.
+fn write_files(f: &Fused, files: &[String], report: &str) -> Result<(), String> {
+    for path in files {
+        tjy_cloud::write(path, &f.cloud, tjy_cloud::Encoding::Binary).map_err(|e| format!("{path}: {e}"))?;
+    }
+    if !report.is_empty() {
+        let text = serde_json::to_string_pretty(&f.report).map_err(|e| format!("{report}: {e}"))? + "\n";
+        tjy_cloud::io::write_atomic(std::path::Path::new(report), text.as_bytes())
+            .map_err(|e| format!("{report}: {e}"))?;
+    }
+    Ok(())
 }
 
 fn transform_msg(t: &Isometry3<f64>) -> Transform {
@@ -205,7 +230,7 @@ fn outputs(f: &Fused, stamp: Time, target_frame: &str, source_frame: &str, xyz: 
             transform,
         }],
     };
-    Ok(Outputs { cloud: to_pointcloud2(&f.cloud, header, xyz), report, tf })
+    Ok(Outputs { cloud: to_pointcloud2(&f.cloud, header, xyz), report, tf, write_error: None })
 }
 
 type Job = JoinHandle<Result<Outputs, String>>;
@@ -294,6 +319,10 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
                         if o.report.degenerate {
                             tracing::warn!(parent: node.span(), reason = %o.report.reason, "degenerate registration (published, flagged)");
                         }
+                        if let Some(e) = &o.write_error {
+                            failures += 1;
+                            tracing::warn!(parent: node.span(), failures, "output files not written (outputs published): {e}");
+                        }
                         let points = o.cloud.width;
                         out.cloud.publish(o.cloud)?;
                         out.tf.publish(o.tf)?;
@@ -321,13 +350,16 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
             let (tf, sf) = (inputs[0].frame(), inputs[1].frame());
             let xyz = if inputs.iter().any(|i| i.float64) { XyzType::F64 } else { XyzType::F32 };
             let config = p.fuse.clone();
+            let (files, report_file) = (p.out_files.clone(), p.report_file.clone());
             let stamp = stamp.clone();
             tracing::info!(parent: node.span(), laser_points = target.len(), uav_points = source.len(), "fusion started");
             let h = std::thread::Builder::new()
                 .name("fuser".into())
                 .spawn(move || {
                     let f = fuse(&source, &target, &config, &WallClock::start()).map_err(|e| e.to_string())?;
-                    outputs(&f, stamp, &tf, &sf, xyz)
+                    let mut o = outputs(&f, stamp, &tf, &sf, xyz)?;
+                    o.write_error = write_files(&f, &files, &report_file).err();
+                    Ok(o)
                 })
                 .map_err(|e| format!("{name}: starting the fusion thread: {e}"))?;
             job = Some((h, Instant::now(), have));

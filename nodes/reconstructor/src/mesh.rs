@@ -190,24 +190,7 @@ pub fn write_obj(path: &Path, parts: &[ObjPart<'_>]) -> Result<u64> {
     Ok((obj.len() + mtl.len()) as u64)
 }
 
-/// Writes `bytes` to `path` through a temporary file and a rename, so a failure (a full
-/// disk) never leaves a half-written file under the final name.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let tmp = path.with_extension(format!(
-        "{}.part",
-        path.extension().map(|e| e.to_string_lossy().into_owned()).unwrap_or_default()
-    ));
-    let res = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if res.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    res
-}
+pub use tjy_cloud::io::write_atomic;
 
 #[cfg(test)]
 mod tests {

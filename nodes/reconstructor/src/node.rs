@@ -86,6 +86,9 @@ fn idle() -> f64 {
 fn max_points() -> usize {
     100_000_000
 }
+fn linger() -> f64 {
+    2.0
+}
 
 /// Params of the `reconstructor` node.
 #[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
@@ -131,6 +134,13 @@ pub struct ReconstructorParams {
     /// report.json; rewritten by each reconstruction); empty: write nothing.
     #[serde(default)]
     pub out_dir: String,
+    /// Exit (cleanly) after this many reconstructions have been published, once their
+    /// subscribers have had `exit_linger_s` to take them; 0: run until stopped. With
+    /// `on_exit: shutdown` in a launch file this ends a batch graph (the demo).
+    #[serde(default)]
+    pub exit_after: u64,
+    #[serde(default = "linger")]
+    pub exit_linger_s: f64,
     /// The reconstruction (`tjy_reconstructor::ReconConfig`; the `tjy reconstruct`
     /// command's config JSON).
     #[serde(default)]
@@ -344,6 +354,9 @@ struct Out {
 }
 
 fn check_params(p: &ReconstructorParams) -> Result<(), String> {
+    if !(0.0..=60.0).contains(&p.exit_linger_s) {
+        return Err(format!("exit_linger_s {} is out of range [0, 60]", p.exit_linger_s));
+    }
     if !(p.idle_flush_s > 0.0 && p.idle_flush_s <= 600.0) {
         return Err(format!("idle_flush_s {} is out of range (0, 600]", p.idle_flush_s));
     }
@@ -419,6 +432,13 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
                         out.report.publish(o.report)?;
                         runs += 1;
                         tracing::info!(parent: node.span(), tiles, triangles, assets, seconds = secs, "reconstructed");
+                        if p.exit_after > 0 && runs >= p.exit_after {
+                            // Reliable writers (DDS) resend and shared-memory samples
+                            // (iceoryx2) live in this process: give subscribers time.
+                            stop.sleep(Duration::from_secs_f64(p.exit_linger_s));
+                            tracing::info!(parent: node.span(), runs, "exit_after reached: exiting");
+                            break;
+                        }
                     }
                     Ok(Err(e)) => {
                         failures += 1;

@@ -201,5 +201,26 @@ pub fn write(path: impl AsRef<Path>, cloud: &Cloud, encoding: Encoding) -> Resul
             })
         }
     };
-    std::fs::write(path, bytes).map_err(|error| IoError::Io { path: path.to_path_buf(), error })
+    write_atomic(path, &bytes).map_err(|error| IoError::Io { path: path.to_path_buf(), error })
+}
+
+/// Writes `bytes` to `path` through a temporary file beside it (`NAME.EXT.part`), synced
+/// and renamed, so a failure (a full disk) never leaves a half-written file under the
+/// final name; the temporary file is removed on failure.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    use std::io::Write;
+    let tmp = path.with_extension(format!(
+        "{}.part",
+        path.extension().map(|e| e.to_string_lossy().into_owned()).unwrap_or_default()
+    ));
+    let res = (|| {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    if res.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    res
 }

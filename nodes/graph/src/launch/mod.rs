@@ -97,6 +97,36 @@ pub struct BagPlay {
     pub clock: bool,
 }
 
+/// `bag_play`: one bag, or a list of bags played side by side (one player each, all
+/// started together: e.g. a drive and a survey cloud recorded apart).
+#[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
+#[serde(untagged)]
+pub enum BagPlays {
+    One(BagPlay),
+    Many(Vec<BagPlay>),
+}
+
+impl BagPlays {
+    pub fn list(&self) -> &[BagPlay] {
+        match self {
+            BagPlays::One(b) => std::slice::from_ref(b),
+            BagPlays::Many(v) => v,
+        }
+    }
+}
+
+/// What the launch does when a node exits for good (not respawned), as ROS 2 launch's
+/// `on_exit`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum OnExit {
+    /// Nothing: the rest of the graph runs on.
+    #[default]
+    Continue,
+    /// Stop the whole graph (ordered shutdown), e.g. after a batch node wrote its result.
+    Shutdown,
+}
+
 /// Record topics of the graph (`tjy bag record`), started first, stopped last.
 #[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -134,6 +164,10 @@ pub struct NodeEntry {
     /// First respawn delay; doubles after each quick failure, up to 30 s.
     #[serde(default = "half")]
     pub respawn_delay_s: f64,
+    /// `shutdown`: when this node exits for good (a clean exit, or a failure that is not
+    /// respawned), stop the graph.
+    #[serde(default)]
+    pub on_exit: OnExit,
 }
 
 /// A launch file, as written.
@@ -149,7 +183,7 @@ pub struct LaunchFile {
     #[serde(default)]
     pub composition: Composition,
     #[serde(default)]
-    pub bag_play: Option<BagPlay>,
+    pub bag_play: Option<BagPlays>,
     #[serde(default)]
     pub bag_record: Option<BagRecord>,
     /// After SIGTERM / Ctrl-C, how long nodes get to stop and drain before they are killed.
@@ -197,8 +231,8 @@ pub struct Launch {
     pub file: PathBuf,
     pub spec: LaunchFile,
     pub nodes: Vec<ResolvedNode>,
-    /// `bag_play.path` and `bag_record.dir` resolved.
-    pub bag_play_path: Option<PathBuf>,
+    /// Each `bag_play` entry's path, and `bag_record.dir`, resolved.
+    pub bag_play_paths: Vec<PathBuf>,
     pub bag_record_dir: Option<PathBuf>,
 }
 
@@ -322,8 +356,8 @@ pub fn parse(file: &Path, text: &str, kinds: &[NodeKind]) -> Result<Launch, Laun
     }
 
     let uses_inproc = spec.transport == Transport::Inproc;
-    let mut bag_play_path = None;
-    if let Some(bp) = &spec.bag_play {
+    let mut bag_play_paths = Vec::new();
+    for bp in spec.bag_play.as_ref().map(BagPlays::list).unwrap_or_default() {
         let p = c.path("bag_play.path", &bp.path)?;
         crate::bag::read::bag_files(&p).map_err(|e| c.err("bag_play.path", e.to_string()))?;
         if !(bp.rate > 0.0 && bp.rate.is_finite()) {
@@ -335,7 +369,10 @@ pub fn parse(file: &Path, text: &str, kinds: &[NodeKind]) -> Result<Launch, Laun
         if uses_inproc {
             return Err(c.err("bag_play", "the bag player is a process of its own: it cannot reach inproc topics"));
         }
-        bag_play_path = Some(p);
+        bag_play_paths.push(p);
+    }
+    if spec.bag_play.as_ref().is_some_and(|b| b.list().is_empty()) {
+        return Err(c.err("bag_play", "an empty list: name at least one bag, or leave bag_play out"));
     }
     let mut bag_record_dir = None;
     if let Some(br) = &spec.bag_record {
@@ -416,7 +453,7 @@ pub fn parse(file: &Path, text: &str, kinds: &[NodeKind]) -> Result<Launch, Laun
     if nodes.is_empty() && spec.bag_play.is_none() && spec.bag_record.is_none() {
         return Err(c.err("nodes", "the graph has no nodes"));
     }
-    Ok(Launch { file: file.to_path_buf(), spec, nodes, bag_play_path, bag_record_dir })
+    Ok(Launch { file: file.to_path_buf(), spec, nodes, bag_play_paths, bag_record_dir })
 }
 
 /// JSON schemas: the launch file (node entries typed by node kind, so an editor checks

@@ -50,6 +50,8 @@ struct Proc {
     started: Instant,
     restart_at: Option<Instant>,
     done: bool,
+    /// `on_exit: shutdown`: once `done`, the graph stops.
+    shuts_down: bool,
 }
 
 fn describe(s: ExitStatus) -> String {
@@ -112,7 +114,8 @@ impl Proc {
 
     fn after_exit(&mut self) {
         self.child = None;
-        if self.respawn {
+        // A node that ends the graph when it is done is not restarted after a clean exit.
+        if self.respawn && !(self.shuts_down && self.report.last_exit == "ok") {
             let ran = self.started.elapsed().as_secs_f64();
             self.backoff = if ran >= STABLE_S || self.backoff == 0.0 {
                 self.first_delay
@@ -175,6 +178,7 @@ fn proc(name: &str, kind: &str, cmd: Vec<String>, respawn: bool, delay: f64) -> 
         started: Instant::now(),
         restart_at: None,
         done: false,
+        shuts_down: false,
     }
 }
 
@@ -183,7 +187,7 @@ fn s(x: impl ToString) -> String {
 }
 
 /// The bag player and recorder as `tjy bag` child processes.
-fn bag_procs(launch: &Launch, exe: &Path) -> (Option<Proc>, Option<Proc>) {
+fn bag_procs(launch: &Launch, exe: &Path) -> (Option<Proc>, Vec<Proc>) {
     let transport = s(launch.spec.transport_name());
     let exe = s(exe.display());
     let record = launch.spec.bag_record.as_ref().zip(launch.bag_record_dir.as_ref()).map(|(r, dir)| {
@@ -192,27 +196,34 @@ fn bag_procs(launch: &Launch, exe: &Path) -> (Option<Proc>, Option<Proc>) {
         cmd.extend([s("--transport"), transport.clone(), s("--compression"), r.compression.clone()]);
         proc("bag_record", "bag_record", cmd, false, 0.0)
     });
-    let play = launch.spec.bag_play.as_ref().zip(launch.bag_play_path.as_ref()).map(|(p, path)| {
-        let mut cmd = vec![exe.clone(), s("bag"), s("play"), s(path.display()), s("--rate"), s(p.rate)];
-        cmd.extend([s("--transport"), transport.clone()]);
-        if p.looped {
-            cmd.push(s("--loop"));
-        }
-        if p.start_offset_s > 0.0 {
-            cmd.extend([s("--start-offset"), s(p.start_offset_s)]);
-        }
-        if p.clock {
-            cmd.push(s("--clock"));
-        }
-        if !p.topics.is_empty() {
-            cmd.push(s("--topics"));
-            cmd.extend(p.topics.iter().cloned());
-        }
-        for (from, to) in &p.remap {
-            cmd.extend([s("--remap"), format!("{from}:={to}")]);
-        }
-        proc("bag_play", "bag_play", cmd, false, 0.0)
-    });
+    let plays = launch.spec.bag_play.as_ref().map(super::BagPlays::list).unwrap_or_default();
+    let play = plays
+        .iter()
+        .zip(&launch.bag_play_paths)
+        .enumerate()
+        .map(|(i, (p, path))| {
+            let mut cmd = vec![exe.clone(), s("bag"), s("play"), s(path.display()), s("--rate"), s(p.rate)];
+            cmd.extend([s("--transport"), transport.clone()]);
+            if p.looped {
+                cmd.push(s("--loop"));
+            }
+            if p.start_offset_s > 0.0 {
+                cmd.extend([s("--start-offset"), s(p.start_offset_s)]);
+            }
+            if p.clock {
+                cmd.push(s("--clock"));
+            }
+            if !p.topics.is_empty() {
+                cmd.push(s("--topics"));
+                cmd.extend(p.topics.iter().cloned());
+            }
+            for (from, to) in &p.remap {
+                cmd.extend([s("--remap"), format!("{from}:={to}")]);
+            }
+            let name = if i == 0 { s("bag_play") } else { format!("bag_play_{}", i + 1) };
+            proc(&name, "bag_play", cmd, false, 0.0)
+        })
+        .collect();
     (record, play)
 }
 
@@ -279,7 +290,9 @@ fn run_processes(launch: &Launch, exe: &Path, stop: &Stop) -> LaunchReport {
                 s("--entry"),
                 n.fully_qualified_name(),
             ];
-            proc(&n.fully_qualified_name(), n.kind, cmd, n.entry.respawn, n.entry.respawn_delay_s)
+            let mut p = proc(&n.fully_qualified_name(), n.kind, cmd, n.entry.respawn, n.entry.respawn_delay_s);
+            p.shuts_down = n.entry.on_exit == super::OnExit::Shutdown;
+            p
         })
         .collect();
     let mut order: Vec<Proc> = Vec::new();
@@ -291,16 +304,22 @@ fn run_processes(launch: &Launch, exe: &Path, stop: &Stop) -> LaunchReport {
     for n in nodes.iter_mut() {
         n.spawn();
     }
-    if let Some(mut p) = play {
+    if !play.is_empty() {
         // Let the nodes' subscribers come up before the first message is played.
         std::thread::sleep(Duration::from_millis(500));
-        p.spawn();
-        order.insert(0, p);
+        for (i, mut p) in play.into_iter().enumerate() {
+            p.spawn();
+            order.insert(i, p);
+        }
     }
     let recorder = if launch.spec.bag_record.is_some() { Some(order.pop()) } else { None }.flatten();
     let mut procs: Vec<Proc> = order.into_iter().chain(nodes).chain(recorder).collect();
     let mut shutdown_s = 0.0;
     loop {
+        if let Some(p) = procs.iter().find(|p| p.shuts_down && p.done) {
+            tracing::info!(node = %p.report.name, exit = %p.report.last_exit, "exited with on_exit: shutdown");
+            stop.stop();
+        }
         if stop.is_stopped() {
             tracing::info!("stopping the graph");
             shutdown_s = shutdown(&mut procs, Duration::from_secs_f64(launch.spec.shutdown_timeout_s));
@@ -347,7 +366,8 @@ pub fn run_single_node(kind: &NodeKind, r: &ResolvedNode, ctx: &crate::GraphCont
         if rep.last_exit != "ok" {
             tracing::error!(node = %name, "{}", rep.last_exit);
         }
-        if stop.is_stopped() || !r.entry.respawn {
+        let finished = r.entry.on_exit == super::OnExit::Shutdown && rep.last_exit == "ok";
+        if stop.is_stopped() || !r.entry.respawn || finished {
             return rep;
         }
         let ran = started.elapsed().as_secs_f64();
@@ -375,31 +395,36 @@ fn run_threads(launch: &Launch, kinds: &[NodeKind], exe: &Path, stop: &Stop) -> 
         let Some(kind) = kinds.iter().find(|k| k.name == r.kind).copied() else { continue };
         let own = Stop::new();
         let (r, ctx, own2) = (r.clone(), ctx.clone(), own.clone());
+        let shuts_down = r.entry.on_exit == super::OnExit::Shutdown;
         match std::thread::Builder::new()
             .name(r.entry.name.clone())
             .spawn(move || run_single_node(&kind, &r, &ctx, &own2))
         {
-            Ok(h) => threads.push((own, h)),
+            Ok(h) => threads.push((own, h, shuts_down)),
             Err(e) => tracing::error!("cannot start a thread for a node: {e}"),
         }
     }
-    if let Some(p) = play.as_mut() {
+    if !play.is_empty() {
         std::thread::sleep(Duration::from_millis(500));
-        p.spawn();
+        play.iter_mut().for_each(Proc::spawn);
     }
     let mut shutdown_s = 0.0;
     loop {
         for p in record.iter_mut().chain(play.iter_mut()) {
             p.poll();
         }
+        if threads.iter().any(|(_, h, shuts_down)| *shuts_down && h.is_finished()) {
+            tracing::info!("a node with on_exit: shutdown exited");
+            stop.stop();
+        }
         if stop.is_stopped() {
             let t0 = Instant::now();
             let budget = Duration::from_secs_f64(launch.spec.shutdown_timeout_s);
-            if let Some(p) = play.as_mut() {
-                shutdown(std::slice::from_mut(p), budget / 4);
+            if !play.is_empty() {
+                shutdown(&mut play, budget / 4);
             }
             let deadline = t0 + budget;
-            for (own, h) in &threads {
+            for (own, h, _) in &threads {
                 own.stop();
                 while !h.is_finished() && Instant::now() < deadline {
                     std::thread::sleep(Duration::from_millis(5));
@@ -411,13 +436,13 @@ fn run_threads(launch: &Launch, kinds: &[NodeKind], exe: &Path, stop: &Stop) -> 
             shutdown_s = t0.elapsed().as_secs_f64();
             break;
         }
-        if threads.iter().all(|(_, h)| h.is_finished()) && play.as_ref().is_none_or(|p| p.done) {
+        if threads.iter().all(|(_, h, _)| h.is_finished()) && play.iter().all(|p| p.done) {
             break;
         }
         std::thread::sleep(Duration::from_millis(10));
     }
-    let mut reports: Vec<NodeReport> = play.map(|p| p.report).into_iter().collect();
-    for (_, h) in threads {
+    let mut reports: Vec<NodeReport> = play.into_iter().map(|p| p.report).collect();
+    for (_, h, _) in threads {
         if h.is_finished() {
             reports.push(h.join().unwrap_or_else(|_| NodeReport {
                 name: "?".into(),

@@ -151,3 +151,55 @@ fn schema_types_node_params() {
     assert!(variants[0].pointer("/properties/params/properties/rate_hz").is_some(), "{}", variants[0]);
     assert!(s.contains_key("params/test_listener.schema.json"));
 }
+
+#[test]
+fn bag_play_takes_one_bag_or_a_list() {
+    let bags = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../bags");
+    let (drive, uav) = (bags.join("demo_drive"), bags.join("demo_uav_cloud"));
+    let one = format!("transport: dds\nbag_play: {{ path: {} }}\nnodes: []\n", drive.display());
+    let l = parse(Path::new("g.launch.yaml"), &one, &kinds()).expect("one bag");
+    assert_eq!(l.bag_play_paths, vec![drive.clone()]);
+    let two = format!(
+        "transport: dds\nbag_play:\n  - {{ path: {} }}\n  - {{ path: {}, rate: 2.0 }}\nnodes: []\n",
+        drive.display(),
+        uav.display()
+    );
+    let l = parse(Path::new("g.launch.yaml"), &two, &kinds()).expect("two bags");
+    assert_eq!(l.bag_play_paths, vec![drive.clone(), uav]);
+    assert_eq!(l.spec.bag_play.as_ref().map(|b| b.list()[1].rate), Some(2.0));
+    let e = err(&format!(
+        "transport: dds\nbag_play:\n  - {{ path: {} }}\n  - {{ path: no/such/bag }}\nnodes: []\n",
+        drive.display()
+    ));
+    assert!(e.key == "bag_play.path" && e.what.contains("no/such/bag does not exist"), "{e}");
+    let e = err("transport: dds\nbag_play: []\nnodes: []\n");
+    assert!(e.key == "bag_play" && e.what.contains("empty list"), "{e}");
+}
+
+#[test]
+fn a_node_with_on_exit_shutdown_ends_the_graph() {
+    let text = "\
+transport: inproc
+composition: single_process
+nodes:
+  - node: test_talker
+    name: talker
+    params: { rate_hz: 100.0, topic: chatter, count: 5 }
+    on_exit: shutdown
+  - node: test_listener
+    name: listener
+    params: { topic: chatter }
+";
+    let l = parse(Path::new("g.launch.yaml"), text, &kinds()).expect("valid");
+    assert_eq!(l.nodes[0].entry.on_exit, OnExit::Shutdown);
+    assert_eq!(l.nodes[1].entry.on_exit, OnExit::Continue);
+    let stop = Stop::new();
+    let t0 = std::time::Instant::now();
+    let report = run(&l, &kinds(), Path::new("/nonexistent/tjy"), &stop);
+    // The listener alone would run forever: the talker's exit stopped it.
+    assert!(stop.is_stopped() && t0.elapsed().as_secs_f64() < 20.0, "{report:?}");
+    assert!(report.ok, "{report:?}");
+    assert!(report.nodes.iter().all(|n| n.last_exit == "ok" && !n.killed_at_shutdown), "{report:?}");
+    let e = err("nodes:\n  - node: test_talker\n    name: a\n    on_exit: explode\n");
+    assert!(e.key.contains("on_exit") && e.what.contains("unknown variant"), "{e}");
+}
