@@ -63,7 +63,11 @@ nodes:
   - node: reconstructor
     name: reconstructor
     on_exit: shutdown
+    # Killed mid-reconstruction, it comes back and takes the fuser's latched cloud again.
+    respawn: true
+    respawn_delay_s: 0.5
     params:
+      latched_input: true
       idle_flush_s: 2.0
       out_dir: out
       exit_after: 1

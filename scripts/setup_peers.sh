@@ -48,4 +48,19 @@ if [[ ! -f "$node_peers/.stamp" || "$(cat "$node_peers/.stamp")" != "$gltf_valid
   printf '%s\n' "$gltf_validator" >"$node_peers/.stamp"
 fi
 
+# Debian packages, only when missing (apt's output goes to stderr: stdout carries the
+# Python path): headless Chromium for the screenshot test of `tjy report`'s page
+# (tjy/tests/cli_report.rs); iproute2 (`ip netns`, veth) for the two-host graph test
+# (tjy/tests/graph_demo.rs).
+apt_missing=()
+[[ -x /usr/bin/chromium ]] || apt_missing+=(chromium)
+command -v ip >/dev/null 2>&1 || apt_missing+=(iproute2)
+if (( ${#apt_missing[@]} )); then
+  if [[ "$(id -u)" == "0" ]]; then
+    { apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends "${apt_missing[@]}"; } >&2
+  else
+    echo "setup_peers.sh: missing ${apt_missing[*]}; install as root: apt-get install -y --no-install-recommends ${apt_missing[*]}" >&2
+  fi
+fi
+
 echo "$venv/bin/python"

@@ -9,7 +9,8 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 use tjy_graph::bag::{BagCompression, BagOptions, BagWriter};
 use tjy_graph::clock::wall_ns;
-use tjy_graph::{Backend, GraphContext, Qos};
+use tjy_graph::launch::{NodeKind, RunError, Stop};
+use tjy_graph::{Backend, GraphContext, Node, Qos};
 use tjy_msgs::{MsgDescriptor, RosMessage};
 
 /// The message types `bag record` and `bag play` handle, as one list for both.
@@ -138,10 +139,10 @@ pub fn mono_ns() -> i64 {
 
 /// Wait until `due` (monotonic ns): sleep while far, spin for the last `spin_ns`. Returns
 /// the time it returned at (early only when stopping).
-fn wait_until(due: i64, spin_ns: i64) -> i64 {
+fn wait_until(due: i64, spin_ns: i64, stop: &Stop) -> i64 {
     loop {
         let now = mono_ns();
-        if now >= due || STOP.load(Ordering::Relaxed) {
+        if now >= due || stop.is_stopped() {
             return now;
         }
         let left = due - now;
@@ -162,6 +163,9 @@ type RawPublish = Box<dyn Fn(&[u8], &mut dyn FnMut()) -> Result<()>>;
 struct TopicOut {
     publish: RawPublish,
     subscribers: Box<dyn Fn() -> usize>,
+    /// Wait until the subscribers have everything sent (DDS acknowledgements), up to the
+    /// given time; whether they did.
+    drain: Box<dyn Fn(Duration) -> bool>,
 }
 
 /// QoS a played topic is offered with: reliable, and transient local for latched topics
@@ -179,13 +183,18 @@ fn typed_publisher<T: RosMessage>(node: &tjy_graph::Node, topic: &str) -> Result
     let p = std::rc::Rc::new(node.publisher::<T>(topic, play_qos(topic))?);
     let q = p.clone();
     Ok(TopicOut {
+        // The recorded bytes as they are (as `ros2 bag play` does): a corrupt message
+        // reaches the subscribers, which count and skip it.
         publish: Box::new(move |cdr: &[u8], at_due: &mut dyn FnMut()| {
-            let m = T::from_cdr(cdr).map_err(|e| anyhow::anyhow!("{e}"))?;
             at_due();
-            p.publish(m)?;
+            p.publish_cdr(cdr)?;
             Ok(())
         }),
-        subscribers: Box::new(move || q.subscriber_count()),
+        subscribers: Box::new({
+            let q = q.clone();
+            move || q.subscriber_count()
+        }),
+        drain: Box::new(move |t| q.wait_for_acks(t)),
     })
 }
 
@@ -197,8 +206,15 @@ fn cloud_publisher(node: &tjy_graph::Node, topic: &str) -> Result<TopicOut> {
     let shm = p.backend() == Backend::Iceoryx2;
     Ok(TopicOut {
         publish: Box::new(move |cdr: &[u8], at_due: &mut dyn FnMut()| {
-            let (meta, points) = tjy_graph::bag::cloud_parts(cdr).map_err(|e| anyhow::anyhow!("{e}"))?;
-            tjy_msgs::PointCloud2View::new(&meta, points).map_err(|e| anyhow::anyhow!("{e}"))?;
+            let parts = tjy_graph::bag::cloud_parts(cdr)
+                .ok()
+                .filter(|(meta, points)| tjy_msgs::PointCloud2View::new(meta, points).is_ok());
+            let Some((meta, points)) = parts else {
+                // Not a consistent cloud: sent as recorded, for the subscribers to reject.
+                at_due();
+                p.publish_cdr(cdr)?;
+                return Ok(());
+            };
             if shm && tjy_msgs::shm::ShmCloudMeta::from_cloud(&meta).is_err() {
                 // Metadata too large for the shared-memory header: the transport sends
                 // such clouds as CDR.
@@ -213,7 +229,11 @@ fn cloud_publisher(node: &tjy_graph::Node, topic: &str) -> Result<TopicOut> {
             })?;
             Ok(())
         }),
-        subscribers: Box::new(move || q.subscriber_count()),
+        subscribers: Box::new({
+            let q = q.clone();
+            move || q.subscriber_count()
+        }),
+        drain: Box::new(move |t| q.wait_for_acks(t)),
     })
 }
 
@@ -221,6 +241,8 @@ fn cloud_publisher(node: &tjy_graph::Node, topic: &str) -> Result<TopicOut> {
 struct Prefetch {
     state: std::sync::Mutex<PrefetchState>,
     cv: std::sync::Condvar,
+    /// The player's stop.
+    halt: Stop,
 }
 
 #[derive(Default)]
@@ -235,8 +257,8 @@ const PREFETCH_MESSAGES: usize = 4096;
 const PREFETCH_BYTES: usize = 256 << 20;
 
 impl Prefetch {
-    fn new() -> Self {
-        Self { state: std::sync::Mutex::new(PrefetchState::default()), cv: std::sync::Condvar::new() }
+    fn new(halt: Stop) -> Self {
+        Self { state: std::sync::Mutex::new(PrefetchState::default()), cv: std::sync::Condvar::new(), halt }
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, PrefetchState> {
@@ -266,7 +288,7 @@ impl Prefetch {
                 self.cv.notify_all();
                 return Some(m);
             }
-            if s.done || s.stop || STOP.load(Ordering::Relaxed) {
+            if s.done || s.stop || self.halt.is_stopped() {
                 return None;
             }
             s = self.cv.wait_timeout(s, Duration::from_millis(100)).unwrap_or_else(|e| e.into_inner()).0;
@@ -276,7 +298,7 @@ impl Prefetch {
     /// Wait until the first message is queued (or there is none).
     fn wait_ready(&self) {
         let mut s = self.lock();
-        while s.q.is_empty() && !s.done && !s.stop && !STOP.load(Ordering::Relaxed) {
+        while s.q.is_empty() && !s.done && !s.stop && !self.halt.is_stopped() {
             s = self.cv.wait_timeout(s, Duration::from_millis(100)).unwrap_or_else(|e| e.into_inner()).0;
         }
     }
@@ -325,6 +347,7 @@ struct SenderSetup {
     spin_ns: i64,
     realtime: bool,
     go: std::sync::Arc<AtomicBool>,
+    stop: Stop,
 }
 
 /// One thread per topic: it creates the topic's publisher, then for each job decodes
@@ -362,7 +385,7 @@ fn spawn_sender(setup: &SenderSetup, index: usize, topic: String, out: String, t
                 }
             };
             let _ = rtx.send(Ok(()));
-            while !s.go.load(Ordering::SeqCst) && !STOP.load(Ordering::SeqCst) {
+            while !s.go.load(Ordering::SeqCst) && !s.stop.is_stopped() {
                 m.store((p.subscribers)() > 0, Ordering::SeqCst);
                 std::thread::sleep(Duration::from_millis(5));
             }
@@ -371,13 +394,13 @@ fn spawn_sender(setup: &SenderSetup, index: usize, topic: String, out: String, t
             }
             let mut sent = Sent::default();
             for job in rx {
-                if STOP.load(Ordering::SeqCst) {
+                if s.stop.is_stopped() {
                     break;
                 }
                 let mut sent_at = None;
                 let mut at_due = || {
                     if sent_at.is_none() {
-                        sent_at = Some(wait_until(job.due, s.spin_ns));
+                        sent_at = Some(wait_until(job.due, s.spin_ns, &s.stop));
                     }
                 };
                 match (p.publish)(&job.msg.data, &mut at_due) {
@@ -393,8 +416,12 @@ fn spawn_sender(setup: &SenderSetup, index: usize, topic: String, out: String, t
                     }
                 }
             }
-            // Reliable writers must stay until the last samples are acknowledged.
-            std::thread::sleep(Duration::from_millis(500));
+            // Reliable writers must stay until the last samples are acknowledged (a
+            // subscriber busy computing takes a while to fetch a burst of large clouds).
+            if !(p.drain)(Duration::from_secs(30)) {
+                eprintln!("tjy bag play: {topic}: not every subscriber acknowledged the last messages within 30 s");
+            }
+            std::thread::sleep(Duration::from_millis(200));
             sent
         })
         .context("starting a sender thread")?;
@@ -402,8 +429,8 @@ fn spawn_sender(setup: &SenderSetup, index: usize, topic: String, out: String, t
     Ok(Sender { tx, matched, handle })
 }
 
-fn play(a: PlayArgs) -> Result<()> {
-    install_stop_handler();
+/// Plays `a.bag` into `ctx` until it ends (or loops until) `stop`.
+pub fn play_with(a: PlayArgs, ctx: GraphContext, stop: Stop) -> Result<()> {
     if !(a.rate > 0.0 && a.rate.is_finite()) {
         bail!("--rate must be a positive number");
     }
@@ -425,12 +452,12 @@ fn play(a: PlayArgs) -> Result<()> {
                 .with_context(|| format!("--remap {r}: expected FROM:=TO"))
         })
         .collect::<Result<_>>()?;
-    let ctx = GraphContext::with_backend(a.transport);
     let setup = SenderSetup {
         ctx: ctx.clone(),
         spin_ns: (a.spin_us * 1000) as i64,
         realtime: a.realtime,
         go: std::sync::Arc::new(AtomicBool::new(false)),
+        stop: stop.clone(),
     };
     let mut senders: std::collections::HashMap<String, Sender> = std::collections::HashMap::new();
     for t in bag.topics() {
@@ -458,9 +485,7 @@ fn play(a: PlayArgs) -> Result<()> {
     };
     // Start as soon as every topic has a subscriber, or after `wait` seconds regardless.
     let deadline = Instant::now() + Duration::from_secs_f64(a.wait.max(0.0));
-    while Instant::now() < deadline
-        && !senders.values().all(|s| s.matched.load(Ordering::SeqCst))
-        && !STOP.load(Ordering::SeqCst)
+    while Instant::now() < deadline && !senders.values().all(|s| s.matched.load(Ordering::SeqCst)) && !stop.is_stopped()
     {
         std::thread::sleep(Duration::from_millis(10));
     }
@@ -488,7 +513,7 @@ fn play(a: PlayArgs) -> Result<()> {
     let (mut starved, mut min_slack) = (0u64, i64::MAX);
     loop {
         loops += 1;
-        let pf = std::sync::Arc::new(Prefetch::new());
+        let pf = std::sync::Arc::new(Prefetch::new(stop.clone()));
         let reader = {
             let (pf, bag, playable) = (pf.clone(), bag.clone(), playable.clone());
             std::thread::spawn(move || {
@@ -531,7 +556,7 @@ fn play(a: PlayArgs) -> Result<()> {
         first_start.get_or_insert(start);
         let mut last_due = start;
         while let Some(m) = pf.pop() {
-            if STOP.load(Ordering::SeqCst) {
+            if stop.is_stopped() {
                 break;
             }
             let Some(s) = senders.get(&*m.topic) else { continue };
@@ -546,19 +571,19 @@ fn play(a: PlayArgs) -> Result<()> {
             if let Some(c) = &clock {
                 // /clock is published here, at each message's due time; the message
                 // itself goes to its sender thread ahead of time.
-                wait_until(due - ROUTE_AHEAD_NS, 0);
+                wait_until(due - ROUTE_AHEAD_NS, 0, &stop);
                 let t = m.log_time_ns;
                 let job = Job { msg: m, due };
                 if s.tx.send(job).is_err() {
                     break;
                 }
-                wait_until(due, spin_ns);
+                wait_until(due, spin_ns, &stop);
                 if let Err(e) = c.publish(tjy_msgs::Clock { clock: tjy_msgs::Time::from_nanos(t as i64) }) {
                     eprintln!("tjy bag play: /clock: {e}");
                 }
                 continue;
             }
-            wait_until(due - ROUTE_AHEAD_NS, 0);
+            wait_until(due - ROUTE_AHEAD_NS, 0, &stop);
             if s.tx.send(Job { msg: m, due }).is_err() {
                 break;
             }
@@ -566,7 +591,7 @@ fn play(a: PlayArgs) -> Result<()> {
         pf.set(|s| s.stop = true);
         read_any |= reader.join().map_err(|_| anyhow::anyhow!("bag reader thread panicked"))? > 0;
         next_start = Some(last_due);
-        if !a.looped || STOP.load(Ordering::SeqCst) || !read_any {
+        if !a.looped || stop.is_stopped() || !read_any {
             break;
         }
     }
@@ -605,21 +630,6 @@ fn play(a: PlayArgs) -> Result<()> {
     Ok(())
 }
 
-/// Ctrl-C and SIGTERM set `STOP`, so recording and playback end cleanly.
-fn install_stop_handler() {
-    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
-    unsafe {
-        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
-        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
-    }
-}
-
-static STOP: AtomicBool = AtomicBool::new(false);
-
-extern "C" fn on_signal(_: libc::c_int) {
-    STOP.store(true, Ordering::SeqCst);
-}
-
 /// One recorded sample: topic, type, receive time, CDR with header.
 type Recorded = (String, &'static MsgDescriptor, u64, Vec<u8>);
 
@@ -627,6 +637,7 @@ fn subscribe_loop<T: RosMessage>(
     ctx: GraphContext,
     topic: String,
     qos: Qos,
+    halt: Stop,
     tx: mpsc::Sender<Recorded>,
     ready: mpsc::Sender<Result<(), String>>,
 ) {
@@ -639,7 +650,7 @@ fn subscribe_loop<T: RosMessage>(
         Err(e) => return drop(ready.send(Err(e.to_string()))),
     };
     let _ = ready.send(Ok(()));
-    while !STOP.load(Ordering::SeqCst) {
+    while !halt.is_stopped() {
         match sub.recv_timeout(Duration::from_millis(100)) {
             Ok(Some(s)) => {
                 let t = wall_ns() as u64;
@@ -671,13 +682,14 @@ fn discover_type(ctx: &GraphContext, topic: &str) -> Result<String> {
     bail!("type of {topic} not discovered within 5 s: give it as {topic}:pkg/msg/Type")
 }
 
-fn record(a: RecordArgs) -> Result<()> {
+/// Records `a.topics` from `ctx` into `a.outdir` until `stop` (or `a.duration`).
+pub fn record_with(a: RecordArgs, ctx: GraphContext, stop: Stop) -> Result<()> {
     if a.topics.is_empty() {
         bail!("name at least one topic to record");
     }
-    install_stop_handler();
+    // The subscriber threads stop after the main loop, which drains what they sent.
+    let halt = Stop::new();
     let qos = crate::topic::QosArgs { qos: a.qos.clone(), depth: 100 }.qos()?;
-    let ctx = GraphContext::with_backend(a.transport);
     let opts = BagOptions {
         compression: a.compression,
         split_bytes: a.split_size << 20,
@@ -695,12 +707,12 @@ fn record(a: RecordArgs) -> Result<()> {
         };
         let entry =
             tjy_msgs::registry::by_name(&ty).with_context(|| format!("{topic}: type {ty} is not one tjy knows"))?;
-        let (c, t, tx2) = (ctx.clone(), topic.clone(), tx.clone());
+        let (c, t, tx2, h) = (ctx.clone(), topic.clone(), tx.clone(), halt.clone());
         let (rtx, rrx) = mpsc::channel();
         macro_rules! spawn_typed {
             ($($ty:ty),*) => {
                 match entry.descriptor.ros_name().as_str() {
-                    $(n if n == <$ty as RosMessage>::DESCRIPTOR.ros_name() => std::thread::spawn(move || subscribe_loop::<$ty>(c, t, qos, tx2, rtx)),)*
+                    $(n if n == <$ty as RosMessage>::DESCRIPTOR.ros_name() => std::thread::spawn(move || subscribe_loop::<$ty>(c, t, qos, h, tx2, rtx)),)*
                     other => bail!("{topic}: recording {other} is not supported yet"),
                 }
             };
@@ -715,7 +727,7 @@ fn record(a: RecordArgs) -> Result<()> {
     let mut last_flush = Instant::now();
     let mut count = 0u64;
     loop {
-        if STOP.load(Ordering::SeqCst) || a.duration.is_some_and(|d| started.elapsed().as_secs_f64() >= d) {
+        if stop.is_stopped() || a.duration.is_some_and(|d| started.elapsed().as_secs_f64() >= d) {
             break;
         }
         match rx.recv_timeout(Duration::from_millis(200)) {
@@ -733,7 +745,7 @@ fn record(a: RecordArgs) -> Result<()> {
             last_flush = Instant::now();
         }
     }
-    STOP.store(true, Ordering::SeqCst);
+    halt.stop();
     while let Ok((topic, d, t, cdr)) = rx.try_recv() {
         writer.write(&topic, d, t, &cdr)?;
         count += 1;
@@ -758,8 +770,14 @@ pub struct InfoArgs {
 
 pub fn run(c: BagCommand) -> Result<()> {
     match c {
-        BagCommand::Record(a) => record(a),
-        BagCommand::Play(a) => play(a),
+        BagCommand::Record(a) => {
+            let ctx = GraphContext::with_backend(a.transport);
+            record_with(a, ctx, Stop::from_signals())
+        }
+        BagCommand::Play(a) => {
+            let ctx = GraphContext::with_backend(a.transport);
+            play_with(a, ctx, Stop::from_signals())
+        }
         BagCommand::Info(a) => {
             let info = match tjy_graph::bag::info(&a.bag, a.scan) {
                 Ok(i) => i,
@@ -797,4 +815,104 @@ pub fn run(c: BagCommand) -> Result<()> {
             Ok(())
         }
     }
+}
+
+fn one() -> f64 {
+    1.0
+}
+fn zstd() -> String {
+    "zstd".into()
+}
+
+/// Params of the `bag_player` node: `tjy bag play` as a node, so a launch with
+/// `composition: single_process` plays into its own process (inproc topics too).
+#[derive(Debug, Clone, serde::Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PlayerParams {
+    /// Bag folder or `.mcap` file.
+    pub path: PathBuf,
+    #[serde(default = "one")]
+    pub rate: f64,
+    #[serde(default, rename = "loop")]
+    pub looped: bool,
+    #[serde(default)]
+    pub start_offset_s: f64,
+    /// Only these topics (all when empty).
+    #[serde(default)]
+    pub topics: Vec<String>,
+    /// Topic remaps `FROM: TO`.
+    #[serde(default)]
+    pub remap: std::collections::BTreeMap<String, String>,
+    /// Publish `/clock` from the bag's log times.
+    #[serde(default)]
+    pub clock: bool,
+    /// Wait up to this many seconds for every topic to have a subscriber.
+    #[serde(default = "one")]
+    pub wait_s: f64,
+}
+
+fn run_player(node: &Node, stop: &Stop) -> Result<(), RunError> {
+    let p: PlayerParams = node.config()?;
+    let a = PlayArgs {
+        bag: p.path,
+        rate: p.rate,
+        looped: p.looped,
+        start_offset: p.start_offset_s,
+        duration: None,
+        topics: p.topics,
+        remap: p.remap.iter().map(|(f, t)| format!("{f}:={t}")).collect(),
+        clock: p.clock,
+        transport: node.context().default_backend(),
+        wait: p.wait_s,
+        json: false,
+        spin_us: 300,
+        realtime: false,
+    };
+    play_with(a, node.context().clone(), stop.clone())
+        .map_err(|e| format!("{}: {e:#}", node.fully_qualified_name()).into())
+}
+
+/// The `bag_player` node kind (the bag player of single-process launches).
+pub fn player_kind() -> NodeKind {
+    NodeKind::new::<PlayerParams>("bag_player", "plays a bag into the graph (tjy bag play as a node)", run_player)
+}
+
+/// Params of the `bag_recorder` node: `tjy bag record` as a node.
+#[derive(Debug, Clone, serde::Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RecorderParams {
+    /// Output folder (must not exist yet).
+    pub dir: PathBuf,
+    /// Topics as `TOPIC:pkg/msg/Type`.
+    pub topics: Vec<String>,
+    /// zstd | lz4 | none
+    #[serde(default = "zstd")]
+    pub compression: String,
+}
+
+fn run_recorder(node: &Node, stop: &Stop) -> Result<(), RunError> {
+    let p: RecorderParams = node.config()?;
+    let name = node.fully_qualified_name();
+    let compression = <BagCompression as std::str::FromStr>::from_str(&p.compression)
+        .map_err(|e| format!("{name}: compression: {e}"))?;
+    let a = RecordArgs {
+        outdir: p.dir,
+        topics: p.topics,
+        transport: node.context().default_backend(),
+        compression,
+        split_size: 0,
+        split_duration: 0.0,
+        duration: None,
+        qos: "reliable".into(),
+    };
+    record_with(a, node.context().clone(), stop.clone()).map_err(|e| format!("{name}: {e:#}").into())
+}
+
+/// The `bag_recorder` node kind (the recorder of single-process launches).
+pub fn recorder_kind() -> NodeKind {
+    NodeKind::new::<RecorderParams>(
+        "bag_recorder",
+        "records topics into a bag (tjy bag record as a node)",
+        run_recorder,
+    )
 }

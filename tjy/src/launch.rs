@@ -15,6 +15,8 @@ pub fn kinds() -> Vec<NodeKind> {
     k.push(tjy_segmenter::node::kind());
     k.push(tjy_fuser::node::kind());
     k.push(tjy_reconstructor::node::kind());
+    k.push(crate::bag::player_kind());
+    k.push(crate::bag::recorder_kind());
     k
 }
 
@@ -28,6 +30,12 @@ pub struct LaunchArgs {
     /// Print the report (or, with --check, the resolved graph) as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Override the file's `transport` (dds | iceoryx2 | inproc).
+    #[arg(long)]
+    pub transport: Option<String>,
+    /// Override the file's `composition` (processes | single_process).
+    #[arg(long)]
+    pub composition: Option<String>,
 }
 
 #[derive(Subcommand, Debug)]
@@ -81,6 +89,13 @@ pub struct SchemaArgs {
 
 pub fn run_launch(a: LaunchArgs) -> Result<()> {
     let ks = kinds();
+    // Set for this process and inherited by the node processes, which load the same file.
+    if let Some(t) = &a.transport {
+        std::env::set_var(launch::TRANSPORT_ENV, t);
+    }
+    if let Some(c) = &a.composition {
+        std::env::set_var(launch::COMPOSITION_ENV, c);
+    }
     let l = launch::load(&a.file, &ks)?;
     if a.check {
         let nodes: Vec<_> = l

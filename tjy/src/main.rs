@@ -8,6 +8,8 @@ mod fuse;
 mod ingest;
 mod launch;
 mod reconstruct;
+mod render;
+mod report;
 mod segment;
 mod topic;
 mod world;
@@ -53,6 +55,9 @@ enum Command {
     Fuse(fuse::FuseArgs),
     /// A labelled cloud into the lightweight road model (OBJ meshes, scene.glb, assets.json).
     Reconstruct(reconstruct::ReconstructArgs),
+    /// The demo's output folder as one self-contained HTML page (segmentation, accuracy,
+    /// registration, reconstruction, node timings from the bag, pictures).
+    Report(report::ReportArgs),
 }
 
 /// A progress bar on stderr, hidden when stderr is not a terminal (CI, pipes).
@@ -96,6 +101,7 @@ fn main() {
         Command::Segment(c) => segment::run(c),
         Command::Fuse(a) => fuse::run(a),
         Command::Reconstruct(a) => reconstruct::run(a),
+        Command::Report(a) => report::run(a),
     };
     if let Err(e) = result {
         eprintln!("tjy: error: {e:#}");

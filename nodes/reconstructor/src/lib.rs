@@ -4,6 +4,7 @@
 //! - [`surface`]: the road surface (height-field screened Poisson, quadtree simplification);
 //! - [`distance`]: MeshLab-style distance from a reference mesh;
 //! - [`markings`]: marking meshes draped on the road;
+//! - [`lanes`]: lane centerlines (road segments, marking lines, lanes between them);
 //! - [`assets`]: plants, poles and buildings as assets;
 //! - [`gltf`]: the GLB writer;
 //! - [`reconstruct()`]: the whole scene and its output folder;
@@ -18,6 +19,7 @@ pub mod assets;
 pub mod distance;
 pub mod error;
 pub mod gltf;
+pub mod lanes;
 pub mod markings;
 pub mod mesh;
 pub mod node;

@@ -12,9 +12,8 @@
 //!   every topic says what the latest scene holds;
 //! - `/recon/assets`: a `tjy_msgs/AssetArray`, the table `assets.json` holds (plants,
 //!   poles, buildings: class, type, box, bottom centre, template);
-//! - `/recon/lanes`: a `tjy_msgs/LaneArray`. **Always empty for now**: the reconstructor
-//!   does not extract centerlines yet; the topic is there so consumers (sim_bridge) can
-//!   subscribe to the lane graph today and get lanes when they exist;
+//! - `/recon/lanes`: a `tjy_msgs/LaneArray`, the lane graph `centerlines.json` holds
+//!   ([`crate::lanes`]: each lane's centerline in driving order and its successors);
 //! - `/recon/report`: a `std_msgs/String` holding JSON: the library's report
 //!   (`report.json`: points per class, road statistics, triangles, timings; `bytes` per
 //!   file when `out_dir` is set) plus `input` (tiles, points, skipped and malformed
@@ -87,7 +86,7 @@ fn max_points() -> usize {
     100_000_000
 }
 fn linger() -> f64 {
-    2.0
+    10.0
 }
 
 /// Params of the `reconstructor` node.
@@ -135,12 +134,18 @@ pub struct ReconstructorParams {
     #[serde(default)]
     pub out_dir: String,
     /// Exit (cleanly) after this many reconstructions have been published, once their
-    /// subscribers have had `exit_linger_s` to take them; 0: run until stopped. With
+    /// subscribers have them (DDS: acknowledged, waiting up to `exit_linger_s`); 0: run
+    /// until stopped. With
     /// `on_exit: shutdown` in a launch file this ends a batch graph (the demo).
     #[serde(default)]
     pub exit_after: u64,
     #[serde(default = "linger")]
     pub exit_linger_s: f64,
+    /// Subscribe to `cloud_topic` transient local (the input must then be offered so, as
+    /// the fuser's latched output is): a respawned reconstructor gets the last fused cloud
+    /// again and finishes the work its killed predecessor had begun.
+    #[serde(default)]
+    pub latched_input: bool,
     /// The reconstruction (`tjy_reconstructor::ReconConfig`; the `tjy reconstruct`
     /// command's config JSON).
     #[serde(default)]
@@ -206,6 +211,22 @@ pub fn to_asset_array(assets: &[Asset], header: Header) -> AssetArray {
                 max: point(&a.max),
                 bottom_center: point(&a.bottom_center),
                 template: a.template.clone(),
+            })
+            .collect(),
+    }
+}
+
+/// The lane graph as a message (points in the input's frame).
+pub fn to_lane_array(l: &crate::lanes::Lanes, header: Header) -> LaneArray {
+    LaneArray {
+        header,
+        lanes: l
+            .lanes
+            .iter()
+            .map(|lane| tjy_msgs::Lane {
+                id: lane.id,
+                points: lane.points.iter().map(point).collect(),
+                successors: lane.successors.clone(),
             })
             .collect(),
     }
@@ -325,7 +346,6 @@ fn outputs(r: &Reconstruction, input: &JobInput, p: &ReconstructorParams) -> Res
         "road_mesh": if p.road_full { "full" } else { "lod" },
         "out_dir": (!p.out_dir.is_empty()).then_some(&p.out_dir),
         "write_error": write_error,
-        "lanes": "none: centerlines are not reconstructed yet",
     });
     let empty = Mesh::default();
     let road = if p.road_full { r.road.as_ref().map_or(&empty, |s| &s.mesh) } else { &r.road_lod };
@@ -338,7 +358,7 @@ fn outputs(r: &Reconstruction, input: &JobInput, p: &ReconstructorParams) -> Res
     Ok(Outputs {
         meshes,
         assets: to_asset_array(&r.assets, input.header.clone()),
-        lanes: LaneArray { header: input.header.clone(), lanes: Vec::new() },
+        lanes: to_lane_array(&r.lanes, input.header.clone()),
         report: StringMsg { data: serde_json::to_string(&report).map_err(|e| format!("report: {e}"))? },
         write_error,
     })
@@ -388,7 +408,8 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
         lanes: node.publisher::<LaneArray>(&p.lanes_topic, latched)?,
         report: node.publisher::<StringMsg>(&p.report_topic, latched)?,
     };
-    let mut sub = node.subscriber::<PointCloud2>(&p.cloud_topic, Qos::reliable(16))?;
+    let in_qos = if p.latched_input { Qos::transient_local(16) } else { Qos::reliable(16) };
+    let mut sub = node.subscriber::<PointCloud2>(&p.cloud_topic, in_qos)?;
     let mut input = Input {
         topic: p.cloud_topic.clone(),
         tiles: Vec::new(),
@@ -433,9 +454,16 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
                         runs += 1;
                         tracing::info!(parent: node.span(), tiles, triangles, assets, seconds = secs, "reconstructed");
                         if p.exit_after > 0 && runs >= p.exit_after {
-                            // Reliable writers (DDS) resend and shared-memory samples
-                            // (iceoryx2) live in this process: give subscribers time.
-                            stop.sleep(Duration::from_secs_f64(p.exit_linger_s));
+                            // Reliable DDS writers must stay until their readers have
+                            // acknowledged everything (up to exit_linger_s).
+                            let until = Instant::now() + Duration::from_secs_f64(p.exit_linger_s);
+                            let left = || until.saturating_duration_since(Instant::now());
+                            let mut acked = out.meshes.iter().all(|m| m.wait_for_acks(left()));
+                            acked &= out.assets.wait_for_acks(left()) && out.lanes.wait_for_acks(left());
+                            acked &= out.report.wait_for_acks(left());
+                            if !acked {
+                                tracing::warn!(parent: node.span(), "exit_after: not every subscriber acknowledged the outputs within exit_linger_s");
+                            }
                             tracing::info!(parent: node.span(), runs, "exit_after reached: exiting");
                             break;
                         }

@@ -2,8 +2,9 @@
 //!
 //! Per class: road surface + marking points → [`surface`](crate::surface) (the accurate
 //! model in `road.obj`, a plane-fitted level of detail in `scene.glb`); marking points →
-//! [`markings`](crate::markings); trees → plant assets, traffic poles → pole assets,
-//! buildings → extruded footprints ([`assets`](crate::assets)). Green belt and car points
+//! [`markings`](crate::markings) and, with the road points, [`lanes`](crate::lanes) (the
+//! lane centerlines of `centerlines.json`); trees → plant assets, traffic poles → pole
+//! assets, buildings → extruded footprints ([`assets`](crate::assets)). Green belt and car points
 //! are counted, not modelled (cars move; the green belt is ground under the plants).
 
 use std::path::Path;
@@ -15,6 +16,7 @@ use tjy_cloud::{label, Cloud};
 use crate::assets::{self, Asset, BuildingConfig, PoleConfig, VegetationConfig};
 use crate::error::{ReconError, Result};
 use crate::gltf::{write_glb, GlbPart};
+use crate::lanes::{lanes, LaneConfig, Lanes};
 use crate::markings::{markings, MarkingConfig, Markings};
 use crate::mesh::{write_atomic, write_obj, Mesh, ObjPart};
 use crate::surface::{reconstruct_surface, Surface, SurfaceConfig};
@@ -27,6 +29,7 @@ pub struct ReconConfig {
     /// Simplification tolerance of the road's level of detail in `scene.glb` (m RMS).
     pub lod_simplify_m: LodTolerance,
     pub markings: MarkingConfig,
+    pub lanes: LaneConfig,
     pub vegetation: VegetationConfig,
     pub poles: PoleConfig,
     pub buildings: BuildingConfig,
@@ -43,6 +46,7 @@ impl Default for ReconConfig {
             surface: SurfaceConfig::default(),
             lod_simplify_m: LodTolerance::default(),
             markings: MarkingConfig::default(),
+            lanes: LaneConfig::default(),
             vegetation: VegetationConfig::default(),
             poles: PoleConfig::default(),
             buildings: BuildingConfig::default(),
@@ -69,6 +73,7 @@ pub struct Reconstruction {
     pub road: Option<Surface>,
     pub road_lod: Mesh,
     pub markings: Markings,
+    pub lanes: Lanes,
     pub vegetation: Mesh,
     pub poles: Mesh,
     pub buildings: Mesh,
@@ -169,6 +174,15 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
     tick("markings_s", t);
 
     let t = Instant::now();
+    let lane_graph = lanes(
+        &by_class[label::ROAD_SURFACE as usize],
+        &by_class[label::ROAD_MARKING as usize],
+        road.as_ref().map(|s| &s.grid),
+        &cfg.lanes,
+    )?;
+    tick("lanes_s", t);
+
+    let t = Instant::now();
     let (mut veg_assets, vegetation) = assets::vegetation(&by_class[label::TREE as usize], &cfg.vegetation)?;
     tick("vegetation_s", t);
     let t = Instant::now();
@@ -194,6 +208,7 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
         "road": road.as_ref().map(|s| serde_json::to_value(&s.stats).unwrap_or_default()),
         "road_lod_triangles": road_lod.triangles.len(),
         "markings": marks.stats,
+        "lanes": lane_graph.stats,
         "assets": {"trees": count("tree"), "shrubs": count("shrub"), "poles": count("pole"), "buildings": count("building")},
         "triangles": {
             "road": road.as_ref().map(|s| s.mesh.triangles.len()).unwrap_or(0),
@@ -205,14 +220,25 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
         "timings_s": timings,
         "total_s": t0.elapsed().as_secs_f64(),
     });
-    Ok(Reconstruction { road, road_lod, markings: marks, vegetation, poles, buildings, assets: all, report })
+    Ok(Reconstruction {
+        road,
+        road_lod,
+        markings: marks,
+        lanes: lane_graph,
+        vegetation,
+        poles,
+        buildings,
+        assets: all,
+        report,
+    })
 }
 
 impl Reconstruction {
     /// Writes the output folder: `road.obj`, `markings.obj`, `buildings.obj`,
     /// `vegetation.obj`, `poles.obj` (each with its `.mtl`), `scene.glb`, `assets.json`,
-    /// `report.json`. Every file goes through a temporary name and a rename, so a failure
-    /// (a full disk) leaves no half-written file under a final name. Returns the report
+    /// `centerlines.json` (see [`Lanes::centerlines_json`]), `report.json`. Every file goes
+    /// through a temporary name and a rename, so a failure (a full disk) leaves no
+    /// half-written file under a final name. Returns the report
     /// with the bytes of each file added.
     pub fn write(&self, dir: &Path) -> Result<serde_json::Value> {
         std::fs::create_dir_all(dir).map_err(|source| ReconError::Write { path: dir.to_path_buf(), source })?;
@@ -247,6 +273,10 @@ impl Reconstruction {
         write_atomic(&dir.join("assets.json"), &assets)
             .map_err(|source| ReconError::Write { path: dir.join("assets.json"), source })?;
         bytes.insert("assets.json".into(), json!(assets.len()));
+        let centerlines = js(&self.lanes.centerlines_json());
+        write_atomic(&dir.join("centerlines.json"), &centerlines)
+            .map_err(|source| ReconError::Write { path: dir.join("centerlines.json"), source })?;
+        bytes.insert("centerlines.json".into(), json!(centerlines.len()));
         let mut report = self.report.clone();
         report["bytes"] = serde_json::Value::Object(bytes);
         write_atomic(&dir.join("report.json"), &js(&report))

@@ -1,7 +1,7 @@
 //! The `reconstructor` node in a graph (inproc): a small labelled scene (a sloped road with
 //! a dashed marking, a box building, three tree-like domes, a pole; far from the origin)
 //! in two tiles, with unusable messages before it; after the idle period one
-//! reconstruction out — every mesh topic, the assets, the (empty) lanes and the report,
+//! reconstruction out — every mesh topic, the assets, the lanes and the report,
 //! latched for late subscribers, the meshes equal to the library's `reconstruct()` on the
 //! same points, the output folder written — and the node keeps going: a later cloud (with
 //! another unusable message before it) replaces the first and is reconstructed again.
@@ -212,7 +212,13 @@ fn reconstructs_tiles_once_idle_publishes_latched_outputs_and_skips_bad_input() 
     }
     let building = assets.assets.iter().find(|a| a.kind == "building").unwrap();
     assert!((building.max.z - OFF[2] - 8.0).abs() < 0.3, "{building:?}");
-    assert!(lanes.lanes.is_empty(), "no centerlines yet");
+    // The lane graph is the offline reconstruction's, point for point.
+    assert_eq!(lanes.lanes.len(), offline.lanes.lanes.len());
+    for (a, b) in lanes.lanes.iter().zip(&offline.lanes.lanes) {
+        assert_eq!((a.id, &a.successors), (b.id, &b.successors));
+        let pts: Vec<[f64; 3]> = a.points.iter().map(|p| [p.x, p.y, p.z]).collect();
+        assert_eq!(pts, b.points);
+    }
     assert_eq!(lanes.header, stamp(11));
 
     let size = |f: &str| std::fs::metadata(out_dir.join(f)).map(|m| m.len()).unwrap_or(0);

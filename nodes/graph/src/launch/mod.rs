@@ -311,7 +311,14 @@ fn valid_token(s: &str) -> Result<(), String> {
     crate::node::validate_name_token(s)
 }
 
-/// Load and validate a launch file against the known node kinds.
+/// Environment variables that override a launch file's `transport` and `composition`
+/// (`tjy launch --transport --composition` sets them, so the node processes it starts,
+/// which load the same file, inherit them).
+pub const TRANSPORT_ENV: &str = "TJY_LAUNCH_TRANSPORT";
+pub const COMPOSITION_ENV: &str = "TJY_LAUNCH_COMPOSITION";
+
+/// Load and validate a launch file against the known node kinds, with the overrides of
+/// [`TRANSPORT_ENV`] and [`COMPOSITION_ENV`] applied.
 pub fn load(file: &Path, kinds: &[NodeKind]) -> Result<Launch, LaunchError> {
     let name = file.display().to_string();
     let text = std::fs::read_to_string(file).map_err(|e| LaunchError {
@@ -320,11 +327,37 @@ pub fn load(file: &Path, kinds: &[NodeKind]) -> Result<Launch, LaunchError> {
         key: String::new(),
         what: format!("cannot read: {e}"),
     })?;
-    parse(file, &text, kinds)
+    let env = |var: &str| std::env::var(var).ok().filter(|v| !v.is_empty());
+    let bad = |var: &str, v: &str| LaunchError {
+        file: name.clone(),
+        line: None,
+        key: var.into(),
+        what: format!("'{v}' is not a valid value"),
+    };
+    let mut over = Overrides::default();
+    if let Some(v) = env(TRANSPORT_ENV) {
+        over.transport = Some(serde_yaml::from_str(&v).map_err(|_| bad(TRANSPORT_ENV, &v))?);
+    }
+    if let Some(v) = env(COMPOSITION_ENV) {
+        over.composition = Some(serde_yaml::from_str(&v).map_err(|_| bad(COMPOSITION_ENV, &v))?);
+    }
+    parse_with(file, &text, kinds, &over)
+}
+
+/// What a run changes in a launch file without editing it.
+#[derive(Debug, Clone, Default)]
+pub struct Overrides {
+    pub transport: Option<Transport>,
+    pub composition: Option<Composition>,
 }
 
 /// Validate launch-file text (`file` is used for messages and relative paths).
 pub fn parse(file: &Path, text: &str, kinds: &[NodeKind]) -> Result<Launch, LaunchError> {
+    parse_with(file, text, kinds, &Overrides::default())
+}
+
+/// [`parse`], with `over` applied to the file's settings before they are checked.
+pub fn parse_with(file: &Path, text: &str, kinds: &[NodeKind], over: &Overrides) -> Result<Launch, LaunchError> {
     let base = file.parent().map(Path::to_path_buf).unwrap_or_default();
     let c = Checker { file: file.display().to_string(), lines: Lines::of(text), base: &base };
     let de = serde_yaml::Deserializer::from_str(text);
@@ -334,6 +367,13 @@ pub fn parse(file: &Path, text: &str, kinds: &[NodeKind]) -> Result<Launch, Laun
         let line = c.lines.line(&key).or_else(|| e.inner().location().map(|l| l.line()));
         LaunchError { file: c.file.clone(), line, key, what: bare(&inner) }
     })?;
+    let mut spec = spec;
+    if let Some(t) = over.transport {
+        spec.transport = t;
+    }
+    if let Some(k) = over.composition {
+        spec.composition = k;
+    }
 
     if spec.composition == Composition::Processes {
         if spec.transport == Transport::Inproc {
@@ -356,6 +396,10 @@ pub fn parse(file: &Path, text: &str, kinds: &[NodeKind]) -> Result<Launch, Laun
     }
 
     let uses_inproc = spec.transport == Transport::Inproc;
+    // A single-process launch runs the bag player and recorder as threads when the
+    // binary provides them as node kinds (`tjy` does), so they reach inproc topics.
+    let bags_in_process = spec.composition == Composition::SingleProcess
+        && ["bag_player", "bag_recorder"].iter().all(|n| kinds.iter().any(|k| k.name == *n));
     let mut bag_play_paths = Vec::new();
     for bp in spec.bag_play.as_ref().map(BagPlays::list).unwrap_or_default() {
         let p = c.path("bag_play.path", &bp.path)?;
@@ -366,7 +410,7 @@ pub fn parse(file: &Path, text: &str, kinds: &[NodeKind]) -> Result<Launch, Laun
         if bp.start_offset_s < 0.0 {
             return Err(c.err("bag_play.start_offset_s", "must not be negative"));
         }
-        if uses_inproc {
+        if uses_inproc && !bags_in_process {
             return Err(c.err("bag_play", "the bag player is a process of its own: it cannot reach inproc topics"));
         }
         bag_play_paths.push(p);
@@ -384,7 +428,7 @@ pub fn parse(file: &Path, text: &str, kinds: &[NodeKind]) -> Result<Launch, Laun
         if br.topics.is_empty() {
             return Err(c.err("bag_record.topics", "name at least one topic"));
         }
-        if uses_inproc {
+        if uses_inproc && !bags_in_process {
             return Err(c.err("bag_record", "the recorder is a process of its own: it cannot reach inproc topics"));
         }
         let d = PathBuf::from(&br.dir);

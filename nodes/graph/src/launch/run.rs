@@ -383,85 +383,192 @@ pub fn run_single_node(kind: &NodeKind, r: &ResolvedNode, ctx: &crate::GraphCont
     }
 }
 
+/// A node running as a thread of this process.
+struct Thread {
+    name: String,
+    own: Stop,
+    handle: std::thread::JoinHandle<NodeReport>,
+    shuts_down: bool,
+}
+
+fn spawn_thread(kind: NodeKind, r: &ResolvedNode, ctx: &crate::GraphContext) -> Option<Thread> {
+    let own = Stop::new();
+    let (r2, ctx, own2) = (r.clone(), ctx.clone(), own.clone());
+    match std::thread::Builder::new().name(r.entry.name.clone()).spawn(move || run_single_node(&kind, &r2, &ctx, &own2))
+    {
+        Ok(handle) => Some(Thread {
+            name: r.fully_qualified_name(),
+            own,
+            handle,
+            shuts_down: r.entry.on_exit == super::OnExit::Shutdown,
+        }),
+        Err(e) => {
+            tracing::error!(node = %r.fully_qualified_name(), "cannot start a thread for a node: {e}");
+            None
+        }
+    }
+}
+
+/// Stop `threads` in order, waiting for each until `deadline`.
+fn stop_threads(threads: &[Thread], deadline: Instant) {
+    for t in threads {
+        t.own.stop();
+        while !t.handle.is_finished() && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+}
+
+fn join_threads(threads: Vec<Thread>, kind: &str) -> Vec<NodeReport> {
+    threads
+        .into_iter()
+        .map(|t| {
+            if t.handle.is_finished() {
+                t.handle.join().unwrap_or_else(|_| NodeReport {
+                    name: t.name.clone(),
+                    kind: kind.into(),
+                    starts: 1,
+                    last_exit: "error: panicked".into(),
+                    killed_at_shutdown: false,
+                })
+            } else {
+                NodeReport {
+                    name: t.name,
+                    kind: kind.into(),
+                    starts: 1,
+                    last_exit: "killed after timeout".into(),
+                    killed_at_shutdown: true,
+                }
+            }
+        })
+        .collect()
+}
+
+/// A synthetic node entry of kind `kind` (the bag player / recorder as a thread).
+fn bag_node(kind: &'static str, name: &str, params: serde_json::Value) -> ResolvedNode {
+    let mapping = serde_yaml::to_value(&params).ok().and_then(|v| v.as_mapping().cloned()).unwrap_or_default();
+    ResolvedNode {
+        entry: super::NodeEntry {
+            node: kind.into(),
+            name: name.into(),
+            namespace: "/".into(),
+            params: Default::default(),
+            params_file: None,
+            remap: Default::default(),
+            respawn: false,
+            respawn_delay_s: 0.5,
+            on_exit: super::OnExit::Continue,
+        },
+        kind,
+        params: crate::params::Params::from_mapping(mapping),
+    }
+}
+
+/// The bag player(s) and recorder as threads, when `kinds` has the `bag_player` and
+/// `bag_recorder` node kinds (the `tjy` binary registers them).
+fn bag_threads(
+    launch: &Launch,
+    kinds: &[NodeKind],
+) -> Option<(Option<(NodeKind, ResolvedNode)>, Vec<(NodeKind, ResolvedNode)>)> {
+    let player = kinds.iter().find(|k| k.name == "bag_player").copied()?;
+    let recorder = kinds.iter().find(|k| k.name == "bag_recorder").copied()?;
+    let record = launch.spec.bag_record.as_ref().zip(launch.bag_record_dir.as_ref()).map(|(r, dir)| {
+        let params = serde_json::json!({"dir": dir, "topics": r.topics, "compression": r.compression});
+        (recorder, bag_node("bag_recorder", "bag_record", params))
+    });
+    let plays = launch.spec.bag_play.as_ref().map(super::BagPlays::list).unwrap_or_default();
+    let play = plays
+        .iter()
+        .zip(&launch.bag_play_paths)
+        .enumerate()
+        .map(|(i, (p, path))| {
+            let params = serde_json::json!({"path": path, "rate": p.rate, "loop": p.looped,
+                "start_offset_s": p.start_offset_s, "topics": p.topics, "remap": p.remap, "clock": p.clock});
+            let name = if i == 0 { s("bag_play") } else { format!("bag_play_{}", i + 1) };
+            (player, bag_node("bag_player", &name, params))
+        })
+        .collect();
+    Some((record, play))
+}
+
 fn run_threads(launch: &Launch, kinds: &[NodeKind], exe: &Path, stop: &Stop) -> LaunchReport {
     let ctx = launch.context();
-    let (mut record, mut play) = bag_procs(launch, exe);
-    if let Some(r) = record.as_mut() {
-        r.spawn();
-        std::thread::sleep(Duration::from_millis(300));
+    // The bag player and recorder: threads when the binary provides them as node kinds
+    // (so they reach inproc topics), else processes.
+    let (mut record, mut play) = (None, Vec::new());
+    let (mut record_t, mut play_t) = (Vec::new(), Vec::new());
+    match bag_threads(launch, kinds) {
+        Some((r, p)) => {
+            if let Some((k, r)) = r {
+                record_t.extend(spawn_thread(k, &r, &ctx));
+                std::thread::sleep(Duration::from_millis(300));
+            }
+            play_t = p;
+        }
+        None => {
+            (record, play) = bag_procs(launch, exe);
+            if let Some(r) = record.as_mut() {
+                r.spawn();
+                std::thread::sleep(Duration::from_millis(300));
+            }
+        }
     }
     let mut threads = Vec::new();
     for r in &launch.nodes {
         let Some(kind) = kinds.iter().find(|k| k.name == r.kind).copied() else { continue };
-        let own = Stop::new();
-        let (r, ctx, own2) = (r.clone(), ctx.clone(), own.clone());
-        let shuts_down = r.entry.on_exit == super::OnExit::Shutdown;
-        match std::thread::Builder::new()
-            .name(r.entry.name.clone())
-            .spawn(move || run_single_node(&kind, &r, &ctx, &own2))
-        {
-            Ok(h) => threads.push((own, h, shuts_down)),
-            Err(e) => tracing::error!("cannot start a thread for a node: {e}"),
-        }
+        threads.extend(spawn_thread(kind, r, &ctx));
     }
-    if !play.is_empty() {
+    let players: Vec<Thread> = if !play.is_empty() || !play_t.is_empty() {
         std::thread::sleep(Duration::from_millis(500));
         play.iter_mut().for_each(Proc::spawn);
-    }
+        play_t.iter().filter_map(|(k, r)| spawn_thread(*k, r, &ctx)).collect()
+    } else {
+        Vec::new()
+    };
     let mut shutdown_s = 0.0;
     loop {
         for p in record.iter_mut().chain(play.iter_mut()) {
             p.poll();
         }
-        if threads.iter().any(|(_, h, shuts_down)| *shuts_down && h.is_finished()) {
-            tracing::info!("a node with on_exit: shutdown exited");
+        if let Some(t) = threads.iter().find(|t| t.shuts_down && t.handle.is_finished()) {
+            tracing::info!(node = %t.name, "exited with on_exit: shutdown");
             stop.stop();
         }
         if stop.is_stopped() {
             let t0 = Instant::now();
             let budget = Duration::from_secs_f64(launch.spec.shutdown_timeout_s);
+            let deadline = t0 + budget;
             if !play.is_empty() {
                 shutdown(&mut play, budget / 4);
             }
-            let deadline = t0 + budget;
-            for (own, h, _) in &threads {
-                own.stop();
-                while !h.is_finished() && Instant::now() < deadline {
-                    std::thread::sleep(Duration::from_millis(5));
-                }
-            }
+            stop_threads(&players, t0 + budget / 4);
+            stop_threads(&threads, deadline);
+            let rest = deadline.saturating_duration_since(Instant::now()).max(budget / 4);
             if let Some(r) = record.as_mut() {
-                shutdown(std::slice::from_mut(r), deadline.saturating_duration_since(Instant::now()).max(budget / 4));
+                shutdown(std::slice::from_mut(r), rest);
             }
+            stop_threads(&record_t, Instant::now() + rest);
             shutdown_s = t0.elapsed().as_secs_f64();
             break;
         }
-        if threads.iter().all(|(_, h, _)| h.is_finished()) && play.iter().all(|p| p.done) {
+        if threads.iter().chain(&players).all(|t| t.handle.is_finished()) && play.iter().all(|p| p.done) {
             break;
         }
         std::thread::sleep(Duration::from_millis(10));
     }
-    let mut reports: Vec<NodeReport> = play.into_iter().map(|p| p.report).collect();
-    for (_, h, _) in threads {
-        if h.is_finished() {
-            reports.push(h.join().unwrap_or_else(|_| NodeReport {
-                name: "?".into(),
-                kind: "?".into(),
-                starts: 1,
-                last_exit: "error: panicked".into(),
-                killed_at_shutdown: false,
-            }));
-        } else {
-            reports.push(NodeReport {
-                name: h.thread().name().unwrap_or("?").into(),
-                kind: "?".into(),
-                starts: 1,
-                last_exit: "killed after timeout".into(),
-                killed_at_shutdown: true,
-            });
+    if !stop.is_stopped() {
+        // Every node ended by itself: the recorder goes last.
+        let budget = Duration::from_secs_f64(launch.spec.shutdown_timeout_s);
+        if let Some(r) = record.as_mut() {
+            shutdown(std::slice::from_mut(r), budget);
         }
+        stop_threads(&record_t, Instant::now() + budget);
     }
+    let mut reports: Vec<NodeReport> = play.into_iter().map(|p| p.report).collect();
+    reports.extend(join_threads(players, "bag_player"));
+    reports.extend(join_threads(threads, "?"));
     reports.extend(record.map(|r| r.report));
+    reports.extend(join_threads(record_t, "bag_recorder"));
     report(launch, "single_process", reports, shutdown_s)
 }
 

@@ -411,6 +411,14 @@ impl DdsPublisher {
         self.publish_body(body, sent)
     }
 
+    /// Pre-encoded CDR: the body after the 4-byte encapsulation header is sent as it is
+    /// (a buffer shorter than the header goes as an empty body: still malformed).
+    pub fn publish_cdr(&self, cdr: &[u8]) -> Result<(), PublishError> {
+        let body = cdr.get(4..).unwrap_or_default().to_vec();
+        note_copy(body.len());
+        self.publish_body(body, ns_timestamp(wall_ns()))
+    }
+
     /// A cloud whose points are written straight into the encode buffer (no
     /// serialisation copy of the points).
     pub fn publish_cloud_with(
@@ -423,6 +431,16 @@ impl DdsPublisher {
         tjy_msgs::PointCloud2::encode_filled(meta, len, &mut w, fill);
         // Stamped once the producer is done: what follows is the transport's work.
         self.publish_body(w.into_inner(), ns_timestamp(wall_ns()))
+    }
+
+    /// Wait until every matched reliable reader has acknowledged everything written (on
+    /// the topic and its chunk topic), up to `max`; whether they all did.
+    pub fn wait_for_acks(&self, max: Duration) -> bool {
+        let t0 = std::time::Instant::now();
+        let main = self.writer.wait_for_acknowledgments(max).unwrap_or(false);
+        let left = max.saturating_sub(t0.elapsed());
+        let chunks = self.chunk_writer.as_ref().is_none_or(|w| w.wait_for_acknowledgments(left).unwrap_or(false));
+        main && chunks
     }
 
     fn publish_body(&self, body: Vec<u8>, sent: rustdds::Timestamp) -> Result<(), PublishError> {

@@ -73,6 +73,8 @@ pub enum PublishError {
     Iceoryx2 { topic: String, why: String },
     #[error("message on {topic} is {size} bytes, the limit is {limit}")]
     TooLarge { topic: String, size: usize, limit: usize },
+    #[error("undecodable message for {topic} (in-process hand-off needs a decodable message): {why}")]
+    Undecodable { topic: String, why: String },
 }
 
 /// Errors receiving (the transport itself failed; malformed messages are not errors).
@@ -278,6 +280,23 @@ impl<T: RosMessage> Publisher<T> {
         }
     }
 
+    /// Publish a message that is already CDR-encoded (with its 4-byte encapsulation
+    /// header), as a bag player does: the bytes are sent as they are, unchecked, so a
+    /// corrupt recording reaches the subscribers, which count and skip what they cannot
+    /// decode. In-process hand-off carries typed messages only: there the bytes are
+    /// decoded first and an undecodable message is an error naming the topic.
+    pub fn publish_cdr(&self, cdr: &[u8]) -> Result<(), PublishError> {
+        match &self.inner {
+            PubInner::Inproc(p) => {
+                let m = T::from_cdr(cdr)
+                    .map_err(|e| PublishError::Undecodable { topic: self.topic().to_string(), why: e.to_string() })?;
+                p.publish(Arc::new(m))
+            }
+            PubInner::Shm(p) => p.publish_cdr(cdr),
+            PubInner::Dds(p) => p.publish_cdr(cdr),
+        }
+    }
+
     /// Wait until at least `n` subscribers are matched (for DDS: on the topic and its
     /// chunk topic, so that large messages reach them too). Returns whether they were.
     pub fn wait_for_subscribers(&self, n: usize, timeout: Duration) -> bool {
@@ -294,6 +313,17 @@ impl<T: RosMessage> Publisher<T> {
                 return false;
             }
             std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// Wait until every matched subscriber has everything published so far, up to
+    /// `timeout` (before a publisher that is done goes away): DDS waits for the reliable
+    /// readers' acknowledgements; iceoryx2 and inproc deliver into the subscribers'
+    /// queues at publish time. Whether they all had it in time.
+    pub fn wait_for_acks(&self, timeout: Duration) -> bool {
+        match &self.inner {
+            PubInner::Dds(p) => p.wait_for_acks(timeout),
+            _ => true,
         }
     }
 

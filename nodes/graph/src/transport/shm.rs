@@ -290,6 +290,12 @@ impl ShmPublisher {
         self.send_with(bytes.len(), |h| h.kind = kind::CDR, |buf| buf.copy_from_slice(&bytes))
     }
 
+    /// Pre-encoded CDR (with its encapsulation header), sent as it is.
+    pub fn publish_cdr(&self, cdr: &[u8]) -> Result<(), PublishError> {
+        note_copy(cdr.len()); // into the loan
+        self.send_with(cdr.len(), |h| h.kind = kind::CDR, |buf| buf.copy_from_slice(cdr))
+    }
+
     pub fn publish_cloud_with(
         &self,
         meta: &PointCloud2,
