@@ -58,7 +58,9 @@ nodes:
       # has had a tile for this long. The segmenter takes 5-20 s a tile on 2 cores,
       # so shorter would fuse before the last labelled tiles are in.
       idle_flush_s: 30.0
-      out_files: [out/fused.ply, out/fused.las]
+      out_files:
+        - out/fused.ply
+        - out/fused.las
       report_file: out/fuser_report.json
   - node: reconstructor
     name: reconstructor

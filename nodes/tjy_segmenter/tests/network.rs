@@ -161,7 +161,7 @@ fn shipped_models_load() {
         std::env::var_os("CARGO_MANIFEST_DIR").map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from);
     let models = manifest.join("../../models");
     let device = Device::flex();
-    for name in ["laser", "kitti"] {
+    for name in ["laser", "image", "kitti"] {
         let base = models.join(name);
         if !base.with_extension("json").exists() {
             panic!("shipped model {} missing: run scripts/train_models.sh {name}", base.display());
