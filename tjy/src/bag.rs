@@ -9,7 +9,7 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 use tjy_graph::bag::{BagCompression, BagOptions, BagWriter};
 use tjy_graph::clock::wall_ns;
-use tjy_graph::launch::{NodeKind, RunError, Stop};
+use tjy_graph::launch::{BagPlay, NodeKind, RunError, Stop};
 use tjy_graph::{Backend, GraphContext, Node, Qos};
 use tjy_msgs::{MsgDescriptor, RosMessage};
 
@@ -98,9 +98,21 @@ pub struct PlayArgs {
     pub clock: bool,
     #[arg(long, default_value = "dds", value_parser = parse_backend)]
     pub transport: Backend,
-    /// Wait up to this many seconds for every topic to have a subscriber before starting.
+    /// Wait up to this many seconds for every topic to have a subscriber (or those of
+    /// `--expect`) before starting.
     #[arg(long, default_value_t = 1.0)]
     pub wait: f64,
+    /// Wait (up to `--wait`) until TOPIC has N subscribers that get every message (over
+    /// DDS: matched on its chunk topic too), instead of one: TOPIC=N, repeatable. With
+    /// any given, topics not named are not waited for. `tjy launch` passes the graph's
+    /// subscriber counts this way.
+    #[arg(long, value_name = "TOPIC=N")]
+    pub expect: Vec<String>,
+    /// After the last message, stay until stopped (SIGTERM / Ctrl-C). Over iceoryx2 a
+    /// sample lives in the player's memory: a subscriber too busy to have connected yet
+    /// loses what was sent if the player leaves first.
+    #[arg(long)]
+    pub linger: bool,
     /// Print a JSON summary on stdout at the end: messages played and the send error
     /// (send time minus scheduled time) percentiles.
     #[arg(long)]
@@ -163,9 +175,22 @@ type RawPublish = Box<dyn Fn(&[u8], &mut dyn FnMut()) -> Result<()>>;
 struct TopicOut {
     publish: RawPublish,
     subscribers: Box<dyn Fn() -> usize>,
+    /// Subscribers that get every message (`Publisher::full_subscriber_count`).
+    full_subscribers: Box<dyn Fn() -> usize>,
     /// Wait until the subscribers have everything sent (DDS acknowledgements), up to the
     /// given time; whether they did.
     drain: Box<dyn Fn(Duration) -> bool>,
+}
+
+/// `--expect TOPIC=N` arguments.
+fn parse_expect(args: &[String]) -> Result<std::collections::BTreeMap<String, usize>> {
+    args.iter()
+        .map(|a| {
+            let (t, n) = a.rsplit_once('=').with_context(|| format!("--expect {a}: TOPIC=N expected"))?;
+            let n: usize = n.parse().with_context(|| format!("--expect {a}: '{n}' is not a count"))?;
+            Ok((t.to_string(), n))
+        })
+        .collect()
 }
 
 /// QoS a played topic is offered with: reliable, and transient local for latched topics
@@ -193,6 +218,10 @@ fn typed_publisher<T: RosMessage>(node: &tjy_graph::Node, topic: &str) -> Result
         subscribers: Box::new({
             let q = q.clone();
             move || q.subscriber_count()
+        }),
+        full_subscribers: Box::new({
+            let q = q.clone();
+            move || q.full_subscriber_count()
         }),
         drain: Box::new(move |t| q.wait_for_acks(t)),
     })
@@ -232,6 +261,10 @@ fn cloud_publisher(node: &tjy_graph::Node, topic: &str) -> Result<TopicOut> {
         subscribers: Box::new({
             let q = q.clone();
             move || q.subscriber_count()
+        }),
+        full_subscribers: Box::new({
+            let q = q.clone();
+            move || q.full_subscriber_count()
         }),
         drain: Box::new(move |t| q.wait_for_acks(t)),
     })
@@ -344,6 +377,10 @@ struct Sender {
 #[derive(Clone)]
 struct SenderSetup {
     ctx: GraphContext,
+    /// Subscribers to wait for per (output) topic; empty: one on every topic.
+    expect: std::sync::Arc<std::collections::BTreeMap<String, usize>>,
+    /// Keep the publishers after the last message until stopped (`--linger`).
+    linger: bool,
     spin_ns: i64,
     realtime: bool,
     go: std::sync::Arc<AtomicBool>,
@@ -386,7 +423,12 @@ fn spawn_sender(setup: &SenderSetup, index: usize, topic: String, out: String, t
             };
             let _ = rtx.send(Ok(()));
             while !s.go.load(Ordering::SeqCst) && !s.stop.is_stopped() {
-                m.store((p.subscribers)() > 0, Ordering::SeqCst);
+                let ok = if s.expect.is_empty() {
+                    (p.subscribers)() > 0
+                } else {
+                    (p.full_subscribers)() >= s.expect.get(&out).copied().unwrap_or(0)
+                };
+                m.store(ok, Ordering::SeqCst);
                 std::thread::sleep(Duration::from_millis(5));
             }
             if s.realtime {
@@ -422,6 +464,8 @@ fn spawn_sender(setup: &SenderSetup, index: usize, topic: String, out: String, t
                 eprintln!("tjy bag play: {topic}: not every subscriber acknowledged the last messages within 30 s");
             }
             std::thread::sleep(Duration::from_millis(200));
+            // The publisher (and over iceoryx2 its samples) stays until the player stops.
+            while s.linger && !s.stop.sleep(Duration::from_millis(100)) {}
             sent
         })
         .context("starting a sender thread")?;
@@ -454,6 +498,8 @@ pub fn play_with(a: PlayArgs, ctx: GraphContext, stop: Stop) -> Result<()> {
         .collect::<Result<_>>()?;
     let setup = SenderSetup {
         ctx: ctx.clone(),
+        expect: std::sync::Arc::new(parse_expect(&a.expect)?),
+        linger: a.linger,
         spin_ns: (a.spin_us * 1000) as i64,
         realtime: a.realtime,
         go: std::sync::Arc::new(AtomicBool::new(false)),
@@ -594,6 +640,9 @@ pub fn play_with(a: PlayArgs, ctx: GraphContext, stop: Stop) -> Result<()> {
         if !a.looped || stop.is_stopped() || !read_any {
             break;
         }
+    }
+    if a.linger && !stop.is_stopped() {
+        eprintln!("tjy bag play: played; staying until stopped (--linger)");
     }
     let mut total = Sent::default();
     for (topic, s) in senders {
@@ -817,44 +866,17 @@ pub fn run(c: BagCommand) -> Result<()> {
     }
 }
 
-fn one() -> f64 {
-    1.0
-}
 fn zstd() -> String {
     "zstd".into()
 }
 
-/// Params of the `bag_player` node: `tjy bag play` as a node, so a launch with
-/// `composition: single_process` plays into its own process (inproc topics too).
-#[derive(Debug, Clone, serde::Deserialize, schemars::JsonSchema)]
-#[serde(deny_unknown_fields)]
-pub struct PlayerParams {
-    /// Bag folder or `.mcap` file.
-    pub path: PathBuf,
-    #[serde(default = "one")]
-    pub rate: f64,
-    #[serde(default, rename = "loop")]
-    pub looped: bool,
-    #[serde(default)]
-    pub start_offset_s: f64,
-    /// Only these topics (all when empty).
-    #[serde(default)]
-    pub topics: Vec<String>,
-    /// Topic remaps `FROM: TO`.
-    #[serde(default)]
-    pub remap: std::collections::BTreeMap<String, String>,
-    /// Publish `/clock` from the bag's log times.
-    #[serde(default)]
-    pub clock: bool,
-    /// Wait up to this many seconds for every topic to have a subscriber.
-    #[serde(default = "one")]
-    pub wait_s: f64,
-}
-
+/// The `bag_player` node: `tjy bag play` as a node, so a launch with `composition:
+/// single_process` plays into its own process (inproc topics too). Its params are a
+/// launch file's `bag_play` entry.
 fn run_player(node: &Node, stop: &Stop) -> Result<(), RunError> {
-    let p: PlayerParams = node.config()?;
+    let p: BagPlay = node.config()?;
     let a = PlayArgs {
-        bag: p.path,
+        bag: PathBuf::from(p.path),
         rate: p.rate,
         looped: p.looped,
         start_offset: p.start_offset_s,
@@ -863,7 +885,9 @@ fn run_player(node: &Node, stop: &Stop) -> Result<(), RunError> {
         remap: p.remap.iter().map(|(f, t)| format!("{f}:={t}")).collect(),
         clock: p.clock,
         transport: node.context().default_backend(),
-        wait: p.wait_s,
+        wait: p.wait_s.unwrap_or(1.0),
+        expect: p.expect.iter().map(|(t, n)| format!("{t}={n}")).collect(),
+        linger: p.linger,
         json: false,
         spin_us: 300,
         realtime: false,
@@ -874,7 +898,7 @@ fn run_player(node: &Node, stop: &Stop) -> Result<(), RunError> {
 
 /// The `bag_player` node kind (the bag player of single-process launches).
 pub fn player_kind() -> NodeKind {
-    NodeKind::new::<PlayerParams>("bag_player", "plays a bag into the graph (tjy bag play as a node)", run_player)
+    NodeKind::new::<BagPlay>("bag_player", "plays a bag into the graph (tjy bag play as a node)", run_player)
 }
 
 /// Params of the `bag_recorder` node: `tjy bag record` as a node.

@@ -413,26 +413,7 @@ pub fn read_glb(path: &Path) -> Result<Vec<SceneMesh>> {
 
 // ---- rasteriser -------------------------------------------------------------------------
 
-fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-}
-
-fn normalize(a: [f64; 3]) -> [f64; 3] {
-    let n = dot(a, a).sqrt();
-    if n > 0.0 {
-        [a[0] / n, a[1] / n, a[2] / n]
-    } else {
-        a
-    }
-}
+type V3 = nalgebra::Vector3<f64>;
 
 /// The camera of [`render_scene`].
 #[derive(Debug, Clone, Copy)]
@@ -456,11 +437,14 @@ impl Default for View {
 /// rendered at twice the size and box-filtered. `None` without a finite triangle.
 pub fn render_scene(meshes: &[SceneMesh], view: View) -> Option<RgbImage> {
     let (az, el) = (view.azimuth_deg.to_radians(), view.elevation_deg.to_radians());
-    let eye = [el.cos() * az.cos(), el.cos() * az.sin(), el.sin()];
-    let fwd = [-eye[0], -eye[1], -eye[2]];
-    let right = normalize(cross(fwd, [0.0, 0.0, 1.0]));
-    let up = cross(right, fwd);
-    let light = normalize([eye[0] * 0.5 - right[0] * 0.4, eye[1] * 0.5 - right[1] * 0.4, 1.0]);
+    let eye = V3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin());
+    let fwd = -eye;
+    // Looking straight down, east is right.
+    let right = fwd.cross(&V3::z()).try_normalize(1e-12).unwrap_or_else(V3::x);
+    let up = right.cross(&fwd);
+    let mut light = eye * 0.5 - right * 0.4;
+    light.z = 1.0;
+    let light = light.normalize();
     let finite = |v: &[f64; 3]| v.iter().all(|c| c.is_finite());
     // Frame: the extent of every vertex used by a triangle, in view coordinates.
     let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
@@ -468,7 +452,8 @@ pub fn render_scene(meshes: &[SceneMesh], view: View) -> Option<RgbImage> {
         for t in &m.triangles {
             for &i in t {
                 let Some(v) = m.vertices.get(i as usize).filter(|v| finite(v)) else { continue };
-                let uv = [dot(*v, right), dot(*v, up)];
+                let v = V3::from(*v);
+                let uv = [v.dot(&right), v.dot(&up)];
                 for d in 0..2 {
                     lo[d] = lo[d].min(uv[d]);
                     hi[d] = hi[d].max(uv[d]);
@@ -482,30 +467,30 @@ pub fn render_scene(meshes: &[SceneMesh], view: View) -> Option<RgbImage> {
     let (w, h) = (view.width.max(8) as usize * 2, view.height.max(8) as usize * 2);
     let s = 0.94 * (w as f64 / (hi[0] - lo[0]).max(1e-9)).min(h as f64 / (hi[1] - lo[1]).max(1e-9));
     let (cu, cv) = (0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]));
-    let project = |v: [f64; 3]| -> [f64; 3] {
-        [(dot(v, right) - cu) * s + w as f64 * 0.5, h as f64 * 0.5 - (dot(v, up) - cv) * s, dot(v, fwd)]
+    let project = |v: &V3| -> [f64; 3] {
+        [(v.dot(&right) - cu) * s + w as f64 * 0.5, h as f64 * 0.5 - (v.dot(&up) - cv) * s, v.dot(&fwd)]
     };
     let mut zbuf = vec![f64::INFINITY; w * h];
     let mut rgb = vec![BACKGROUND; w * h];
     for m in meshes {
         for (ti, t) in m.triangles.iter().enumerate() {
-            let Some(p) =
-                t.iter().map(|&i| m.vertices.get(i as usize).copied().filter(finite)).collect::<Option<Vec<_>>>()
+            let Some(p) = t
+                .iter()
+                .map(|&i| m.vertices.get(i as usize).filter(|v| finite(v)).map(|v| V3::from(*v)))
+                .collect::<Option<Vec<_>>>()
             else {
                 continue;
             };
-            let mut n = cross(sub(p[1], p[0]), sub(p[2], p[0]));
-            if dot(n, n) <= 0.0 {
+            let Some(mut n) = (p[1] - p[0]).cross(&(p[2] - p[0])).try_normalize(0.0) else {
                 continue;
+            };
+            if n.dot(&fwd) > 0.0 {
+                n = -n;
             }
-            n = normalize(n);
-            if dot(n, fwd) > 0.0 {
-                n = [-n[0], -n[1], -n[2]];
-            }
-            let k = (0.32 + 0.68 * dot(n, light).max(0.0)) as f32;
+            let k = (0.32 + 0.68 * n.dot(&light).max(0.0)) as f32;
             let base = m.colours.get(m.tri_colour.get(ti).copied().unwrap_or(0) as usize).copied().unwrap_or([0.5; 3]);
             let c = srgb([base[0] * k, base[1] * k, base[2] * k]);
-            let q = [project(p[0]), project(p[1]), project(p[2])];
+            let q = [project(&p[0]), project(&p[1]), project(&p[2])];
             let area = (q[1][0] - q[0][0]) * (q[2][1] - q[0][1]) - (q[1][1] - q[0][1]) * (q[2][0] - q[0][0]);
             if area.abs() < 1e-12 {
                 continue;

@@ -3,14 +3,14 @@
 //! as a user runs it, its paths pointed at a temporary folder:
 //!
 //! - the outputs are the same bytes over iceoryx2 (processes), inproc (one process) and
-//!   (ignored, open) dds (processes);
+//!   dds (processes);
 //! - a second iceoryx2 replay, with a corrupt bag played beside the real ones
 //!   (undecodable messages on every input topic of every node, inconsistent clouds on
 //!   every cloud topic), counts and logs the corrupt messages, skips them and gives the
 //!   same outputs (replay determinism, under faults);
-//! - (ignored, open) the reconstructor SIGKILLed mid-reconstruction is respawned, takes
+//! - the reconstructor SIGKILLed mid-reconstruction is respawned, takes
 //!   the fuser's latched cloud again and the outputs are complete and the same;
-//! - (ignored, open) the graph split over two network namespaces joined by a veth pair (ingest +
+//! - the graph split over two network namespaces joined by a veth pair (ingest +
 //!   segmenter on one "host", fuser + reconstructor on the other) talking DDS gives the
 //!   same outputs as one host.
 //!
@@ -217,9 +217,6 @@ fn demo_outputs_are_the_same_over_iceoryx2_and_inproc() {
 }
 
 #[test]
-#[ignore = "issue 9, open: over dds the segmenter, busy labelling the first UAV tile, later \
-            takes only 1 of the 9 UAV tiles the player sent (the recorder gets all 9; nothing \
-            is reported lost or malformed), so the fused cloud lacks 8 UAV tiles"]
 fn demo_outputs_over_dds_are_the_iceoryx2_ones() {
     let _l = lock();
     reference();
@@ -284,10 +281,6 @@ fn corrupt_bag(dir: &Path) {
     w.finish().unwrap();
 }
 
-/// Topics whose corrupt messages the reading node does not report yet (issue 9, open):
-/// the segmenter's two inputs over iceoryx2; the outputs are whole all the same.
-const NOT_REPORTED_YET: [&str; 2] = ["/lidar/cloud", "/uav/cloud"];
-
 #[test]
 fn corrupt_messages_on_every_input_are_reported_and_skipped_and_the_outputs_stay_whole() {
     let _l = lock();
@@ -305,18 +298,12 @@ fn corrupt_messages_on_every_input_are_reported_and_skipped_and_the_outputs_stay
     for (topic, _, node) in inputs() {
         let (by, on) = (format!("[{node}]"), format!(" on {topic}:"));
         let n = malformed.iter().filter(|l| l.starts_with(&by) && l.contains(&on)).count();
-        if NOT_REPORTED_YET.contains(&topic) {
-            println!("{node} reported {n} malformed messages on {topic} (not required yet)");
-            continue;
-        }
         // Two undecodable messages each (and an inconsistent cloud on cloud topics).
         assert!(n >= 2, "{node} reported {n} malformed messages on {topic}:\n{}", malformed.join("\n"));
     }
 }
 
 #[test]
-#[ignore = "issue 9, open: over iceoryx2 a respawned subscriber gets the latched history only \
-            when the publisher sends again or calls update_connections, which the fuser does not"]
 fn a_killed_reconstructor_is_respawned_and_the_outputs_are_whole() {
     let _l = lock();
     reference();
@@ -397,9 +384,6 @@ fn nodes_of(text: &str, keep: &[&str]) -> String {
 }
 
 #[test]
-#[ignore = "issue 9, open: runs and the hosts discover each other over the veth pair, but \
-            the dds loss of demo_outputs_over_dds_are_the_iceoryx2_ones (1 of 9 UAV tiles \
-            labelled) makes the outputs differ"]
 fn the_graph_split_over_two_hosts_on_dds_gives_the_same_outputs() {
     assert!(is_root(), "this test makes network namespaces and needs root (scripts/test.sh runs as root in CI)");
     let _l = lock();

@@ -70,11 +70,7 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
     for t in &mut msg.transforms {
         t.header.stamp = tjy_msgs::Time::from_nanos(shift(t0_ns));
     }
-    // Latched, but over iceoryx2 a subscriber that joins after a send gets the history
-    // only with the next send: whenever /tf_static gains subscribers, send it again
-    // (a repeat is harmless to tf listeners).
-    let mut tf_subscribers = tf.subscriber_count();
-    tf.publish(msg.clone())?;
+    tf.publish(msg)?;
     let start = Instant::now();
     let dur = sim.duration();
     let slice = 0.1;
@@ -119,11 +115,6 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
             sent += 1;
         }
         t += slice;
-        let n = tf.subscriber_count();
-        if n > tf_subscribers {
-            tf.publish(msg.clone())?;
-        }
-        tf_subscribers = n;
     }
     tracing::info!(parent: node.span(), sent, "drive finished");
     Ok(())

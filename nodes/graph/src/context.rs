@@ -7,6 +7,7 @@ use crate::transport::dds::DdsContext;
 use crate::transport::inproc::InprocBus;
 use crate::transport::{Backend, CreateError, DdsConfig};
 use std::collections::HashMap;
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 
 struct Inner {
@@ -17,6 +18,7 @@ struct Inner {
     dds: OnceLock<Result<DdsContext, String>>,
     shm_domain: String,
     clock: Arc<dyn Clock>,
+    ready_dir: Option<PathBuf>,
 }
 
 /// Shared by every node of a process (cheap to clone).
@@ -39,6 +41,7 @@ pub struct GraphContextBuilder {
     dds_config: DdsConfig,
     shm_domain: String,
     clock: Arc<dyn Clock>,
+    ready_dir: Option<PathBuf>,
 }
 
 impl GraphContextBuilder {
@@ -74,6 +77,13 @@ impl GraphContextBuilder {
         self
     }
 
+    /// Where nodes report that they are ready (see [`crate::ready`]); defaults to
+    /// `$TJY_READY_DIR`, none when unset.
+    pub fn ready_dir(mut self, dir: Option<PathBuf>) -> Self {
+        self.ready_dir = dir;
+        self
+    }
+
     pub fn build(self) -> GraphContext {
         crate::alloc::tune_for_large_messages();
         GraphContext {
@@ -85,6 +95,7 @@ impl GraphContextBuilder {
                 dds: OnceLock::new(),
                 shm_domain: self.shm_domain,
                 clock: self.clock,
+                ready_dir: self.ready_dir,
             }),
         }
     }
@@ -102,6 +113,7 @@ impl GraphContext {
             dds_config,
             shm_domain: std::env::var("TJY_SHM_DOMAIN").unwrap_or_else(|_| "default".into()),
             clock: Arc::new(SystemClock),
+            ready_dir: std::env::var_os(crate::ready::READY_DIR_ENV).map(PathBuf::from),
         }
     }
 
@@ -132,6 +144,11 @@ impl GraphContext {
 
     pub fn clock(&self) -> Arc<dyn Clock> {
         self.inner.clock.clone()
+    }
+
+    /// Where this context's nodes report readiness, if anywhere.
+    pub fn ready_dir(&self) -> Option<&Path> {
+        self.inner.ready_dir.as_deref()
     }
 
     /// The DDS participant, created on first use.

@@ -11,6 +11,7 @@ pub mod launch;
 pub mod node;
 pub mod params;
 pub mod qos;
+pub mod ready;
 pub mod testing;
 pub mod transport;
 

@@ -5,6 +5,7 @@ use crate::clock::Clock;
 use crate::context::GraphContext;
 use crate::params::{ParamError, Params};
 use crate::qos::Qos;
+use crate::ready::Readiness;
 use crate::transport::shm::ShmContext;
 use crate::transport::{Backend, CreateError, PubInner, Publisher, SubInner, Subscriber, SubscriberStats};
 use serde::de::DeserializeOwned;
@@ -59,7 +60,9 @@ impl NodeBuilder {
 
     pub fn build(self) -> Result<Node, CreateError> {
         validate_name_token(&self.name).map_err(|why| CreateError::TopicName { topic: self.name.clone(), why })?;
+        let fqn = format!("{}/{}", self.namespace.trim_end_matches('/'), self.name);
         let mut node = Node {
+            ready: Arc::new(Readiness::new(self.ctx.ready_dir(), &fqn)),
             clock: self.clock.unwrap_or_else(|| self.ctx.clock()),
             span: tracing::info_span!("node", name = %self.name, ns = %self.namespace),
             ctx: self.ctx,
@@ -92,6 +95,7 @@ pub struct Node {
     span: tracing::Span,
     shm: OnceCell<ShmContext>,
     ros: OnceCell<ros2_client::Node>,
+    ready: Arc<Readiness>,
 }
 
 impl std::fmt::Debug for Node {
@@ -216,7 +220,7 @@ impl Node {
             Backend::Dds => PubInner::Dds(self.ctx.dds()?.publisher::<T>(self.ros()?, &topic, &qos)?),
         };
         tracing::debug!(parent: &self.span, %topic, %backend, ty = T::DESCRIPTOR.name, "publisher");
-        Ok(Publisher { inner, topic })
+        Ok(Publisher { inner, topic, ready: self.ready.clone() })
     }
 
     pub fn subscriber<T: RosMessage>(&self, topic: &str, qos: Qos) -> Result<Subscriber<T>, CreateError> {
@@ -228,7 +232,8 @@ impl Node {
             Backend::Dds => SubInner::Dds(self.ctx.dds()?.subscriber::<T>(self.ros()?, &topic, &qos)?),
         };
         tracing::debug!(parent: &self.span, %topic, %backend, ty = T::DESCRIPTOR.name, "subscriber");
-        Ok(Subscriber { inner, topic, stats: SubscriberStats::default() })
+        self.ready.subscribed(&topic);
+        Ok(Subscriber { inner, topic, stats: SubscriberStats::default(), ready: self.ready.clone() })
     }
 }
 

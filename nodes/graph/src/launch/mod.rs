@@ -70,6 +70,9 @@ fn half() -> f64 {
 fn shutdown_default() -> f64 {
     1.5
 }
+fn ready_default() -> f64 {
+    60.0
+}
 fn zstd() -> String {
     "zstd".into()
 }
@@ -95,6 +98,24 @@ pub struct BagPlay {
     /// Publish `/clock` from the bag's log times.
     #[serde(default)]
     pub clock: bool,
+    /// Subscribers elsewhere (another machine's launch) to wait for before playing, per
+    /// topic: `{ /uav/cloud: 1 }`. This launch's own nodes and recorder are counted
+    /// without it.
+    #[serde(default)]
+    pub expect: BTreeMap<String, usize>,
+    /// How long to wait for the subscribers (default: the launch's `ready_timeout_s`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wait_s: Option<f64>,
+    /// After the last message, stay until the graph stops (it stops the players once
+    /// every other node has ended). Over iceoryx2 a sample lives in its publisher's
+    /// memory: a subscriber busy when the player sent (a segmenter labelling a tile) and
+    /// not yet connected to it would lose what it sent if the player left.
+    #[serde(default = "yes")]
+    pub linger: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 /// `bag_play`: one bag, or a list of bags played side by side (one player each, all
@@ -189,6 +210,11 @@ pub struct LaunchFile {
     /// After SIGTERM / Ctrl-C, how long nodes get to stop and drain before they are killed.
     #[serde(default = "shutdown_default")]
     pub shutdown_timeout_s: f64,
+    /// Before the bag players start, how long to wait for every node to be ready (set up
+    /// and waiting for input) and then for every played topic to have all the graph's
+    /// subscribers matched; past it the players start anyway, with a warning.
+    #[serde(default = "ready_default")]
+    pub ready_timeout_s: f64,
     pub nodes: Vec<NodeEntry>,
 }
 
@@ -239,11 +265,21 @@ pub struct Launch {
 impl Launch {
     /// The graph context the launch file describes (transports per graph and topic).
     pub fn context(&self) -> GraphContext {
+        self.context_builder().build()
+    }
+
+    /// The context of this launch's nodes, to be adjusted before it is built.
+    pub fn context_builder(&self) -> crate::GraphContextBuilder {
         let mut b = GraphContext::builder().backend(self.spec.transport.into());
         for (t, tr) in &self.spec.topic_transport {
             b = b.topic_backend(t, (*tr).into());
         }
-        b.build()
+        b
+    }
+
+    /// The bag players (`bag_play`, one or a list), in file order.
+    pub fn bag_plays(&self) -> &[BagPlay] {
+        self.spec.bag_play.as_ref().map(BagPlays::list).unwrap_or_default()
     }
 
     pub fn node(&self, name: &str) -> Option<&ResolvedNode> {
@@ -391,6 +427,9 @@ pub fn parse_with(file: &Path, text: &str, kinds: &[NodeKind], over: &Overrides)
             return Err(c.err(&format!("topic_transport.{t}"), "topic names here are fully qualified (start with '/')"));
         }
     }
+    if !(spec.ready_timeout_s >= 0.0 && spec.ready_timeout_s <= 3600.0) {
+        return Err(c.err("ready_timeout_s", format!("{} is out of range [0, 3600] s", spec.ready_timeout_s)));
+    }
     if !(spec.shutdown_timeout_s > 0.0 && spec.shutdown_timeout_s <= 60.0) {
         return Err(c.err("shutdown_timeout_s", format!("{} is out of range (0, 60] s", spec.shutdown_timeout_s)));
     }
@@ -409,6 +448,9 @@ pub fn parse_with(file: &Path, text: &str, kinds: &[NodeKind], over: &Overrides)
         }
         if bp.start_offset_s < 0.0 {
             return Err(c.err("bag_play.start_offset_s", "must not be negative"));
+        }
+        if bp.wait_s.is_some_and(|w| !(0.0..=3600.0).contains(&w)) {
+            return Err(c.err("bag_play.wait_s", "out of range [0, 3600] s"));
         }
         if uses_inproc && !bags_in_process {
             return Err(c.err("bag_play", "the bag player is a process of its own: it cannot reach inproc topics"));

@@ -8,9 +8,10 @@ use super::nodes::NodeKind;
 use super::stop::Stop;
 use super::{Composition, Launch, ResolvedNode};
 use serde::Serialize;
+use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader};
 use std::os::unix::process::CommandExt;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
@@ -43,6 +44,7 @@ const STABLE_S: f64 = 10.0;
 struct Proc {
     report: NodeReport,
     cmd: Vec<String>,
+    env: Vec<(String, String)>,
     respawn: bool,
     first_delay: f64,
     backoff: f64,
@@ -83,6 +85,7 @@ impl Proc {
     fn spawn(&mut self) {
         let mut c = Command::new(&self.cmd[0]);
         c.args(&self.cmd[1..]).stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped());
+        c.envs(self.env.iter().map(|(k, v)| (k, v)));
         // SAFETY: only async-signal-safe calls between fork and exec: the child gets
         // SIGTERM when the launcher dies, so no node outlives its graph.
         unsafe {
@@ -171,6 +174,7 @@ fn proc(name: &str, kind: &str, cmd: Vec<String>, respawn: bool, delay: f64) -> 
             killed_at_shutdown: false,
         },
         cmd,
+        env: Vec::new(),
         respawn,
         first_delay: delay,
         backoff: 0.0,
@@ -196,8 +200,8 @@ fn bag_procs(launch: &Launch, exe: &Path) -> (Option<Proc>, Vec<Proc>) {
         cmd.extend([s("--transport"), transport.clone(), s("--compression"), r.compression.clone()]);
         proc("bag_record", "bag_record", cmd, false, 0.0)
     });
-    let plays = launch.spec.bag_play.as_ref().map(super::BagPlays::list).unwrap_or_default();
-    let play = plays
+    let play = launch
+        .bag_plays()
         .iter()
         .zip(&launch.bag_play_paths)
         .enumerate()
@@ -213,6 +217,10 @@ fn bag_procs(launch: &Launch, exe: &Path) -> (Option<Proc>, Vec<Proc>) {
             if p.clock {
                 cmd.push(s("--clock"));
             }
+            // Lingering needs someone to end it: the other nodes, or the recorder's stop.
+            if p.linger && (!launch.nodes.is_empty() || launch.spec.bag_record.is_some()) {
+                cmd.push(s("--linger"));
+            }
             if !p.topics.is_empty() {
                 cmd.push(s("--topics"));
                 cmd.extend(p.topics.iter().cloned());
@@ -220,8 +228,7 @@ fn bag_procs(launch: &Launch, exe: &Path) -> (Option<Proc>, Vec<Proc>) {
             for (from, to) in &p.remap {
                 cmd.extend([s("--remap"), format!("{from}:={to}")]);
             }
-            let name = if i == 0 { s("bag_play") } else { format!("bag_play_{}", i + 1) };
-            proc(&name, "bag_play", cmd, false, 0.0)
+            proc(&play_name(i), "bag_play", cmd, false, 0.0)
         })
         .collect();
     (record, play)
@@ -273,6 +280,94 @@ fn shutdown(procs: &mut [Proc], budget: Duration) -> f64 {
     t0.elapsed().as_secs_f64()
 }
 
+/// A fresh folder for this launch's ready files (see [`crate::ready`]).
+fn ready_folder() -> Option<PathBuf> {
+    static N: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+    let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let dir = std::env::temp_dir().join(format!("tjy_launch_ready_{}_{n}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    match std::fs::create_dir_all(&dir) {
+        Ok(()) => Some(dir),
+        Err(e) => {
+            tracing::warn!(dir = %dir.display(), "cannot make the ready folder ({e}): players start without waiting");
+            None
+        }
+    }
+}
+
+/// Wait until every node in `names` is ready or `gone` (ended), up to `timeout`; then
+/// how many subscribers each topic has in the graph: the ready nodes' subscriptions
+/// and the recorder's topics.
+fn wait_for_graph(
+    launch: &Launch,
+    dir: &Path,
+    names: &[String],
+    mut gone: impl FnMut(&str) -> bool,
+    timeout: Duration,
+    stop: &Stop,
+) -> BTreeMap<String, usize> {
+    let t0 = Instant::now();
+    let mut ready: BTreeMap<String, Vec<String>> = BTreeMap::new();
+    loop {
+        for n in names {
+            if !ready.contains_key(n) {
+                if let Some(topics) = crate::ready::read_ready(dir, n) {
+                    ready.insert(n.clone(), topics);
+                }
+            }
+        }
+        let waiting: Vec<&String> = names.iter().filter(|n| !ready.contains_key(*n) && !gone(n)).collect();
+        if stop.is_stopped() {
+            break;
+        }
+        if waiting.is_empty() {
+            tracing::info!(nodes = ready.len(), s = format!("{:.2}", t0.elapsed().as_secs_f64()), "graph ready");
+            break;
+        }
+        if t0.elapsed() >= timeout {
+            tracing::warn!(
+                ?waiting,
+                "not ready after {:.0} s (ready_timeout_s): starting the players anyway",
+                timeout.as_secs_f64()
+            );
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let mut expect: BTreeMap<String, usize> = BTreeMap::new();
+    for t in ready.values().flatten() {
+        *expect.entry(t.clone()).or_default() += 1;
+    }
+    if let (Some(r), Some(_)) = (&launch.spec.bag_record, &launch.bag_record_dir) {
+        for t in &r.topics {
+            let name = t.split_once(':').map_or(t.as_str(), |(n, _)| n);
+            *expect.entry(name.to_string()).or_default() += 1;
+        }
+    }
+    expect
+}
+
+/// What player `p` waits for: the graph's subscribers of each topic and those `p` names
+/// on other machines; and for how long (not at all when there are none).
+fn player_wait(launch: &Launch, p: &super::BagPlay, graph: &BTreeMap<String, usize>) -> (BTreeMap<String, usize>, f64) {
+    let mut expect = graph.clone();
+    for (t, n) in &p.expect {
+        *expect.entry(t.clone()).or_default() += n;
+    }
+    let wait = if expect.is_empty() { 0.0 } else { p.wait_s.unwrap_or(launch.spec.ready_timeout_s) };
+    (expect, wait)
+}
+
+/// `tjy bag play` arguments: wait for the subscribers of each topic.
+fn expect_args(launch: &Launch, p: &super::BagPlay, graph: &BTreeMap<String, usize>) -> Vec<String> {
+    let (expect, wait) = player_wait(launch, p, graph);
+    let mut a = vec![s("--wait"), s(wait)];
+    for (t, n) in expect {
+        a.extend([s("--expect"), format!("{t}={n}")]);
+    }
+    a
+}
+
 fn run_processes(launch: &Launch, exe: &Path, stop: &Stop) -> LaunchReport {
     let file = std::fs::canonicalize(&launch.file).unwrap_or_else(|_| launch.file.clone());
     let (record, play) = bag_procs(launch, exe);
@@ -295,19 +390,36 @@ fn run_processes(launch: &Launch, exe: &Path, stop: &Stop) -> LaunchReport {
             p
         })
         .collect();
+    let ready_dir = if play.is_empty() { None } else { ready_folder() };
     let mut order: Vec<Proc> = Vec::new();
     if let Some(mut r) = record {
         r.spawn();
-        std::thread::sleep(Duration::from_millis(300));
         order.push(r);
     }
     for n in nodes.iter_mut() {
+        if let Some(d) = &ready_dir {
+            n.env.push((s(crate::ready::READY_DIR_ENV), s(d.display())));
+        }
         n.spawn();
     }
     if !play.is_empty() {
-        // Let the nodes' subscribers come up before the first message is played.
-        std::thread::sleep(Duration::from_millis(500));
-        for (i, mut p) in play.into_iter().enumerate() {
+        // The players start once the graph is ready and wait for its subscribers.
+        let timeout = Duration::from_secs_f64(launch.spec.ready_timeout_s);
+        let expect = match &ready_dir {
+            Some(d) => {
+                let names: Vec<String> = nodes.iter().map(|n| n.report.name.clone()).collect();
+                let gone = |name: &str| {
+                    nodes.iter_mut().find(|n| n.report.name == name).is_some_and(|n| {
+                        n.poll();
+                        n.done || n.child.is_none()
+                    })
+                };
+                wait_for_graph(launch, d, &names, gone, timeout, stop)
+            }
+            None => BTreeMap::new(),
+        };
+        for (i, (mut p, bp)) in play.into_iter().zip(launch.bag_plays()).enumerate() {
+            p.cmd.extend(expect_args(launch, bp, &expect));
             p.spawn();
             order.insert(i, p);
         }
@@ -329,7 +441,16 @@ fn run_processes(launch: &Launch, exe: &Path, stop: &Stop) -> LaunchReport {
         if procs.iter().all(|p| p.done) {
             break;
         }
+        let is_player = |p: &Proc| p.report.kind == "bag_play";
+        if procs.iter().any(|p| !is_player(p)) && procs.iter().filter(|p| !is_player(p)).all(|p| p.done) {
+            // Only (lingering) players are left: their subscribers are gone.
+            shutdown_s = shutdown(&mut procs, Duration::from_secs_f64(launch.spec.shutdown_timeout_s));
+            break;
+        }
         std::thread::sleep(Duration::from_millis(10));
+    }
+    if let Some(d) = ready_dir {
+        let _ = std::fs::remove_dir_all(d);
     }
     report(launch, "processes", procs.into_iter().map(|p| p.report).collect(), shutdown_s)
 }
@@ -464,52 +585,66 @@ fn bag_node(kind: &'static str, name: &str, params: serde_json::Value) -> Resolv
     }
 }
 
-/// The bag player(s) and recorder as threads, when `kinds` has the `bag_player` and
-/// `bag_recorder` node kinds (the `tjy` binary registers them).
-fn bag_threads(
-    launch: &Launch,
-    kinds: &[NodeKind],
-) -> Option<(Option<(NodeKind, ResolvedNode)>, Vec<(NodeKind, ResolvedNode)>)> {
-    let player = kinds.iter().find(|k| k.name == "bag_player").copied()?;
+/// The bag recorder as a thread, when `kinds` has the `bag_recorder` node kind (the
+/// `tjy` binary registers it and `bag_player`).
+fn record_thread(launch: &Launch, kinds: &[NodeKind]) -> Option<(NodeKind, ResolvedNode)> {
     let recorder = kinds.iter().find(|k| k.name == "bag_recorder").copied()?;
-    let record = launch.spec.bag_record.as_ref().zip(launch.bag_record_dir.as_ref()).map(|(r, dir)| {
+    launch.spec.bag_record.as_ref().zip(launch.bag_record_dir.as_ref()).map(|(r, dir)| {
         let params = serde_json::json!({"dir": dir, "topics": r.topics, "compression": r.compression});
         (recorder, bag_node("bag_recorder", "bag_record", params))
-    });
-    let plays = launch.spec.bag_play.as_ref().map(super::BagPlays::list).unwrap_or_default();
-    let play = plays
+    })
+}
+
+/// The bag players as threads (`bag_player` kind), waiting for `expect` subscribers.
+fn play_threads(launch: &Launch, player: NodeKind, expect: &BTreeMap<String, usize>) -> Vec<(NodeKind, ResolvedNode)> {
+    launch
+        .bag_plays()
         .iter()
         .zip(&launch.bag_play_paths)
         .enumerate()
         .map(|(i, (p, path))| {
-            let params = serde_json::json!({"path": path, "rate": p.rate, "loop": p.looped,
-                "start_offset_s": p.start_offset_s, "topics": p.topics, "remap": p.remap, "clock": p.clock});
-            let name = if i == 0 { s("bag_play") } else { format!("bag_play_{}", i + 1) };
-            (player, bag_node("bag_player", &name, params))
+            let (expect, wait) = player_wait(launch, p, expect);
+            let linger = p.linger && (!launch.nodes.is_empty() || launch.spec.bag_record.is_some());
+            let play =
+                super::BagPlay { path: path.display().to_string(), expect, wait_s: Some(wait), linger, ..p.clone() };
+            let params = serde_json::to_value(&play).unwrap_or_default();
+            (player, bag_node("bag_player", &play_name(i), params))
         })
-        .collect();
-    Some((record, play))
+        .collect()
+}
+
+/// The node name of the `i`-th bag player.
+fn play_name(i: usize) -> String {
+    if i == 0 {
+        s("bag_play")
+    } else {
+        format!("bag_play_{}", i + 1)
+    }
 }
 
 fn run_threads(launch: &Launch, kinds: &[NodeKind], exe: &Path, stop: &Stop) -> LaunchReport {
-    let ctx = launch.context();
+    let has_play = !launch.bag_plays().is_empty();
+    let ready_dir = if has_play { ready_folder() } else { None };
+    let mut b = launch.context_builder();
+    if ready_dir.is_some() {
+        b = b.ready_dir(ready_dir.clone());
+    }
+    let ctx = b.build();
     // The bag player and recorder: threads when the binary provides them as node kinds
     // (so they reach inproc topics), else processes.
+    let player_kind = kinds.iter().find(|k| k.name == "bag_player").copied();
     let (mut record, mut play) = (None, Vec::new());
-    let (mut record_t, mut play_t) = (Vec::new(), Vec::new());
-    match bag_threads(launch, kinds) {
-        Some((r, p)) => {
+    let mut record_t = Vec::new();
+    match (player_kind, record_thread(launch, kinds)) {
+        (Some(_), r) if r.is_some() || launch.spec.bag_record.is_none() => {
             if let Some((k, r)) = r {
                 record_t.extend(spawn_thread(k, &r, &ctx));
-                std::thread::sleep(Duration::from_millis(300));
             }
-            play_t = p;
         }
-        None => {
+        _ => {
             (record, play) = bag_procs(launch, exe);
             if let Some(r) = record.as_mut() {
                 r.spawn();
-                std::thread::sleep(Duration::from_millis(300));
             }
         }
     }
@@ -518,10 +653,30 @@ fn run_threads(launch: &Launch, kinds: &[NodeKind], exe: &Path, stop: &Stop) -> 
         let Some(kind) = kinds.iter().find(|k| k.name == r.kind).copied() else { continue };
         threads.extend(spawn_thread(kind, r, &ctx));
     }
-    let players: Vec<Thread> = if !play.is_empty() || !play_t.is_empty() {
-        std::thread::sleep(Duration::from_millis(500));
-        play.iter_mut().for_each(Proc::spawn);
-        play_t.iter().filter_map(|(k, r)| spawn_thread(*k, r, &ctx)).collect()
+    let players: Vec<Thread> = if has_play {
+        let timeout = Duration::from_secs_f64(launch.spec.ready_timeout_s);
+        let expect = match &ready_dir {
+            Some(d) => {
+                let names: Vec<String> = threads.iter().map(|t| t.name.clone()).collect();
+                let gone = |name: &str| threads.iter().find(|t| t.name == name).is_none_or(|t| t.handle.is_finished());
+                wait_for_graph(launch, d, &names, gone, timeout, stop)
+            }
+            None => BTreeMap::new(),
+        };
+        if play.is_empty() {
+            match player_kind {
+                Some(k) => {
+                    play_threads(launch, k, &expect).iter().filter_map(|(k, r)| spawn_thread(*k, r, &ctx)).collect()
+                }
+                None => Vec::new(),
+            }
+        } else {
+            for (p, bp) in play.iter_mut().zip(launch.bag_plays()) {
+                p.cmd.extend(expect_args(launch, bp, &expect));
+                p.spawn();
+            }
+            Vec::new()
+        }
     } else {
         Vec::new()
     };
@@ -554,6 +709,13 @@ fn run_threads(launch: &Launch, kinds: &[NodeKind], exe: &Path, stop: &Stop) -> 
         if threads.iter().chain(&players).all(|t| t.handle.is_finished()) && play.iter().all(|p| p.done) {
             break;
         }
+        if !threads.is_empty() && threads.iter().all(|t| t.handle.is_finished()) {
+            // Only (lingering) players are left: their subscribers are gone.
+            let budget = Duration::from_secs_f64(launch.spec.shutdown_timeout_s);
+            shutdown(&mut play, budget / 2);
+            stop_threads(&players, Instant::now() + budget / 2);
+            break;
+        }
         std::thread::sleep(Duration::from_millis(10));
     }
     if !stop.is_stopped() {
@@ -569,6 +731,9 @@ fn run_threads(launch: &Launch, kinds: &[NodeKind], exe: &Path, stop: &Stop) -> 
     reports.extend(join_threads(threads, "?"));
     reports.extend(record.map(|r| r.report));
     reports.extend(join_threads(record_t, "bag_recorder"));
+    if let Some(d) = ready_dir {
+        let _ = std::fs::remove_dir_all(d);
+    }
     report(launch, "single_process", reports, shutdown_s)
 }
 

@@ -174,6 +174,13 @@ fn bag_play_takes_one_bag_or_a_list() {
     assert!(e.key == "bag_play.path" && e.what.contains("no/such/bag does not exist"), "{e}");
     let e = err("transport: dds\nbag_play: []\nnodes: []\n");
     assert!(e.key == "bag_play" && e.what.contains("empty list"), "{e}");
+    // Players linger by default; how long they wait for subscribers is checked.
+    assert!(l.bag_plays().iter().all(|p| p.linger && p.wait_s.is_none() && p.expect.is_empty()));
+    let e = err(&format!("transport: dds\nbag_play: {{ path: {}, wait_s: -1 }}\nnodes: []\n", drive.display()));
+    assert_eq!(e.key, "bag_play.wait_s", "{e}");
+    let e =
+        err(&format!("transport: dds\nready_timeout_s: .nan\nbag_play: {{ path: {} }}\nnodes: []\n", drive.display()));
+    assert_eq!(e.key, "ready_timeout_s", "{e}");
 }
 
 #[test]

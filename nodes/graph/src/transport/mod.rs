@@ -241,6 +241,7 @@ pub(crate) enum PubInner<T: RosMessage> {
 pub struct Publisher<T: RosMessage> {
     pub(crate) inner: PubInner<T>,
     pub(crate) topic: String,
+    pub(crate) ready: Arc<crate::ready::Readiness>,
 }
 
 impl<T: RosMessage> std::fmt::Debug for Publisher<T> {
@@ -264,6 +265,7 @@ impl<T: RosMessage> Publisher<T> {
 
     /// Publish a message (moved in: in-process subscribers share it without a copy).
     pub fn publish(&self, msg: T) -> Result<(), PublishError> {
+        self.ready.publishing();
         match &self.inner {
             PubInner::Inproc(p) => p.publish(Arc::new(msg)),
             PubInner::Shm(p) => p.publish(&msg),
@@ -273,6 +275,7 @@ impl<T: RosMessage> Publisher<T> {
 
     /// Publish a message that is already shared.
     pub fn publish_shared(&self, msg: Arc<T>) -> Result<(), PublishError> {
+        self.ready.publishing();
         match &self.inner {
             PubInner::Inproc(p) => p.publish(msg),
             PubInner::Shm(p) => p.publish(&*msg),
@@ -286,6 +289,7 @@ impl<T: RosMessage> Publisher<T> {
     /// decode. In-process hand-off carries typed messages only: there the bytes are
     /// decoded first and an undecodable message is an error naming the topic.
     pub fn publish_cdr(&self, cdr: &[u8]) -> Result<(), PublishError> {
+        self.ready.publishing();
         match &self.inner {
             PubInner::Inproc(p) => {
                 let m = T::from_cdr(cdr)
@@ -302,11 +306,7 @@ impl<T: RosMessage> Publisher<T> {
     pub fn wait_for_subscribers(&self, n: usize, timeout: Duration) -> bool {
         let deadline = std::time::Instant::now() + timeout;
         loop {
-            let have = match &self.inner {
-                PubInner::Dds(p) => p.full_subscriber_count(),
-                _ => self.subscriber_count(),
-            };
-            if have >= n {
+            if self.full_subscriber_count() >= n {
                 return true;
             }
             if std::time::Instant::now() >= deadline {
@@ -327,6 +327,15 @@ impl<T: RosMessage> Publisher<T> {
         }
     }
 
+    /// Subscribers matched so that every message reaches them: for DDS, on the topic and
+    /// its chunk topic (tjy subscribers; a plain ROS 2 reader matches the topic only).
+    pub fn full_subscriber_count(&self) -> usize {
+        match &self.inner {
+            PubInner::Dds(p) => p.full_subscriber_count(),
+            _ => self.subscriber_count(),
+        }
+    }
+
     /// Subscribers currently matched.
     pub fn subscriber_count(&self) -> usize {
         match &self.inner {
@@ -344,6 +353,7 @@ impl Publisher<PointCloud2> {
     /// `fill` may run more than once (a reliable iceoryx2 send that must be repeated).
     pub fn publish_cloud_with(&self, meta: &PointCloud2, mut fill: impl FnMut(&mut [u8])) -> Result<(), PublishError> {
         let len = meta.row_step as usize * meta.height as usize;
+        self.ready.publishing();
         match &self.inner {
             PubInner::Shm(p) => p.publish_cloud_with(meta, len, fill),
             PubInner::Dds(p) => p.publish_cloud_with(meta, len, fill),
@@ -374,6 +384,7 @@ pub struct Subscriber<T: RosMessage> {
     pub(crate) inner: SubInner<T>,
     pub(crate) topic: String,
     pub(crate) stats: SubscriberStats,
+    pub(crate) ready: Arc<crate::ready::Readiness>,
 }
 
 impl<T: RosMessage> std::fmt::Debug for Subscriber<T> {
@@ -395,6 +406,7 @@ impl<T: RosMessage> Subscriber<T> {
     /// the transport's wake-up primitive (condvar, iceoryx2 WaitSet, mio poll), never
     /// spins.
     pub fn next_event(&mut self, timeout: Duration) -> Result<Option<Event<T>>, RecvError> {
+        self.ready.receiving();
         let ev = match &mut self.inner {
             SubInner::Inproc(s) => s.next_event(timeout),
             SubInner::Shm(s) => s.next_event(timeout)?,

@@ -17,12 +17,14 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher as IoxPublisher;
 use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample as IoxSample;
-use std::cell::Cell;
+use std::cell::{Cell, RefCell};
 use std::collections::HashMap;
 use std::collections::VecDeque;
 use std::marker::PhantomData;
+use std::rc::{Rc, Weak};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 use tjy_msgs::shm::{kind, ShmCloudMeta, ShmHeader};
@@ -42,7 +44,9 @@ const INITIAL_SLICE: usize = 64 * 1024;
 static NEXT_PUBLISHER: AtomicU64 = AtomicU64::new(1);
 
 /// How long a reliable publisher keeps retrying a subscriber whose buffer stays full.
-const RELIABLE_RETRY_LIMIT: Duration = Duration::from_secs(10);
+/// A subscriber busy for a while (a segmenter labels a tile in 5-20 s on 2 cores) with a
+/// burst queued behind its full buffer makes the publisher wait this long per sample.
+const RELIABLE_RETRY_LIMIT: Duration = Duration::from_secs(120);
 
 /// Per-process iceoryx2 state: one iceoryx2 node (they are cheap, but one per tjy
 /// node keeps ownership simple).
@@ -148,12 +152,15 @@ impl ShmContext {
         // Unique per process and publisher; collisions across processes would need the
         // same pid, which cannot coexist.
         let publisher_id = (u64::from(std::process::id()) << 32) | NEXT_PUBLISHER.fetch_add(1, Ordering::Relaxed);
+        let ports = Rc::new(Ports { publisher, notifier, ps, served: RefCell::new(Vec::new()) });
+        if qos.durability == Durability::TransientLocal {
+            ports.serve_late_joiners(); // the subscribers there already count as served
+            LATCHED.with(|l| l.borrow_mut().push(Rc::downgrade(&ports)));
+        }
         Ok(ShmPublisher {
-            publisher,
-            notifier,
+            ports,
             topic: topic.into(),
             seq: Cell::new(0),
-            ps,
             publisher_id,
             reliable: qos.is_reliable(),
             config: self.config.clone(),
@@ -198,12 +205,67 @@ fn cleanup_stale(cfg: &Config) -> usize {
     cleaned
 }
 
-pub struct ShmPublisher {
+type PsFactory = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], ShmHeader>;
+
+/// A publisher's iceoryx2 ports (shared with this thread's latched-publisher list).
+struct Ports {
     publisher: IoxPublisher<Svc, [u8], ShmHeader>,
     notifier: Notifier<Svc>,
+    ps: PsFactory,
+    /// Subscriber ids when late joiners were last served (transient-local publishers).
+    served: RefCell<Vec<u128>>,
+}
+
+impl Ports {
+    /// Hand the history to subscribers that joined since the last call, and wake them.
+    fn serve_late_joiners(&self) {
+        let mut ids = Vec::new();
+        self.ps.dynamic_config().list_subscribers(|d| {
+            ids.push(d.subscriber_id.value());
+            CallbackProgression::Continue
+        });
+        ids.sort_unstable();
+        let mut served = self.served.borrow_mut();
+        if *served == ids {
+            return;
+        }
+        let joined = ids.iter().any(|i| !served.contains(i));
+        *served = ids;
+        if joined {
+            if let Err(e) = self.publisher.update_connections() {
+                tracing::debug!("iceoryx2 update_connections: {e:?}");
+            }
+            let _ = self.notifier.notify();
+        }
+    }
+}
+
+thread_local! {
+    /// This thread's transient-local publishers. iceoryx2 hands a publisher's history to
+    /// a subscriber that joins later only when the publisher next sends or updates its
+    /// connections; a latched topic (a map, a fused cloud, `/tf_static`) may never be
+    /// sent again. So whenever a port of this thread is used (a subscriber waits, a
+    /// publisher sends), the latched publishers serve their late joiners: a node that
+    /// keeps working, or waiting for input, answers a respawned subscriber within one
+    /// wait of its loop.
+    static LATCHED: RefCell<Vec<Weak<Ports>>> = const { RefCell::new(Vec::new()) };
+}
+
+fn serve_latched() {
+    let live: Vec<Rc<Ports>> = LATCHED.with(|l| {
+        let mut l = l.borrow_mut();
+        l.retain(|w| w.strong_count() > 0);
+        l.iter().filter_map(Weak::upgrade).collect()
+    });
+    for p in live {
+        p.serve_late_joiners();
+    }
+}
+
+pub struct ShmPublisher {
+    ports: Rc<Ports>,
     topic: String,
     seq: Cell<u64>,
-    ps: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], ShmHeader>,
     publisher_id: u64,
     reliable: bool,
     config: Config,
@@ -233,13 +295,14 @@ impl ShmPublisher {
         header: impl Fn(&mut ShmHeader),
         mut fill: impl FnMut(&mut [u8]),
     ) -> Result<(), PublishError> {
+        serve_latched();
         let seq = self.next_seq();
         let started = Instant::now();
         let mut backoff = Duration::from_micros(20);
         let mut last_cleanup = Instant::now();
         loop {
             let expected = self.subscriber_count();
-            let sample = self.publisher.loan_slice_uninit(len).map_err(|e| self.perr(e))?;
+            let sample = self.ports.publisher.loan_slice_uninit(len).map_err(|e| self.perr(e))?;
             // Zeroing is a memset of fresh memory, not a copy of payload; it keeps `fill` safe.
             let mut sample = sample.write_from_fn(|_| 0u8);
             fill(sample.payload_mut());
@@ -249,7 +312,7 @@ impl ShmPublisher {
             h.seq = seq;
             h.publish_ns = wall_ns();
             let delivered = sample.send().map_err(|e| self.perr(e))?;
-            self.notifier.notify().map_err(|e| self.perr(e))?;
+            self.ports.notifier.notify().map_err(|e| self.perr(e))?;
             if !self.reliable || delivered >= expected {
                 return Ok(());
             }
@@ -315,7 +378,7 @@ impl ShmPublisher {
     }
 
     pub fn subscriber_count(&self) -> usize {
-        self.ps.dynamic_config().number_of_subscribers()
+        self.ports.ps.dynamic_config().number_of_subscribers()
     }
 }
 
@@ -403,6 +466,7 @@ impl<T: RosMessage> ShmSubscriber<T> {
     pub fn next_event(&mut self, timeout: Duration) -> Result<Option<Event<T>>, RecvError> {
         let deadline = Instant::now() + timeout;
         loop {
+            serve_latched();
             while let Some(sample) = self.subscriber.receive().map_err(|e| self.rerr(e))? {
                 let h = sample.user_header();
                 let (publisher_id, seq, history) = (h.publisher_id, h.seq, h.publish_ns < self.joined_ns);
