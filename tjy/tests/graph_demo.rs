@@ -392,12 +392,32 @@ fn the_graph_split_over_two_hosts_on_dds_gives_the_same_outputs() {
     let hosts = TwoHosts::new();
     let full = std::fs::read_to_string(demo_launch(&out, &[])).unwrap();
     let full = replace(&full, "transport: iceoryx2", "transport: dds");
-    // Host A: the bags, ingest and segmenter. Host B: fuser, reconstructor, the recorder.
+    // Host A: the bags, ingest and segmenter, and a recorder of the raw sensor topics.
+    // Host B: fuser, reconstructor and the recorder of everything else. Raw topics are
+    // recorded where they are produced, as on a vehicle: recorded from B, every scan
+    // would cross the 1500-byte link as 256-byte RTPS fragments, and the player's
+    // reliable writers, held to the remote reader's pace, would deliver the scans to the
+    // ingest on A past its reorder window (late, dropped).
     let (before_record, rest) = full.split_once("bag_record:\n").unwrap();
     let record = rest.split_once("\nnodes:\n").unwrap().0;
     let head = full.split_once("bag_play:\n").unwrap().0;
-    let a_text = format!("{before_record}nodes:\n{}", nodes_of(&full, &["lidar_ingest", "tjy_segmenter"]));
-    let b_text = format!("{head}bag_record:\n{record}\nnodes:\n{}", nodes_of(&full, &["fuser", "reconstructor"]));
+    let raw = |l: &str| l.contains("- /ips2/") || l.contains("- /tf_static:");
+    let keep = |want_raw: bool| -> String {
+        let lines = record.lines().filter(|l| !l.trim_start().starts_with("- ") || raw(l) == want_raw);
+        lines
+            .map(
+                |l| if want_raw && l.trim_start().starts_with("dir:") { l.replace("/bag", "/bag_a") } else { l.into() },
+            )
+            .collect::<Vec<_>>()
+            .join("\n")
+    };
+    let a_text = format!(
+        "{before_record}bag_record:\n{}\nnodes:\n{}",
+        keep(true),
+        nodes_of(&full, &["lidar_ingest", "tjy_segmenter"])
+    );
+    let b_text =
+        format!("{head}bag_record:\n{}\nnodes:\n{}", keep(false), nodes_of(&full, &["fuser", "reconstructor"]));
     let (fa, fb) = (out.join("host_a.launch.yaml"), out.join("host_b.launch.yaml"));
     std::fs::write(&fa, a_text).unwrap();
     std::fs::write(&fb, b_text).unwrap();
