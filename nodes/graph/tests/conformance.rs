@@ -172,6 +172,27 @@ fn late_joiner_transient_local(backend: Backend) {
     cleanup(&ctx);
 }
 
+/// A latched topic's publisher that never sends again (a fuser after its one fusion,
+/// waiting for input) still hands its history to a subscriber that joins later (a
+/// respawned reconstructor).
+fn late_joiner_gets_history_without_another_send(backend: Backend) {
+    let (ctx, topic) = context(backend, "latched_idle");
+    let node = ctx.node("pub").build().expect("node");
+    let p = node.publisher::<PointCloud2>(&topic, Qos::transient_local(3)).expect("publisher");
+    let mut input = node.subscriber::<PointCloud2>(&format!("{topic}_input"), Qos::reliable(10)).expect("subscriber");
+    for i in 0..3 {
+        p.publish(cloud(i, 100)).expect("publish");
+    }
+    let (tx, rx) = std::sync::mpsc::channel();
+    let h = receive(&ctx, "late", &topic, Qos::transient_local(3), 3, tx);
+    rx.recv().ok();
+    while !h.is_finished() {
+        let _ = input.recv_timeout(Duration::from_millis(20)).expect("recv");
+    }
+    expect_in_order(&h.join().expect("subscriber thread"), 0..3);
+    cleanup(&ctx);
+}
+
 fn late_joiner_volatile(backend: Backend) {
     let (ctx, topic) = context(backend, "volatile");
     let node = ctx.node("pub").build().expect("node");
@@ -270,6 +291,10 @@ macro_rules! suite {
             #[test]
             fn late_joiner_transient_local() {
                 super::late_joiner_transient_local($b)
+            }
+            #[test]
+            fn late_joiner_gets_history_without_another_send() {
+                super::late_joiner_gets_history_without_another_send($b)
             }
             #[test]
             fn late_joiner_volatile() {
