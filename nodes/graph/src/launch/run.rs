@@ -217,8 +217,7 @@ fn bag_procs(launch: &Launch, exe: &Path) -> (Option<Proc>, Vec<Proc>) {
             if p.clock {
                 cmd.push(s("--clock"));
             }
-            // Lingering needs someone to end it: the other nodes, or the recorder's stop.
-            if p.linger && (!launch.nodes.is_empty() || launch.spec.bag_record.is_some()) {
+            if lingers(launch, p) {
                 cmd.push(s("--linger"));
             }
             if !p.topics.is_empty() {
@@ -604,13 +603,23 @@ fn play_threads(launch: &Launch, player: NodeKind, expect: &BTreeMap<String, usi
         .enumerate()
         .map(|(i, (p, path))| {
             let (expect, wait) = player_wait(launch, p, expect);
-            let linger = p.linger && (!launch.nodes.is_empty() || launch.spec.bag_record.is_some());
-            let play =
-                super::BagPlay { path: path.display().to_string(), expect, wait_s: Some(wait), linger, ..p.clone() };
+            let play = super::BagPlay {
+                path: path.display().to_string(),
+                expect,
+                wait_s: Some(wait),
+                linger: lingers(launch, p),
+                ..p.clone()
+            };
             let params = serde_json::to_value(&play).unwrap_or_default();
             (player, bag_node("bag_player", &play_name(i), params))
         })
         .collect()
+}
+
+/// Whether player `p` stays after its last message: lingering needs someone to end it,
+/// the other nodes or the recorder's stop.
+fn lingers(launch: &Launch, p: &super::BagPlay) -> bool {
+    p.linger && (!launch.nodes.is_empty() || launch.spec.bag_record.is_some())
 }
 
 /// The node name of the `i`-th bag player.

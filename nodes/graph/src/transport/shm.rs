@@ -252,14 +252,13 @@ thread_local! {
 }
 
 fn serve_latched() {
-    let live: Vec<Rc<Ports>> = LATCHED.with(|l| {
+    LATCHED.with(|l| {
         let mut l = l.borrow_mut();
         l.retain(|w| w.strong_count() > 0);
-        l.iter().filter_map(Weak::upgrade).collect()
+        for p in l.iter().filter_map(Weak::upgrade) {
+            p.serve_late_joiners();
+        }
     });
-    for p in live {
-        p.serve_late_joiners();
-    }
 }
 
 pub struct ShmPublisher {
