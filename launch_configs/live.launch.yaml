@@ -38,7 +38,10 @@ bag_record:
 nodes:
   - node: drive_sim
     name: drive_sim
-    params: { preset: small, seed: 1, rate: 1.0 }
+    params: { preset: small, seed: 1, rate: 1.0,
+      # Start when lidar_ingest and the recorder read every raw topic (none missed).
+      expect: { /ips2/scan/left: 2, /ips2/scan/right: 2, /ips2/scan/rear: 2, /ips2/gnss/fix: 2,
+                /ips2/imu: 2, /ips2/odom: 2, /ips2/truth/odom: 1 } }
   - node: lidar_ingest
     name: lidar_ingest
     params:

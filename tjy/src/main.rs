@@ -88,6 +88,8 @@ fn main() {
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
+    // Every subcommand moves multi-megabyte buffers (clouds, tensors): keep them in the heap.
+    tjy_graph::alloc::tune_for_large_messages();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Topic(c) => topic::run(c),

@@ -132,6 +132,17 @@ pub struct InferArgs {
     pub votes: u32,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// One crop per kd cell of at most LEAF × points points before the random cover
+    /// (0: the random cover only).
+    #[arg(long, default_value_t = InferOptions::default().leaf)]
+    pub leaf: f64,
+    /// Infer on one point per voxel of this side (m); the other points take their nearest
+    /// inferred point's label (0: every point).
+    #[arg(long, default_value_t = 0.0)]
+    pub voxel: f64,
+    /// Forward passes at once, each on a share of the batch.
+    #[arg(long, default_value_t = InferOptions::default().forwards)]
+    pub forwards: usize,
     #[arg(long)]
     pub threads: Option<usize>,
     /// Print a JSON summary.
@@ -303,7 +314,16 @@ fn run_infer(a: InferArgs) -> Result<()> {
     let mut cloud: Cloud = tjy_cloud::read(&a.input)?;
     let t0 = std::time::Instant::now();
     let prep = Prepared::new(&cloud, cfg.num_classes);
-    let opts = InferOptions { points: a.points.unwrap_or(8192), batch: a.batch, min_votes: a.votes, seed: a.seed };
+    let opts = InferOptions {
+        points: a.points.unwrap_or(8192),
+        batch: a.batch,
+        min_votes: a.votes,
+        seed: a.seed,
+        leaf: a.leaf,
+        voxel: a.voxel,
+        forwards: a.forwards,
+    };
+    opts.validate().map_err(|e| anyhow::anyhow!("tjy segment infer: {e}"))?;
     let pred = infer(&model, &cfg, &prep, &opts, &device);
     let secs = t0.elapsed().as_secs_f64();
     if let Some(old) = cloud.label.take() {
@@ -320,7 +340,7 @@ fn run_infer(a: InferArgs) -> Result<()> {
         }
     }
     let summary = json!({
-        "points": cloud.len(), "crops": pred.crops, "seconds": secs,
+        "points": cloud.len(), "inferred_points": pred.inferred_points, "crops": pred.crops, "seconds": secs,
         "crop_seconds": pred.crop_s, "network_seconds": pred.network_s,
         "points_per_s": cloud.len() as f64 / secs.max(1e-9),
         "class_counts": counts, "model": path.display().to_string(),

@@ -65,8 +65,18 @@ pub struct DriveConfig {
     pub odom_noise_m_s: f64,
     /// Stop after this many seconds (0: drive the whole route).
     pub max_duration_s: f64,
+    /// 0: the one-way route (out along the main road, back, out along the cross road and
+    /// back past the intersection). N ≥ 1: a closed circuit driven N times (the one-way
+    /// route, then the cross road's first lane back to the intersection and the main
+    /// road's second lane home), for long live runs.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub laps: u32,
     /// Time of the first message (ns since the epoch); fixed, so bags are reproducible.
     pub start_time_ns: i64,
+}
+
+fn is_zero(v: &u32) -> bool {
+    *v == 0
 }
 
 fn mount(forward: V3, left: V3) -> [f64; 3] {
@@ -128,6 +138,7 @@ impl DriveConfig {
             odom_scale_error: 0.003,
             odom_noise_m_s: 0.02,
             max_duration_s: 0.0,
+            laps: 0,
             start_time_ns: 1_700_000_000_000_000_000,
         }
     }
@@ -170,6 +181,9 @@ impl DriveConfig {
         check("imu_rate_hz", self.imu_rate_hz, 50.0, 1000.0)?;
         check("odom_rate_hz", self.odom_rate_hz, 1.0, 200.0)?;
         check("max_duration_s", self.max_duration_s, 0.0, 3600.0)?;
+        if self.laps > 1000 {
+            return Err(format!("laps: {} given, at most 1000", self.laps));
+        }
         check("gyro_noise_rad_s", self.gyro_noise_rad_s, 0.0, 0.1)?;
         check("accel_noise_m_s2", self.accel_noise_m_s2, 0.0, 1.0)?;
         check("odom_scale_error", self.odom_scale_error, -0.1, 0.1)?;
@@ -235,10 +249,21 @@ impl Trajectory {
         let b = to_v2(&lane(0, -outer)?.centerline);
         let c = to_v2(&lane(1, 1)?.centerline);
         let d = to_v2(&lane(1, -1)?.centerline);
-        let mut pts: Vec<V2> = a.clone();
-        pts.extend_from_slice(&b[..=nearest(&b, origin)]);
-        pts.extend_from_slice(&c[nearest(&c, origin)..]);
-        pts.extend_from_slice(&d);
+        let (ob, oc) = (nearest(&b, origin), nearest(&c, origin));
+        let mut route: Vec<V2> = a.clone();
+        route.extend_from_slice(&b[..=ob]);
+        route.extend_from_slice(&c[oc..]);
+        route.extend_from_slice(&d);
+        let pts = if cfg.laps == 0 {
+            route
+        } else {
+            // Close the route: U-turn onto the cross road's first lane, back to the
+            // intersection, turn onto the main road's second lane, home to where the
+            // first lane starts (the next lap's U-turn).
+            route.extend_from_slice(&c[..=oc]);
+            route.extend_from_slice(&b[ob..]);
+            route.repeat(cfg.laps as usize)
+        };
         // Smooth the joins (a U-turn, a right turn): resample, then moving averages.
         let mut p = resample(&pts, 1.0);
         for _ in 0..6 {

@@ -151,3 +151,35 @@ fn out_of_range_options_are_named() {
     assert!(c.validate().unwrap_err().contains("scanners[1].step_deg"));
     assert!(WorldConfig::preset("huge", 1).is_err());
 }
+
+/// `laps`: the closed circuit, driven again and again with no jump (the lidar_ingest
+/// filter gates a GNSS jump out as multipath), for long live runs.
+#[test]
+fn laps_drive_a_closed_circuit_without_jumps() {
+    let one = small(1, 0.0);
+    let scene = Scene::generate(one.seed, &one.scene).expect("scene");
+    let mut two = one.drive.clone();
+    two.max_duration_s = 0.0;
+    two.laps = 2;
+    let sim = DriveSim::new(&scene, two, one.geo).expect("sim");
+    let d = sim.duration();
+    let start = sim.traj.state(&scene, 0.0).position;
+    assert!(d > 60.0, "two laps of the small world take {d} s");
+    let (mut prev, dt) = (sim.traj.state(&scene, 0.0), 0.01);
+    let (mut t, mut closest) = (dt, f64::INFINITY);
+    while t < d {
+        let s = sim.traj.state(&scene, t);
+        if (0.3 * d..0.7 * d).contains(&t) {
+            closest = closest.min((s.position - start).norm());
+        }
+        let jump = (s.position - prev.position).norm();
+        assert!(jump < 25.0 * dt, "{jump} m in {dt} s at t = {t}");
+        // Tight turns at walking pace reach ~3 rad/s; a heading flip would be ~300.
+        assert!(s.omega.norm() < 5.0, "yaw rate {} rad/s at t = {t}", s.omega.norm());
+        prev = s;
+        t += dt;
+    }
+    // The first lap comes back to where it began: the second lap's start is smoothed into
+    // the U-turn from the other lane, within a lane width or so of the first's.
+    assert!(closest < 5.0, "the circuit passes {closest:.2} m from its start between laps");
+}

@@ -27,7 +27,12 @@
 //! A message that decodes but is not a usable cloud (no x/y/z, fields that overrun the
 //! point step, data shorter than the points need), or whose frame differs from the first
 //! tile of its input, is counted, logged (first 5, then every 100th) and skipped; a tile
-//! that would take an input past `max_points` is skipped the same way. A fusion that
+//! that would take an input past `max_points` is skipped the same way.
+//!
+//! **Long runs.** With `map_voxel_m` > 0 each input is a voxel map: a tile adds only its
+//! points in voxels no earlier point took, so a vehicle that drives the same streets again
+//! (a live graph running for hours) adds nothing new and the node's memory stays bounded by
+//! the mapped area, not by the drive's length. A fusion that
 //! fails (too few points, a bad config) is logged and counted; the node keeps running.
 //! A degenerate registration is published (flagged in the report) with a warning.
 
@@ -114,6 +119,11 @@ pub struct FuserParams {
     /// Most points kept per input (a memory guard); tiles beyond it are skipped.
     #[serde(default = "max_points")]
     pub max_points: usize,
+    /// Keep one point per voxel of this side (m) per input, the first to arrive, across
+    /// tiles (a voxel map; bounded memory on long drives over the same ground); 0: keep
+    /// every point.
+    #[serde(default)]
+    pub map_voxel_m: f64,
     /// After every fusion also write the fused cloud to each of these files (the format
     /// by extension: `.ply`, `.las`, `.laz`, `.pcd`; each written atomically, as
     /// `tjy fuse --out` writes it); empty: none.
@@ -138,6 +148,10 @@ struct Input {
     frame: Option<String>,
     float64: bool,
     skipped: u64,
+    /// The voxels taken (`map_voxel_m` > 0).
+    voxels: std::collections::HashSet<[i64; 3]>,
+    /// Points dropped as already mapped.
+    merged: u64,
 }
 
 impl Input {
@@ -150,6 +164,8 @@ impl Input {
             frame: None,
             float64: false,
             skipped: 0,
+            voxels: std::collections::HashSet::new(),
+            merged: 0,
         }
     }
 
@@ -158,18 +174,31 @@ impl Input {
     }
 
     /// Adds `msg`, or says why it is skipped.
-    fn push(&mut self, msg: &PointCloud2, max_points: usize) -> Result<(), String> {
-        let cloud = from_pointcloud2(msg).map_err(|e| e.to_string())?;
+    fn push(&mut self, msg: &PointCloud2, max_points: usize, voxel: f64) -> Result<(), String> {
+        let mut cloud = from_pointcloud2(msg).map_err(|e| e.to_string())?;
         if let Some(f) = &self.frame {
             if *f != msg.header.frame_id {
                 return Err(format!("frame '{}' differs from the first tile's '{f}'", msg.header.frame_id));
             }
+        }
+        // New voxels of this tile, committed only once the tile is accepted (below).
+        let mut fresh = std::collections::HashSet::new();
+        if voxel > 0.0 {
+            let before = cloud.len();
+            let mut keep = Vec::with_capacity(before);
+            for p in &cloud.xyz {
+                let key = tjy_cloud::voxel::voxel_key(*p, voxel).map_err(|e| e.to_string())?;
+                keep.push(key.is_some_and(|k| !self.voxels.contains(&k) && fresh.insert(k)));
+            }
+            cloud.retain_indices(|i| keep[i]);
         }
         if self.points + cloud.len() > max_points {
             return Err(format!("{} more points would pass max_points = {max_points}", cloud.len()));
         }
         self.frame = Some(msg.header.frame_id.clone());
         self.float64 |= msg.fields.iter().any(|f| f.name == "x" && f.datatype == PointField::FLOAT64);
+        self.merged += (msg.width as u64 * msg.height as u64).saturating_sub(cloud.len() as u64);
+        self.voxels.extend(fresh);
         self.points += cloud.len();
         self.tiles.push(cloud);
         Ok(())
@@ -255,8 +284,8 @@ fn drain(sub: &mut Subscriber<PointCloud2>, max: usize, mut f: impl FnMut(&Point
 
 /// Adds `m` to `input` (and its stamp to the latest), or counts and logs why not; whether
 /// it was added.
-fn accept(node: &Node, input: &mut Input, m: &PointCloud2, max_points: usize, stamp: &mut Time) -> bool {
-    match input.push(m, max_points) {
+fn accept(node: &Node, input: &mut Input, m: &PointCloud2, p: &FuserParams, stamp: &mut Time) -> bool {
+    match input.push(m, p.max_points, p.map_voxel_m) {
         Ok(()) => {
             if m.header.stamp.as_nanos() > stamp.as_nanos() {
                 *stamp = m.header.stamp.clone();
@@ -280,6 +309,9 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
         return Err(format!("{name}: idle_flush_s {} is out of range (0, 600]", p.idle_flush_s).into());
     }
     p.fuse.check().map_err(|e| format!("{name}: fuse: {e}"))?;
+    if !(p.map_voxel_m.is_finite() && p.map_voxel_m >= 0.0) {
+        return Err(format!("{name}: map_voxel_m {} is not a finite size ≥ 0", p.map_voxel_m).into());
+    }
     let latched = Qos::transient_local(1);
     let out = Out {
         cloud: node.publisher::<PointCloud2>(&p.fused_topic, latched)?,
@@ -305,7 +337,7 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
         let (mut n, mut added) = (0, 0);
         for (k, sub) in subs.iter_mut().enumerate() {
             let input = &mut inputs[k];
-            n += drain(sub, 64, |m| added += usize::from(accept(node, input, m, p.max_points, &mut stamp)))?;
+            n += drain(sub, 64, |m| added += usize::from(accept(node, input, m, &p, &mut stamp)))?;
         }
         if added > 0 {
             last_tile = Instant::now();
@@ -367,7 +399,7 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
         if n == 0 {
             // Nothing came: wait a little on the laser input (the one that streams).
             if let Some(m) = subs[0].recv_timeout(Duration::from_millis(20))? {
-                if accept(node, &mut inputs[0], &m.into_owned(), p.max_points, &mut stamp) {
+                if accept(node, &mut inputs[0], &m.into_owned(), &p, &mut stamp) {
                     last_tile = Instant::now();
                     dirty = true;
                 }
@@ -378,7 +410,7 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
         tracing::warn!(parent: node.span(), "stopped during a fusion: its result is abandoned");
     }
     for (i, sub) in inputs.iter().zip(&subs) {
-        tracing::info!(parent: node.span(), topic = %i.topic, tiles = i.tiles.len(), points = i.points, skipped = i.skipped, malformed = sub.stats().malformed, "input");
+        tracing::info!(parent: node.span(), topic = %i.topic, tiles = i.tiles.len(), points = i.points, merged = i.merged, skipped = i.skipped, malformed = sub.stats().malformed, "input");
     }
     tracing::info!(parent: node.span(), fusions, failures, "stopped");
     Ok(())

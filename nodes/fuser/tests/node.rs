@@ -140,3 +140,47 @@ fn fuses_tiles_once_idle_publishes_latched_outputs_and_skips_bad_input() {
     let from = out.extra(FUSED_FROM).expect("fused_from field");
     assert_eq!(from.values.iter().filter(|&&v| v == 1.0).count(), source.len());
 }
+
+/// With `map_voxel_m` each input is a voxel map: the same ground driven twice adds
+/// nothing, so a long drive over the same streets keeps the node's memory bounded.
+#[test]
+fn a_voxel_map_keeps_one_point_per_voxel_across_tiles_and_repeats() {
+    let target = common::corner_scene(1);
+    let source = common::source_of(&target, &common::truth(), 0.01, 2);
+    let text =
+        "transport: inproc\ncomposition: single_process\nnodes:\n  - node: fuser\n    name: fuser\n    params:\n      \
+                idle_flush_s: 1.0\n      map_voxel_m: 0.05\n";
+    let kinds = [tjy_fuser::node::kind()];
+    let l = launch::parse(&std::env::temp_dir().join("fuser_voxel.launch.yaml"), text, &kinds).unwrap();
+    let ctx = l.context();
+    let stop = Stop::new();
+    let (node_ctx, node_stop, resolved, kind) = (ctx.clone(), stop.clone(), l.nodes[0].clone(), kinds[0]);
+    let h = std::thread::spawn(move || launch::run_single_node(&kind, &resolved, &node_ctx, &node_stop));
+    let me = ctx.node("tester").build().unwrap();
+    let laser = me.publisher::<PointCloud2>("/lidar/cloud_labeled", Qos::reliable(16)).unwrap();
+    let uav = me.publisher::<PointCloud2>("/uav/cloud_labeled", Qos::reliable(16)).unwrap();
+    let mut report_sub = me.subscriber::<RegistrationReport>("/fuser/report", Qos::transient_local(1)).unwrap();
+    wait_for("the node's subscriptions", 30, || {
+        (laser.subscriber_count() >= 1 && uav.subscriber_count() >= 1).then_some(())
+    });
+    let header = |frame: &str| Header { stamp: Time { sec: 1, nanosec: 0 }, frame_id: frame.into() };
+    // Two passes over the same ground.
+    for _ in 0..2 {
+        for t in tiles(&target, 3) {
+            laser.publish(to_pointcloud2(&t, header("map"), XyzType::F64)).unwrap();
+        }
+    }
+    uav.publish(to_pointcloud2(&source, header("uav_map"), XyzType::F64)).unwrap();
+    let report = report_sub.recv_timeout(Duration::from_secs(300)).unwrap().expect("a report").into_owned();
+    stop.stop();
+    assert_eq!(h.join().unwrap().last_exit, "ok");
+    let voxels = |c: &Cloud| {
+        let mut seen = std::collections::HashSet::new();
+        c.xyz.iter().filter(|p| seen.insert(tjy_cloud::voxel::voxel_key(**p, 0.05).unwrap().unwrap())).count()
+    };
+    let json: serde_json::Value = serde_json::from_str(&report.report_json).unwrap();
+    let kept = voxels(&target);
+    assert!(kept < target.len(), "the test scene is denser than the voxel");
+    assert_eq!(json["points"]["target"], kept, "one point per 5 cm voxel, the second pass adding none");
+    assert_eq!(json["points"]["source"], voxels(&source));
+}

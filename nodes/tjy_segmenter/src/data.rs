@@ -94,6 +94,21 @@ impl Prepared {
         }
     }
 
+    /// The points `idx` of this cloud (their normals, normalised intensities, colours and
+    /// labels as they are here), with a tree of their own.
+    pub fn subset(&self, idx: &[usize]) -> Prepared {
+        let xyz: Vec<[f32; 3]> = idx.iter().map(|&i| self.xyz[i]).collect();
+        Prepared {
+            tree: KdTree::new(&xyz),
+            xyz,
+            origin: self.origin,
+            normals: idx.iter().map(|&i| self.normals[i]).collect(),
+            intensity: self.intensity.as_ref().map(|v| idx.iter().map(|&i| v[i]).collect()),
+            rgb: self.rgb.as_ref().map(|v| idx.iter().map(|&i| v[i]).collect()),
+            labels: idx.iter().map(|&i| self.labels[i]).collect(),
+        }
+    }
+
     pub fn len(&self) -> usize {
         self.xyz.len()
     }

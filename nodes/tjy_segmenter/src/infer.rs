@@ -1,11 +1,27 @@
-//! Whole-scene inference without voxelising or splitting the scene into blocks: crops of
-//! N nearest points are placed around points not yet covered, in a seeded random order,
-//! until every point has at least `min_votes` predictions; overlapping crops each vote
-//! (softmax scores summed), and a point's label is the argmax of its summed scores, its
-//! confidence the mean winning probability.
+//! Whole-scene inference without splitting the scene into blocks: crops of N nearest
+//! points cover the scene, overlapping crops each vote (softmax scores summed), and a
+//! point's label is the argmax of its summed scores, its confidence the mean winning
+//! probability.
+//!
+//! **Cover.** A balanced kd partition (median splits of the longest side) cuts the scene
+//! into cells of at most `leaf · N` points; each cell gets one crop, the N points nearest
+//! the cell point closest to its centroid, which holds the cell and a margin of context
+//! around it. Points that no cell crop reached (corners of elongated cells) then get crops
+//! centred on them in a seeded random order, until every point has `min_votes`
+//! predictions. With `leaf` 0 only that random cover runs; it places each new crop next
+//! to covered ground and so covers the scene ~2.4 times over, against ~1.6 for cells of
+//! 0.7 N (the same accuracy on the test world; `BENCHMARKS.md`).
+//!
+//! **Density.** With `voxel` > 0 the network sees one point per voxel of that side (the
+//! one nearest the voxel's centroid) and every other point takes the label and
+//! confidence of its nearest seen point, as RandLA-Net infers on grid-subsampled clouds.
+//!
+//! **Overlap of work.** Crops for the next batch are gathered on a second thread while
+//! the network runs the current one, split into `forwards` passes run at once. The
+//! output does not depend on either (same bytes).
 
 use crate::config::NetConfig;
-use crate::data::{collate, make_sample_from, Augment, Prepared};
+use crate::data::{collate, make_sample_from, Augment, Prepared, Sample};
 use crate::model::TjyRoadNet;
 use burn::tensor::activation::softmax;
 use burn::tensor::Device;
@@ -13,9 +29,10 @@ use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
+use std::time::Instant;
 
 /// How to cover the scene.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct InferOptions {
     /// Points per crop (the model's training crop size is a good choice).
     pub points: usize,
@@ -24,11 +41,46 @@ pub struct InferOptions {
     /// Predictions every point gets at least.
     pub min_votes: u32,
     pub seed: u64,
+    /// Partition cells of at most `leaf · points` points, one crop each, before the
+    /// random cover; 0: the random cover only. In (0, 1].
+    pub leaf: f64,
+    /// Infer on one point per voxel of this side (m) and give every other point its
+    /// nearest inferred point's label; 0: every point.
+    pub voxel: f64,
+    /// Forward passes run at once, each on a share of the batch (≥ 1; at most one per
+    /// crop): most of the network's operators run on one thread, so a second pass uses a
+    /// second core (1.5× on 2 cores, the same bytes out).
+    pub forwards: usize,
 }
 
 impl Default for InferOptions {
     fn default() -> Self {
-        Self { points: 8192, batch: 4, min_votes: 1, seed: 0 }
+        Self { points: 8192, batch: 4, min_votes: 1, seed: 0, leaf: 0.7, voxel: 0.0, forwards: 2 }
+    }
+}
+
+impl InferOptions {
+    /// Checks the options.
+    ///
+    /// # Errors
+    /// A message naming the first option out of range.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.points < 16 {
+            return Err(format!("points {} below 16", self.points));
+        }
+        if self.batch == 0 {
+            return Err("batch is 0".into());
+        }
+        if self.forwards == 0 {
+            return Err("forwards is 0".into());
+        }
+        if !(0.0..=1.0).contains(&self.leaf) {
+            return Err(format!("leaf {} not in [0, 1]", self.leaf));
+        }
+        if !(self.voxel.is_finite() && self.voxel >= 0.0) {
+            return Err(format!("voxel {} is not a finite size ≥ 0", self.voxel));
+        }
+        Ok(())
     }
 }
 
@@ -39,52 +91,151 @@ pub struct Prediction {
     pub confidence: Vec<f32>,
     /// Crops inferred.
     pub crops: usize,
-    /// Seconds spent building crops (KNN pyramid) and in the network.
+    /// Points the network saw (after `voxel`).
+    pub inferred_points: usize,
+    /// Seconds spent building crops (KNN pyramid; on a second thread, beside the network)
+    /// and in the network.
     pub crop_s: f64,
     pub network_s: f64,
 }
 
 /// Segments every point of `p`.
 pub fn infer(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOptions, device: &Device) -> Prediction {
-    let n = p.len();
-    let c = cfg.num_classes;
-    if n == 0 {
-        return Prediction { labels: Vec::new(), confidence: Vec::new(), crops: 0, crop_s: 0.0, network_s: 0.0 };
+    if opts.voxel > 0.0 && !p.is_empty() {
+        if let Ok(keep) = tjy_cloud::voxel::voxel_nearest_indices(&p.xyz, opts.voxel) {
+            if keep.len() < p.len() {
+                let sub = p.subset(&keep);
+                let pred = infer_all(model, cfg, &sub, opts, device);
+                return spread(p, &sub, pred);
+            }
+        }
     }
+    infer_all(model, cfg, p, opts, device)
+}
+
+/// Every point of `p` takes the prediction of its nearest point of `sub`.
+fn spread(p: &Prepared, sub: &Prepared, pred: Prediction) -> Prediction {
+    let nearest: Vec<Option<u32>> = p.xyz.par_iter().map(|&q| sub.tree.nearest(q).map(|nb| nb.index)).collect();
+    let labels = nearest.iter().map(|n| n.map_or(crate::data::IGNORE, |i| pred.labels[i as usize])).collect();
+    let confidence = nearest.iter().map(|n| n.map_or(0.0, |i| pred.confidence[i as usize])).collect();
+    Prediction { labels, confidence, ..pred }
+}
+
+/// Balanced kd partition of the finite points of `xyz` into cells of at most `leaf`
+/// points, in the deterministic order of the recursion: each cell's points, the one
+/// nearest the cell's centroid first.
+pub fn partition(xyz: &[[f32; 3]], leaf: usize) -> Vec<Vec<u32>> {
+    let mut idx: Vec<u32> = (0..xyz.len() as u32).filter(|&i| xyz[i as usize].iter().all(|c| c.is_finite())).collect();
+    let mut out = Vec::new();
+    split(xyz, &mut idx, leaf.max(1), &mut out);
+    out
+}
+
+fn split(xyz: &[[f32; 3]], idx: &mut [u32], leaf: usize, out: &mut Vec<Vec<u32>>) {
+    if idx.is_empty() {
+        return;
+    }
+    if idx.len() <= leaf {
+        let mut c = [0f64; 3];
+        for &i in idx.iter() {
+            for d in 0..3 {
+                c[d] += f64::from(xyz[i as usize][d]);
+            }
+        }
+        let c = c.map(|v| (v / idx.len() as f64) as f32);
+        let d2 = |i: u32| tjy_cloud::kdtree::squared_distance(xyz[i as usize], c);
+        let mut cell = idx.to_vec();
+        cell.sort_unstable();
+        if let Some(best) = (0..cell.len()).min_by(|&a, &b| d2(cell[a]).total_cmp(&d2(cell[b])).then(a.cmp(&b))) {
+            cell.swap(0, best);
+        }
+        out.push(cell);
+        return;
+    }
+    let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+    for &i in idx.iter() {
+        for d in 0..3 {
+            lo[d] = lo[d].min(xyz[i as usize][d]);
+            hi[d] = hi[d].max(xyz[i as usize][d]);
+        }
+    }
+    let axis = (0..3).max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b]))).unwrap_or(0);
+    // Split in proportion to whole cells on each side, so cells come out near `leaf`
+    // points rather than near half of it.
+    let cells = idx.len().div_ceil(leaf);
+    let mid = idx.len() * (cells / 2) / cells;
+    idx.select_nth_unstable_by(mid, |&a, &b| xyz[a as usize][axis].total_cmp(&xyz[b as usize][axis]).then(a.cmp(&b)));
+    let (left, right) = idx.split_at_mut(mid);
+    split(xyz, left, leaf, out);
+    split(xyz, right, leaf, out);
+}
+
+/// One batch of crops, ready for the network.
+struct Batch {
+    samples: Vec<Sample>,
+    crop_s: f64,
+}
+
+/// Chooses crop centres (the partition's, then uncovered points in a seeded random order)
+/// and gathers each batch's crops, sending them down `tx` as they are ready.
+fn gather(cfg: &NetConfig, p: &Prepared, opts: &InferOptions, tx: std::sync::mpsc::SyncSender<Batch>) {
+    let n = p.len();
+    let leaf = ((opts.leaf * opts.points as f64) as usize).clamp(1, opts.points);
+    let mut cells = if opts.leaf > 0.0 { partition(&p.xyz, leaf) } else { Vec::new() }.into_iter();
     let mut order: Vec<u32> = (0..n as u32).collect();
     order.shuffle(&mut ChaCha8Rng::seed_from_u64(opts.seed));
     let mut votes = vec![0u32; n];
-    let mut scores = vec![0f32; n * c];
+    // Which crop last took a point (to fill a cell's crop without repeats).
+    let mut taken = vec![usize::MAX; n];
+    let min_votes = opts.min_votes.max(1);
     let mut cursor = 0;
     let mut crops = 0usize;
-    let min_votes = opts.min_votes.max(1);
-    let (mut crop_s, mut network_s) = (0.0, 0.0);
     loop {
-        // Choose a batch of centres, marking coverage as each crop is placed.
-        let t0 = std::time::Instant::now();
+        let t0 = Instant::now();
         let mut batch = Vec::new();
         while batch.len() < opts.batch.max(1) {
-            while cursor < n && votes[order[cursor] as usize] >= min_votes {
-                cursor += 1;
-            }
-            if cursor >= n {
-                break;
-            }
-            let centre = p.xyz[order[cursor] as usize];
-            let members: Vec<u32> = p.tree.knn(centre, opts.points).into_iter().map(|nb| nb.index).collect();
-            if members.is_empty() {
-                // A non-finite point: the tree never returns it, so no crop can hold it.
-                votes[order[cursor] as usize] = min_votes;
-                continue;
-            }
+            let k = crops + batch.len();
+            let members: Vec<u32> = if let Some(mut cell) = cells.next() {
+                // A cell's crop: the cell, then the points nearest its centre, to `points`.
+                for &m in &cell {
+                    taken[m as usize] = k;
+                }
+                for nb in p.tree.knn(p.xyz[cell[0] as usize], opts.points) {
+                    if cell.len() >= opts.points {
+                        break;
+                    }
+                    if taken[nb.index as usize] != k {
+                        taken[nb.index as usize] = k;
+                        cell.push(nb.index);
+                    }
+                }
+                cell
+            } else {
+                // Then uncovered points (none after a partition unless `min_votes` > 1).
+                while cursor < n && votes[order[cursor] as usize] >= min_votes {
+                    cursor += 1;
+                }
+                if cursor >= n {
+                    break;
+                }
+                let at = order[cursor] as usize;
+                let m: Vec<u32> = p.tree.knn(p.xyz[at], opts.points).into_iter().map(|nb| nb.index).collect();
+                if m.is_empty() {
+                    // A non-finite point: the tree never returns it, so no crop can hold it.
+                    votes[at] = min_votes;
+                    continue;
+                }
+                m
+            };
             for &m in &members {
                 votes[m as usize] += 1;
             }
-            batch.push((members, crops + batch.len()));
+            batch.push((members, k));
         }
         if batch.is_empty() {
-            break;
+            return;
         }
+        crops += batch.len();
         let samples: Vec<_> = batch
             .into_par_iter()
             .map(|(members, k)| {
@@ -92,23 +243,64 @@ pub fn infer(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOpti
                 make_sample_from(p, members, opts.points, cfg, Augment::NONE, seed)
             })
             .collect();
-        crops += samples.len();
-        let input = collate(&samples, cfg, device);
-        let t1 = std::time::Instant::now();
-        crop_s += (t1 - t0).as_secs_f64();
-        let logits = model.forward(&input);
-        let [b, m, _] = logits.dims();
-        let prob = softmax(logits.reshape([b * m, c]), 1).into_data().try_to_vec::<f32>().unwrap_or_default();
-        network_s += t1.elapsed().as_secs_f64();
-        for (s, sample) in samples.iter().enumerate() {
-            for (j, &pt) in sample.points.iter().enumerate() {
-                let row = &prob[(s * m + j) * c..(s * m + j + 1) * c];
-                for (acc, v) in scores[pt as usize * c..(pt as usize + 1) * c].iter_mut().zip(row) {
-                    *acc += v;
+        if tx.send(Batch { samples, crop_s: t0.elapsed().as_secs_f64() }).is_err() {
+            return;
+        }
+    }
+}
+
+/// Segments every point of `p` (no voxel step).
+fn infer_all(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOptions, device: &Device) -> Prediction {
+    let n = p.len();
+    let c = cfg.num_classes;
+    let none = Prediction {
+        labels: Vec::new(),
+        confidence: Vec::new(),
+        crops: 0,
+        inferred_points: n,
+        crop_s: 0.0,
+        network_s: 0.0,
+    };
+    if n == 0 {
+        return none;
+    }
+    let mut scores = vec![0f32; n * c];
+    let (mut crops, mut crop_s, mut network_s) = (0usize, 0.0, 0.0);
+    std::thread::scope(|s| {
+        // One batch gathered ahead of the network.
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Batch>(1);
+        s.spawn(move || gather(cfg, p, opts, tx));
+        for b in rx {
+            crops += b.samples.len();
+            crop_s += b.crop_s;
+            let t1 = Instant::now();
+            let share = b.samples.len().div_ceil(opts.forwards.max(1));
+            let probs: Vec<(Vec<f32>, usize)> = b
+                .samples
+                .par_chunks(share.max(1))
+                .map(|part| {
+                    let input = collate(part, cfg, device);
+                    let logits = model.forward(&input);
+                    let [bs, m, _] = logits.dims();
+                    let prob =
+                        softmax(logits.reshape([bs * m, c]), 1).into_data().try_to_vec::<f32>().unwrap_or_default();
+                    (prob, m)
+                })
+                .collect();
+            network_s += t1.elapsed().as_secs_f64();
+            for (part, (prob, m)) in b.samples.chunks(share.max(1)).zip(&probs) {
+                let m = *m;
+                for (k, sample) in part.iter().enumerate() {
+                    for (j, &pt) in sample.points.iter().enumerate() {
+                        let Some(row) = prob.get((k * m + j) * c..(k * m + j + 1) * c) else { continue };
+                        for (acc, v) in scores[pt as usize * c..(pt as usize + 1) * c].iter_mut().zip(row) {
+                            *acc += v;
+                        }
+                    }
                 }
             }
         }
-    }
+    });
     let mut labels = Vec::with_capacity(n);
     let mut confidence = Vec::with_capacity(n);
     for row in scores.chunks(c) {
@@ -123,5 +315,33 @@ pub fn infer(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOpti
         labels.push(if total > 0.0 { best as u8 } else { crate::data::IGNORE });
         confidence.push(if total > 0.0 { row[best] / total } else { 0.0 });
     }
-    Prediction { labels, confidence, crops, crop_s, network_s }
+    Prediction { labels, confidence, crops, crop_s, network_s, ..none }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn partition_cells_hold_at_most_leaf_points_and_skip_non_finite() {
+        let mut xyz: Vec<[f32; 3]> = (0..1000).map(|i| [(i % 50) as f32, (i / 50) as f32, 0.0]).collect();
+        xyz.push([f32::NAN, 0.0, 0.0]);
+        let cells = partition(&xyz, 100);
+        // 1000 points in cells of ≤ 100: 10 cells of 100, every finite point in one.
+        assert_eq!(cells.len(), 10);
+        assert!(cells.iter().all(|c| c.len() == 100));
+        let mut all: Vec<u32> = cells.concat();
+        all.sort_unstable();
+        assert_eq!(all, (0..1000).collect::<Vec<u32>>());
+        assert_eq!(cells, partition(&xyz, 100));
+    }
+
+    #[test]
+    fn options_out_of_range_are_named() {
+        let bad = InferOptions { leaf: 1.5, ..Default::default() };
+        assert!(bad.validate().unwrap_err().contains("leaf"));
+        let bad = InferOptions { voxel: f64::NAN, ..Default::default() };
+        assert!(bad.validate().unwrap_err().contains("voxel"));
+        InferOptions::default().validate().unwrap();
+    }
 }

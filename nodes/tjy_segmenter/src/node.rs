@@ -45,6 +45,12 @@ fn batch() -> usize {
 fn votes() -> u32 {
     1
 }
+fn forwards() -> usize {
+    InferOptions::default().forwards
+}
+fn leaf() -> f64 {
+    InferOptions::default().leaf
+}
 
 /// Params of the `tjy_segmenter` node.
 #[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
@@ -61,6 +67,17 @@ pub struct SegmenterParams {
     /// Predictions each point gets at least.
     #[serde(default = "votes")]
     pub votes: u32,
+    /// One crop per kd cell of at most `leaf × points` points before the random cover, in
+    /// [0, 1] (0: the random cover only, ~1.5× the crops).
+    #[serde(default = "leaf")]
+    pub leaf: f64,
+    /// Infer on one point per voxel of this side (m), the others taking their nearest
+    /// inferred point's label; 0: every point. A speed/accuracy trade for live use.
+    #[serde(default)]
+    pub voxel: f64,
+    /// Forward passes at once, each on a share of the batch (≥ 1).
+    #[serde(default = "forwards")]
+    pub forwards: usize,
 }
 
 fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
@@ -72,6 +89,16 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
     if p.points < 256 || p.batch == 0 || p.votes == 0 {
         return Err(format!("{name}: points ≥ 256, batch ≥ 1 and votes ≥ 1 expected").into());
     }
+    let opts = InferOptions {
+        points: p.points,
+        batch: p.batch,
+        min_votes: p.votes,
+        seed: 0,
+        leaf: p.leaf,
+        voxel: p.voxel,
+        forwards: p.forwards,
+    };
+    opts.validate().map_err(|e| format!("{name}: {e}"))?;
     let device = Device::flex();
     let mut pipes = Vec::new();
     for s in &p.streams {
@@ -82,7 +109,6 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
         pipes.push((s.clone(), model, cfg, sub, publ, 0u64, 0u64));
     }
     tracing::info!(parent: node.span(), streams = pipes.len(), "segmenting");
-    let opts = InferOptions { points: p.points, batch: p.batch, min_votes: p.votes, seed: 0 };
     while !stop.is_stopped() {
         let mut busy = false;
         for (s, model, cfg, sub, publ, done, bad) in &mut pipes {

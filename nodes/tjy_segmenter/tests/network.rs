@@ -106,7 +106,7 @@ fn learns_save_load_identical_and_named_errors() {
 
     // Save → load gives identical outputs.
     let (m1, c1) = load_model(&out.join("model"), &device).unwrap();
-    let iopts = InferOptions { points: 1024, batch: 2, min_votes: 1, seed: 0 };
+    let iopts = InferOptions { points: 1024, batch: 2, min_votes: 1, seed: 0, ..Default::default() };
     let a = infer(&m1, &c1, &val_cloud, &iopts, &device);
     save_model(&m1, &c1, &out.join("copy")).unwrap();
     let (m2, c2) = load_model(&out.join("copy"), &device).unwrap();
@@ -146,7 +146,13 @@ fn non_finite_points_end_unlabelled_and_inference_terminates() {
     cloud.xyz[7] = [f64::NAN, 0.0, 0.0];
     cloud.xyz[900] = [1.0, f64::INFINITY, 0.0];
     let p = Prepared::new(&cloud, cfg.num_classes);
-    let pred = infer(&model, &cfg, &p, &InferOptions { points: 512, batch: 2, min_votes: 1, seed: 0 }, &device);
+    let pred = infer(
+        &model,
+        &cfg,
+        &p,
+        &InferOptions { points: 512, batch: 2, min_votes: 1, seed: 0, ..Default::default() },
+        &device,
+    );
     assert_eq!(pred.labels.len(), 2000);
     assert_eq!((pred.labels[7], pred.labels[900]), (255, 255));
     assert!(pred.labels.iter().enumerate().all(|(i, &l)| i == 7 || i == 900 || l < 7));

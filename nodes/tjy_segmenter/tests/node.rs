@@ -85,7 +85,7 @@ fn labels_tiles_like_offline_inference_and_survives_bad_input() {
         &model,
         &cfg,
         &Prepared::new(&sent, 7),
-        &InferOptions { points: 512, batch: 2, min_votes: 1, seed: 0 },
+        &InferOptions { points: 512, batch: 2, min_votes: 1, seed: 0, ..Default::default() },
         &device,
     );
     assert_eq!(out.label.as_ref().unwrap(), &offline.labels);
