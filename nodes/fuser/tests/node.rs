@@ -41,28 +41,42 @@ fn wait_for<T>(what: &str, secs: u64, mut f: impl FnMut() -> Option<T>) -> T {
     }
 }
 
+/// The fuser node (`params`: YAML lines under `params:`) on its own thread, and a tester
+/// node with publishers of its inputs and a subscriber of its report, matched.
+struct Rig {
+    stop: Stop,
+    node: std::thread::JoinHandle<launch::NodeReport>,
+    me: tjy_graph::Node,
+    laser: tjy_graph::Publisher<PointCloud2>,
+    uav: tjy_graph::Publisher<PointCloud2>,
+    report_sub: tjy_graph::Subscriber<RegistrationReport>,
+}
+
+fn rig(tag: &str, params: &str) -> Rig {
+    let text = format!(
+        "transport: inproc\ncomposition: single_process\nnodes:\n  - node: fuser\n    name: fuser\n    params:\n{params}"
+    );
+    let kinds = [tjy_fuser::node::kind()];
+    let l = launch::parse(&std::env::temp_dir().join(format!("{tag}.launch.yaml")), &text, &kinds).unwrap();
+    let ctx = l.context();
+    let stop = Stop::new();
+    let (node_ctx, node_stop, resolved, kind) = (ctx.clone(), stop.clone(), l.nodes[0].clone(), kinds[0]);
+    let node = std::thread::spawn(move || launch::run_single_node(&kind, &resolved, &node_ctx, &node_stop));
+    let me = ctx.node("tester").build().unwrap();
+    let laser = me.publisher::<PointCloud2>("/lidar/cloud_labeled", Qos::reliable(16)).unwrap();
+    let uav = me.publisher::<PointCloud2>("/uav/cloud_labeled", Qos::reliable(16)).unwrap();
+    let report_sub = me.subscriber::<RegistrationReport>("/fuser/report", Qos::transient_local(1)).unwrap();
+    wait_for("the node's subscriptions", 30, || {
+        (laser.subscriber_count() >= 1 && uav.subscriber_count() >= 1).then_some(())
+    });
+    Rig { stop, node, me, laser, uav, report_sub }
+}
+
 #[test]
 fn fuses_tiles_once_idle_publishes_latched_outputs_and_skips_bad_input() {
     let target = common::corner_scene(1);
     let source = common::source_of(&target, &common::truth(), 0.01, 2);
-    let text =
-        "transport: inproc\ncomposition: single_process\nnodes:\n  - node: fuser\n    name: fuser\n    params:\n      \
-                idle_flush_s: 1.0\n";
-    let kinds = [tjy_fuser::node::kind()];
-    let dir = std::env::temp_dir();
-    let l = launch::parse(&dir.join("fuser.launch.yaml"), text, &kinds).unwrap();
-    let ctx = l.context();
-    let stop = Stop::new();
-    let (node_ctx, node_stop, resolved, kind) = (ctx.clone(), stop.clone(), l.nodes[0].clone(), kinds[0]);
-    let h = std::thread::spawn(move || launch::run_single_node(&kind, &resolved, &node_ctx, &node_stop));
-
-    let me = ctx.node("tester").build().unwrap();
-    let laser = me.publisher::<PointCloud2>("/lidar/cloud_labeled", Qos::reliable(16)).unwrap();
-    let uav = me.publisher::<PointCloud2>("/uav/cloud_labeled", Qos::reliable(16)).unwrap();
-    let mut report_sub = me.subscriber::<RegistrationReport>("/fuser/report", Qos::transient_local(1)).unwrap();
-    wait_for("the node's subscriptions", 30, || {
-        (laser.subscriber_count() >= 1 && uav.subscriber_count() >= 1).then_some(())
-    });
+    let Rig { stop, node: h, me, laser, uav, mut report_sub } = rig("fuser", "      idle_flush_s: 1.0\n");
 
     let stamp = |s: i32| Header { stamp: Time { sec: s, nanosec: 0 }, frame_id: "map".into() };
     // Unusable: no x/y/z; data shorter than its points; a tile in another frame.
@@ -147,22 +161,8 @@ fn fuses_tiles_once_idle_publishes_latched_outputs_and_skips_bad_input() {
 fn a_voxel_map_keeps_one_point_per_voxel_across_tiles_and_repeats() {
     let target = common::corner_scene(1);
     let source = common::source_of(&target, &common::truth(), 0.01, 2);
-    let text =
-        "transport: inproc\ncomposition: single_process\nnodes:\n  - node: fuser\n    name: fuser\n    params:\n      \
-                idle_flush_s: 1.0\n      map_voxel_m: 0.05\n";
-    let kinds = [tjy_fuser::node::kind()];
-    let l = launch::parse(&std::env::temp_dir().join("fuser_voxel.launch.yaml"), text, &kinds).unwrap();
-    let ctx = l.context();
-    let stop = Stop::new();
-    let (node_ctx, node_stop, resolved, kind) = (ctx.clone(), stop.clone(), l.nodes[0].clone(), kinds[0]);
-    let h = std::thread::spawn(move || launch::run_single_node(&kind, &resolved, &node_ctx, &node_stop));
-    let me = ctx.node("tester").build().unwrap();
-    let laser = me.publisher::<PointCloud2>("/lidar/cloud_labeled", Qos::reliable(16)).unwrap();
-    let uav = me.publisher::<PointCloud2>("/uav/cloud_labeled", Qos::reliable(16)).unwrap();
-    let mut report_sub = me.subscriber::<RegistrationReport>("/fuser/report", Qos::transient_local(1)).unwrap();
-    wait_for("the node's subscriptions", 30, || {
-        (laser.subscriber_count() >= 1 && uav.subscriber_count() >= 1).then_some(())
-    });
+    let Rig { stop, node: h, me: _me, laser, uav, mut report_sub } =
+        rig("fuser_voxel", "      idle_flush_s: 1.0\n      map_voxel_m: 0.05\n");
     let header = |frame: &str| Header { stamp: Time { sec: 1, nanosec: 0 }, frame_id: frame.into() };
     // Two passes over the same ground.
     for _ in 0..2 {
