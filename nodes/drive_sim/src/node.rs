@@ -63,6 +63,9 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
     if !(p.rate > 0.0 && p.rate <= 100.0) {
         return Err(format!("{}: rate {} is out of range (0, 100]", node.fully_qualified_name(), p.rate).into());
     }
+    if !(p.wait_s.is_finite() && (0.0..=600.0).contains(&p.wait_s)) {
+        return Err(format!("{}: wait_s {} is out of range [0, 600]", node.fully_qualified_name(), p.wait_s).into());
+    }
     let mut cfg = WorldConfig::preset(&p.preset, p.seed)?;
     if p.laps > 0 {
         cfg.drive.laps = p.laps;
@@ -86,9 +89,6 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
     let odom = node.publisher::<Odometry>("/ips2/odom", sensor)?;
     let truth = node.publisher::<Odometry>("/ips2/truth/odom", sensor)?;
     let tf = node.publisher::<TFMessage>("/tf_static", Qos::transient_local(1))?;
-    if !(p.wait_s.is_finite() && (0.0..=600.0).contains(&p.wait_s)) {
-        return Err(format!("{}: wait_s {} is out of range [0, 600]", node.fully_qualified_name(), p.wait_s).into());
-    }
     let mut readers: Vec<(&str, Box<dyn Fn() -> usize + '_>)> = Vec::new();
     for s in &scans {
         readers.push((s.topic(), Box::new(|| s.full_subscriber_count())));
