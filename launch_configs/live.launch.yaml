@@ -49,6 +49,16 @@ nodes:
       ingest: { map_origin: { latitude_deg: 31.2865, longitude_deg: 121.215, altitude_m: 4.0 } }
   - node: tjy_segmenter
     name: tjy_segmenter
+    params:
+      # The drive makes ~25 k points/s; on 2 cores the default settings label ~14 k/s.
+      # The laser stream comes first and is served first; the UAV survey (flown before
+      # the drive) is labelled in the gaps between laser tiles. The laser model sees one
+      # point per 10 cm voxel in cells of 0.85 x 4,096 points: ~28 k points/s, OA 0.878
+      # instead of 0.894 on the held-out world (BENCHMARKS.md).
+      schedule: priority
+      streams:
+        - { input: /lidar/cloud, output: /lidar/cloud_labeled, model: laser, voxel: 0.1, leaf: 0.85 }
+        - { input: /uav/cloud, output: /uav/cloud_labeled, model: image }
   - node: fuser
     name: fuser
     params:

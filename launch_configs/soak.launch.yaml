@@ -1,8 +1,8 @@
 # yaml-language-server: $schema=schema/launch.schema.json
 # The soak: live mode (launch_configs/live.launch.yaml) for 30 minutes of wall time.
 # drive_sim drives the small test world's closed circuit lap after lap at a quarter of
-# real time; the fuser keeps a 5 cm voxel map per input, so laps add only voxels that no
-# earlier lap's scan lines hit (still some after 30 min: BENCHMARKS.md).
+# real time; the fuser keeps a 10 cm voxel map per input, so laps add only voxels that no
+# earlier lap's scan lines hit (a 5 cm map was still filling after 30 min: BENCHMARKS.md).
 # Run by scripts/soak.sh, which samples every node's RSS and checks that no message on a
 # reliable topic was lost; not part of CI. Writes out/soak/.
 #   scripts/soak.sh
@@ -60,8 +60,10 @@ nodes:
       # has had a tile for this long. The segmenter takes 5-20 s a tile on 2 cores,
       # so shorter would fuse before the last labelled tiles are in.
       idle_flush_s: 30.0
-      # A voxel map: a point adds nothing where an earlier one took its voxel.
-      map_voxel_m: 0.05
+      # A voxel map: a point adds nothing where an earlier one took its voxel. At 10 cm
+      # the circuit's surfaces are mapped within ~2 laps (5 cm: 3.3 M points still
+      # growing ~9 k a tile after 7 laps; 10 cm: 1.17 M, ~2 k a tile).
+      map_voxel_m: 0.1
       out_files: [out/soak/fused.ply, out/soak/fused.las]
       report_file: out/soak/fuser_report.json
   - node: reconstructor

@@ -353,6 +353,27 @@ impl Cloud {
         Some((lo, hi))
     }
 
+    /// Gives back the spare capacity of every column (after [`Self::retain_indices`],
+    /// which keeps it): for clouds held long, such as a map's tiles.
+    pub fn shrink_to_fit(&mut self) {
+        self.xyz.shrink_to_fit();
+        if let Some(c) = &mut self.intensity {
+            c.shrink_to_fit();
+        }
+        if let Some(c) = &mut self.rgb {
+            c.shrink_to_fit();
+        }
+        if let Some(c) = &mut self.label {
+            c.shrink_to_fit();
+        }
+        if let Some(c) = &mut self.normals {
+            c.shrink_to_fit();
+        }
+        for e in &mut self.extra {
+            e.values.shrink_to_fit();
+        }
+    }
+
     /// Keep the points where `keep(i)` is true, in order, in every column. The cloud
     /// stops being organised unless every point is kept.
     pub fn retain_indices(&mut self, keep: impl Fn(usize) -> bool) {

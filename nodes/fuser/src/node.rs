@@ -149,8 +149,9 @@ struct Input {
     frame: Option<String>,
     float64: bool,
     skipped: u64,
-    /// The voxels taken (`map_voxel_m` > 0).
-    voxels: std::collections::HashSet<[i64; 3]>,
+    /// The voxels taken (`map_voxel_m` > 0), as i32 indices (12 bytes a voxel: ±2^31
+    /// voxels of 1 cm reach ±21,000 km from the map origin).
+    voxels: std::collections::HashSet<[i32; 3]>,
     /// Points dropped as already mapped.
     merged: u64,
 }
@@ -187,11 +188,20 @@ impl Input {
         if voxel > 0.0 {
             let before = cloud.len();
             let mut keep = Vec::with_capacity(before);
-            for p in &cloud.xyz {
+            for (i, p) in cloud.xyz.iter().enumerate() {
                 let key = tjy_cloud::voxel::voxel_key(*p, voxel).map_err(|e| e.to_string())?;
+                let key = match key {
+                    Some([x, y, z]) => match (i32::try_from(x), i32::try_from(y), i32::try_from(z)) {
+                        (Ok(x), Ok(y), Ok(z)) => Some([x, y, z]),
+                        _ => return Err(format!("point {i} at {p:?} is out of the voxel map's reach")),
+                    },
+                    None => None,
+                };
                 keep.push(key.is_some_and(|k| !self.voxels.contains(&k) && fresh.insert(k)));
             }
             cloud.retain_indices(|i| keep[i]);
+            // Held to the end of the run: only what was kept (a late lap keeps a few %).
+            cloud.shrink_to_fit();
         }
         if self.points + cloud.len() > max_points {
             return Err(format!("{} more points would pass max_points = {max_points}", cloud.len()));

@@ -46,11 +46,25 @@ fn receive(
     count: usize,
     ready: std::sync::mpsc::Sender<()>,
 ) -> thread::JoinHandle<Vec<(i32, bool)>> {
-    receive_stalling(ctx, name, topic, qos, count, ready, Duration::ZERO)
+    receive_stalling(ctx, name, topic, qos, count, ready, Duration::ZERO, None)
+}
+
+/// Receive until the cloud stamped `last` (seconds) arrives, however many come before it.
+fn receive_until(
+    ctx: &GraphContext,
+    name: &str,
+    topic: &str,
+    qos: Qos,
+    last: i32,
+    ready: std::sync::mpsc::Sender<()>,
+) -> thread::JoinHandle<Vec<(i32, bool)>> {
+    receive_stalling(ctx, name, topic, qos, usize::MAX, ready, Duration::ZERO, Some(last))
 }
 
 /// As `receive`, but the subscriber stops taking messages for `stall` after the first
-/// one, as a node busy with a heavy callback (or descheduled on a loaded host) would.
+/// one, as a node busy with a heavy callback (or descheduled on a loaded host) would;
+/// it stops early once the cloud stamped `last` arrives.
+#[allow(clippy::too_many_arguments)]
 fn receive_stalling(
     ctx: &GraphContext,
     name: &str,
@@ -59,6 +73,7 @@ fn receive_stalling(
     count: usize,
     ready: std::sync::mpsc::Sender<()>,
     stall: Duration,
+    last: Option<i32>,
 ) -> thread::JoinHandle<Vec<(i32, bool)>> {
     let (ctx, name, topic) = (ctx.clone(), name.to_string(), topic.to_string());
     thread::spawn(move || {
@@ -77,6 +92,9 @@ fn receive_stalling(
             if got.len() == 1 && !stall.is_zero() {
                 thread::sleep(stall);
             }
+            if last == Some(i) {
+                break;
+            }
         }
         got
     })
@@ -94,7 +112,7 @@ fn expect_in_order(got: &[(i32, bool)], want: impl IntoIterator<Item = i32>) {
 fn burst(backend: Backend, tag: &str, n: u32, stall: Duration) {
     let (ctx, topic) = context(backend, tag);
     let (tx, rx) = std::sync::mpsc::channel();
-    let h = receive_stalling(&ctx, "sub", &topic, Qos::reliable(10), n as usize, tx, stall);
+    let h = receive_stalling(&ctx, "sub", &topic, Qos::reliable(10), n as usize, tx, stall, None);
     rx.recv().ok();
     let node = ctx.node("pub").build().expect("node");
     let p = node.publisher::<PointCloud2>(&topic, Qos::reliable(10)).expect("publisher");
@@ -154,6 +172,10 @@ fn several_subscribers(backend: Backend) {
     cleanup(&ctx);
 }
 
+/// A late joiner on a latched topic (depth 3) gets the last 3 messages, then the live
+/// one. Over DDS it may get a few older ones before them, in order: RustDDS trims a
+/// durable writer's history only in its cache cleaning every 6 s (see
+/// `transport::dds::writer_qos`; `dds_latched_history_is_bounded` checks the bound).
 fn late_joiner_transient_local(backend: Backend) {
     let (ctx, topic) = context(backend, "latched");
     let node = ctx.node("pub").build().expect("node");
@@ -162,13 +184,49 @@ fn late_joiner_transient_local(backend: Backend) {
         p.publish(cloud(i, 100)).expect("publish");
     }
     let (tx, rx) = std::sync::mpsc::channel();
-    let h = receive(&ctx, "late", &topic, Qos::transient_local(3), 4, tx);
+    // Until the live message: a joiner that got all of the history and left at once would
+    // be gone before the publisher saw it matched.
+    let h = receive_until(&ctx, "late", &topic, Qos::transient_local(3), 5, tx);
     rx.recv().ok();
     assert!(p.wait_for_subscribers(1, WAIT));
     // Let the history arrive before the live message, so the order is defined.
     thread::sleep(Duration::from_millis(500));
     p.publish(cloud(5, 100)).expect("publish");
-    expect_in_order(&h.join().expect("subscriber thread"), [2, 3, 4, 5]);
+    let got = h.join().expect("subscriber thread");
+    if backend == Backend::Dds {
+        let ids: Vec<i32> = got.iter().map(|g| g.0).collect();
+        let first = ids.first().copied().unwrap_or(-1);
+        assert!((0..=2).contains(&first), "history starts at {first}: {ids:?}");
+        expect_in_order(&got, first..=5);
+    } else {
+        expect_in_order(&got, [2, 3, 4, 5]);
+    }
+    cleanup(&ctx);
+}
+
+/// DDS: a latched writer that never had a reader keeps only its depth (and, RustDDS's
+/// cleaning keeping `max_samples + 1`, one more) once its cache cleaning (every 6 s) has
+/// run; before `writer_qos` it handed a late joiner every sample (up to 8,192).
+#[test]
+fn dds_latched_history_is_bounded() {
+    let (ctx, topic) = context(Backend::Dds, "latched_bounded");
+    let node = ctx.node("pub").build().expect("node");
+    let p = node.publisher::<PointCloud2>(&topic, Qos::transient_local(3)).expect("publisher");
+    for i in 0..20 {
+        p.publish(cloud(i, 100)).expect("publish");
+    }
+    // The writer's first cleaning is 6 s after it was created.
+    thread::sleep(Duration::from_secs(8));
+    let (tx, rx) = std::sync::mpsc::channel();
+    let h = receive_until(&ctx, "late", &topic, Qos::transient_local(3), 20, tx);
+    rx.recv().ok();
+    assert!(p.wait_for_subscribers(1, WAIT));
+    thread::sleep(Duration::from_millis(500));
+    p.publish(cloud(20, 100)).expect("publish");
+    let got = h.join().expect("subscriber thread");
+    let first = got.first().map_or(-1, |g| g.0);
+    assert!((16..=17).contains(&first), "history starts at {first} (17 or one older expected): {got:?}");
+    expect_in_order(&got, first..=20);
     cleanup(&ctx);
 }
 

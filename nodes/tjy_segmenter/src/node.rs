@@ -28,12 +28,43 @@ pub struct Stream {
     pub output: String,
     /// `laser`, `image`, `kitti` (shipped models) or a model path.
     pub model: String,
+    /// This stream's `voxel`, instead of the node's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub voxel: Option<f64>,
+    /// This stream's `leaf`, instead of the node's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub leaf: Option<f64>,
+}
+
+/// Which waiting tile the node labels next.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Schedule {
+    /// One tile of each stream in turn.
+    #[default]
+    RoundRobin,
+    /// Always the first stream (in `streams` order) with a tile waiting: a live stream
+    /// listed first waits at most for one tile of the others (a UAV survey labelled in the
+    /// gaps of a drive).
+    Priority,
 }
 
 fn streams() -> Vec<Stream> {
     vec![
-        Stream { input: "/lidar/cloud".into(), output: "/lidar/cloud_labeled".into(), model: "laser".into() },
-        Stream { input: "/uav/cloud".into(), output: "/uav/cloud_labeled".into(), model: "image".into() },
+        Stream {
+            input: "/lidar/cloud".into(),
+            output: "/lidar/cloud_labeled".into(),
+            model: "laser".into(),
+            voxel: None,
+            leaf: None,
+        },
+        Stream {
+            input: "/uav/cloud".into(),
+            output: "/uav/cloud_labeled".into(),
+            model: "image".into(),
+            voxel: None,
+            leaf: None,
+        },
     ]
 }
 fn points() -> usize {
@@ -78,6 +109,8 @@ pub struct SegmenterParams {
     /// Forward passes at once, each on a share of the batch (≥ 1).
     #[serde(default = "forwards")]
     pub forwards: usize,
+    #[serde(default)]
+    pub schedule: Schedule,
 }
 
 fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
@@ -89,7 +122,7 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
     if p.points < 256 || p.batch == 0 || p.votes == 0 {
         return Err(format!("{name}: points ≥ 256, batch ≥ 1 and votes ≥ 1 expected").into());
     }
-    let opts = InferOptions {
+    let base = InferOptions {
         points: p.points,
         batch: p.batch,
         min_votes: p.votes,
@@ -98,20 +131,26 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
         voxel: p.voxel,
         forwards: p.forwards,
     };
-    opts.validate().map_err(|e| format!("{name}: {e}"))?;
+    base.validate().map_err(|e| format!("{name}: {e}"))?;
     let device = Device::flex();
     let mut pipes = Vec::new();
     for s in &p.streams {
+        let opts = InferOptions { voxel: s.voxel.unwrap_or(base.voxel), leaf: s.leaf.unwrap_or(base.leaf), ..base };
+        opts.validate().map_err(|e| format!("{name}: stream {}: {e}", s.input))?;
         let path = resolve_model(&s.model);
         let (model, cfg) = load_model(&path, &device).map_err(|e| format!("{name}: stream {}: {e}", s.input))?;
         let sub = node.subscriber::<PointCloud2>(&s.input, Qos::reliable(16))?;
         let publ = node.publisher::<PointCloud2>(&s.output, Qos::reliable(16))?;
-        pipes.push((s.clone(), model, cfg, sub, publ, 0u64, 0u64));
+        pipes.push((s.clone(), opts, model, cfg, sub, publ, 0u64, 0u64));
     }
-    tracing::info!(parent: node.span(), streams = pipes.len(), "segmenting");
+    tracing::info!(parent: node.span(), streams = pipes.len(), schedule = ?p.schedule, "segmenting");
     while !stop.is_stopped() {
         let mut busy = false;
-        for (s, model, cfg, sub, publ, done, bad) in &mut pipes {
+        for (s, opts, model, cfg, sub, publ, done, bad) in &mut pipes {
+            if busy && p.schedule == Schedule::Priority {
+                // A stream before this one had a tile: look at the first again.
+                break;
+            }
             let Some(msg) = sub.recv_timeout(Duration::from_millis(if busy { 0 } else { 20 }))? else { continue };
             busy = true;
             let msg = msg.into_owned();
@@ -130,7 +169,7 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
                 Some(tjy_msgs::PointField::FLOAT32) => XyzType::F32,
                 _ => XyzType::F64,
             };
-            let pred = infer(model, cfg, &Prepared::new(&cloud, cfg.num_classes), &opts, &device);
+            let pred = infer(model, cfg, &Prepared::new(&cloud, cfg.num_classes), opts, &device);
             if let Some(old) = cloud.label.take() {
                 cloud.set_extra("label_in", Scalar::U8, old.into_iter().map(f64::from).collect());
             }
@@ -141,7 +180,7 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
             tracing::debug!(parent: node.span(), topic = %s.output, points = cloud.len(), ms = t0.elapsed().as_millis() as u64, "tile labelled");
         }
     }
-    for (s, _, _, sub, _, done, bad) in &pipes {
+    for (s, _, _, _, sub, _, done, bad) in &pipes {
         tracing::info!(parent: node.span(), topic = %s.input, labelled = done, skipped = bad, malformed = sub.stats().malformed, "stopped");
     }
     Ok(())

@@ -152,6 +152,34 @@ fn reader_qos(q: &Qos, base: QosPolicies, depth: usize) -> QosPolicies {
     }
 }
 
+/// A transient-local writer keeps at most `depth` samples for late joiners.
+///
+/// RustDDS trims a durable writer's history only in its cache cleaning (every 6 s), and
+/// only below what every matched reader acknowledged: with no reader yet it kept every
+/// sample up to 8,192 (a latched 16 MB map's chunk topic: ~0.5 GB) and handed them all to
+/// the first late joiner. With `max_samples = depth` the cleaning keeps the last `depth`,
+/// so a late joiner gets the last `depth` samples once the writer has been quiet for one
+/// cleaning period (before it, possibly a few older ones too, still in order). The same
+/// limit is RustDDS's reliable send window, so at most `depth` samples are unacknowledged
+/// (what a late joiner must be able to repair anyway). Volatile writers are unchanged: they
+/// trim to `depth` on every write while no reader is matched.
+fn writer_qos(q: &Qos, base: QosPolicies, depth: usize) -> QosPolicies {
+    if q.durability == QDurability::TransientLocal {
+        let samples = depth.clamp(1, i32::MAX as usize) as i32;
+        base.modify_by(
+            &QosPolicies::builder()
+                .resource_limits(ResourceLimits {
+                    max_samples: samples,
+                    max_instances: 1,
+                    max_samples_per_instance: samples,
+                })
+                .build(),
+        )
+    } else {
+        base
+    }
+}
+
 /// Samples a reliable subscriber holds before the oldest untaken one is evicted.
 const READER_BACKLOG: usize = 1024;
 
@@ -240,10 +268,13 @@ impl DdsContext {
         let d = T::DESCRIPTOR;
         let dq = to_dds_qos(qos, qos.depth);
         let t = self.topic(node, topic, d.package, d.name, &dq)?;
-        let writer = self.publisher.create_datawriter_no_key::<Encoded, PassThrough>(&t, Some(dq)).map_err(dds_err)?;
+        let wq = writer_qos(qos, dq, qos.depth);
+        let writer = self.publisher.create_datawriter_no_key::<Encoded, PassThrough>(&t, Some(wq)).map_err(dds_err)?;
         let chunk_writer = if self.config.chunk_bytes > 0 {
-            let cq = to_dds_qos(qos, chunk_depth(qos, self.config.chunk_bytes));
+            let depth = chunk_depth(qos, self.config.chunk_bytes);
+            let cq = to_dds_qos(qos, depth);
             let ct = self.topic(node, &format!("{topic}/_chunks"), "tjy_msgs", "MessageChunk", &cq)?;
+            let cq = writer_qos(qos, cq, depth);
             Some(self.publisher.create_datawriter_no_key::<Encoded, PassThrough>(&ct, Some(cq)).map_err(dds_err)?)
         } else {
             None
