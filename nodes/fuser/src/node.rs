@@ -32,8 +32,9 @@
 //! **Long runs.** With `map_voxel_m` > 0 each input is a voxel map: a tile adds only its
 //! points in voxels no earlier point took, so a vehicle that drives the same streets again
 //! adds only what earlier passes missed, and the node's memory is bounded by the mapped
-//! surface at that resolution, not by the drive's length (at 5 cm a 30-minute soak had
-//! not yet saturated it: `BENCHMARKS.md`). A fusion that
+//! surface at that resolution, not by the drive's length (a 30-minute soak of the test
+//! world's circuit: 10 cm saturates within ~2 laps, 5 cm was still filling after 7;
+//! `BENCHMARKS.md`). A tile keeps only the capacity its kept points need. A fusion that
 //! fails (too few points, a bad config) is logged and counted; the node keeps running.
 //! A degenerate registration is published (flagged in the report) with a warning.
 
