@@ -140,14 +140,17 @@ pub struct Markings {
 /// [`ReconError::Param`] for a cell that is not positive and finite.
 pub fn markings(points: &[[f64; 3]], surface: Option<&HeightGrid>, cfg: &MarkingConfig) -> Result<Markings> {
     cfg.check()?;
+    let finite: Vec<[f64; 3]> = points.iter().filter(|p| p.iter().all(|v| v.is_finite())).copied().collect();
+    let heights = Heights::new(&finite, surface, cfg.cell_m, cfg.lift_m);
     match cfg.method {
-        MarkingMethod::Template => Ok(template(points, surface, cfg)),
-        MarkingMethod::Raster => raster(points, surface, cfg),
+        MarkingMethod::Template => Ok(template(&finite, &heights, cfg)),
+        MarkingMethod::Raster => raster(&finite, &heights, cfg),
     }
 }
 
 /// The paint's height at `(x, y)`: the road surface when it covers it, else the mean
-/// height of the marking points within `reach` (fallback: all of them), lifted.
+/// height of the marking points in its `cell_m` cell (fallback: all of them), lifted.
+/// Its cells are also the raster path's occupied cells.
 struct Heights<'a> {
     surface: Option<&'a HeightGrid>,
     cell: f64,
@@ -309,27 +312,27 @@ fn split_piece(pts: Vec<[f64; 2]>, hint: [f64; 2], depth: u32, cfg: &MarkingConf
     let pv = project(&pts, c, v);
     let spv = sorted(pv.clone());
     let (lo, hi) = across_bounds(&spv);
-    if pts.len() >= 5 && hi - lo > cfg.max_width_m && pts.len() <= BAND_MAX_POINTS {
-        // Several markings (a line and a stop line across it, two lines joined by a
-        // zebra): take out the straight band with the most points, as strips along it,
-        // then link what is left into pieces again.
-        let (bu, idx) = densest_band(&pts, 2.0 * cfg.min_width_m);
-        let mut taken = vec![false; pts.len()];
-        let band: Vec<[f64; 2]> = idx
-            .iter()
-            .map(|&i| {
-                taken[i] = true;
-                pts[i]
-            })
-            .collect();
-        along_axis(&band, principal(&band, bu).0, bu, cfg, out);
-        let rest: Vec<[f64; 2]> = (0..pts.len()).filter(|&i| !taken[i]).map(|i| pts[i]).collect();
-        for piece in link_pieces(&rest, cfg.link_m) {
-            split_piece(piece.iter().map(|&i| rest[i]).collect(), u, depth + 1, cfg, out);
-        }
-        return;
-    }
     if pts.len() >= 5 && hi - lo > cfg.max_width_m {
+        if pts.len() <= BAND_MAX_POINTS {
+            // Several markings (a line and a stop line across it, two lines joined by a
+            // zebra): take out the straight band with the most points, as strips along it,
+            // then link what is left into pieces again.
+            let (bu, idx) = densest_band(&pts, 2.0 * cfg.min_width_m);
+            let mut taken = vec![false; pts.len()];
+            let band: Vec<[f64; 2]> = idx
+                .iter()
+                .map(|&i| {
+                    taken[i] = true;
+                    pts[i]
+                })
+                .collect();
+            along_axis(&band, principal(&band, bu).0, bu, cfg, out);
+            let rest: Vec<[f64; 2]> = (0..pts.len()).filter(|&i| !taken[i]).map(|i| pts[i]).collect();
+            for piece in link_pieces(&rest, cfg.link_m) {
+                split_piece(piece.iter().map(|&i| rest[i]).collect(), u, depth + 1, cfg, out);
+            }
+            return;
+        }
         // Too large to search: part it at the widest gap across (or the median).
         let (gap, at) = spv
             .windows(2)
@@ -442,9 +445,8 @@ fn link_pieces(pts: &[[f64; 2]], link: f64) -> Vec<Vec<usize>> {
     pieces
 }
 
-/// The template path.
-fn template(points: &[[f64; 3]], surface: Option<&HeightGrid>, cfg: &MarkingConfig) -> Markings {
-    let finite: Vec<[f64; 3]> = points.iter().filter(|p| p.iter().all(|v| v.is_finite())).copied().collect();
+/// The template path, on finite points.
+fn template(finite: &[[f64; 3]], heights: &Heights, cfg: &MarkingConfig) -> Markings {
     let mut stats = MarkingStats { points: finite.len(), ..MarkingStats::default() };
     let xy: Vec<[f64; 2]> = finite.iter().map(|p| [p[0], p[1]]).collect();
     let mut strips = Vec::new();
@@ -457,7 +459,6 @@ fn template(points: &[[f64; 3]], surface: Option<&HeightGrid>, cfg: &MarkingConf
         split_piece(piece.iter().map(|&i| xy[i]).collect(), [1.0, 0.0], 0, cfg, &mut strips);
     }
     stats.strips = strips.len();
-    let heights = Heights::new(&finite, surface, cfg.cell_m, cfg.lift_m);
     let mut mesh = Mesh::default();
     let mut cells = Vec::new();
     let c = cfg.cell_m;
@@ -496,18 +497,11 @@ fn template(points: &[[f64; 3]], surface: Option<&HeightGrid>, cfg: &MarkingConf
     Markings { mesh, cells, stats }
 }
 
-/// The raster path.
-fn raster(points: &[[f64; 3]], surface: Option<&HeightGrid>, cfg: &MarkingConfig) -> Result<Markings> {
+/// The raster path, on finite points.
+fn raster(finite: &[[f64; 3]], heights: &Heights, cfg: &MarkingConfig) -> Result<Markings> {
     let c = cfg.cell_m;
-    let mut occ: HashMap<(i64, i64), (f64, u32)> = HashMap::new();
-    let mut n = 0;
-    for p in points.iter().filter(|p| p.iter().all(|v| v.is_finite())) {
-        n += 1;
-        let e = occ.entry(((p[0] / c).floor() as i64, (p[1] / c).floor() as i64)).or_insert((0.0, 0));
-        e.0 += p[2];
-        e.1 += 1;
-    }
-    let mut stats = MarkingStats { points: n, ..MarkingStats::default() };
+    let occ = &heights.mean;
+    let mut stats = MarkingStats { points: finite.len(), ..MarkingStats::default() };
     if occ.is_empty() {
         return Ok(Markings { mesh: Mesh::default(), cells: Vec::new(), stats });
     }
@@ -580,8 +574,6 @@ fn raster(points: &[[f64; 3]], surface: Option<&HeightGrid>, cfg: &MarkingConfig
         (0..w * h).filter(|&k| keep[k]).map(|k| ((k % w) as i64 + x0, (k / w) as i64 + y0)).collect();
     stats.cells = cells.len();
     stats.area_m2 = cells.len() as f64 * c * c;
-    let finite: Vec<[f64; 3]> = points.iter().filter(|p| p.iter().all(|v| v.is_finite())).copied().collect();
-    let heights = Heights::new(&finite, surface, c, cfg.lift_m);
     let z_at = |x: f64, y: f64| heights.at(x, y);
     // Maximal rectangles: runs per row, merged with identical runs in the next rows.
     let mut mesh = Mesh::default();
