@@ -56,7 +56,7 @@ use std::collections::{BTreeMap, VecDeque};
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
 use crate::error::{ReconError, Result};
-use crate::surface::{close_mask, HeightGrid};
+use crate::surface::{close_mask, open_mask, HeightGrid};
 
 /// Parameters of [`lanes`].
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
@@ -64,6 +64,12 @@ use crate::surface::{close_mask, HeightGrid};
 pub struct LaneConfig {
     /// Footprint raster cell (m).
     pub footprint_cell_m: f64,
+    /// Opening radius of the footprint raster (cells; 0: none), after a one-cell closing
+    /// and before the closing below: strips thinner than `2·open_cells + 1` cells go. The
+    /// scan lines of far ground a segmentation took for road would otherwise close into
+    /// road-wide blobs and bend the skeleton away from the carriageways; the one-cell
+    /// closing first keeps sparsely scanned road, whose scan lines lie one cell apart.
+    pub open_cells: usize,
     /// Closing radius of the footprint raster (cells).
     pub close_cells: usize,
     /// Footprint pieces smaller than this (m²) are dropped.
@@ -101,6 +107,7 @@ impl Default for LaneConfig {
     fn default() -> Self {
         Self {
             footprint_cell_m: 0.5,
+            open_cells: 1,
             close_cells: 2,
             min_footprint_m2: 50.0,
             min_branch_m: 12.0,
@@ -984,6 +991,12 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
             mask[k] = true;
         }
     }
+    // One-cell gaps (between the scan lines of sparsely scanned road) closed first, so the
+    // opening keeps that road.
+    let mask = match cfg.open_cells {
+        0 => mask,
+        r => open_mask(&close_mask(&mask, w, h, 1), w, h, r),
+    };
     let mut mask = close_mask(&mask, w, h, cfg.close_cells);
     fill_holes(&g, &mut mask);
     drop_small(&g, &mut mask, (cfg.min_footprint_m2 / (c * c)).ceil() as usize);

@@ -126,6 +126,8 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
     // The road surface takes the laser's points (cm-accurate) wherever the laser saw the
     // road, and the image cloud's only where it did not (coverage beyond the drive).
     let image_ground_total = image_ground.len();
+    // The laser's own road points (the image ground is appended after them below).
+    let laser_road = by_class[label::ROAD_SURFACE as usize].len();
     let image_ground_kept = {
         let cell = cfg.image_ground_cell_m;
         let key = |p: &[f64; 3]| ((p[0] / cell).floor() as i64, (p[1] / cell).floor() as i64);
@@ -174,12 +176,17 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
     tick("markings_s", t);
 
     let t = Instant::now();
-    let lane_graph = lanes(
-        &by_class[label::ROAD_SURFACE as usize],
-        &by_class[label::ROAD_MARKING as usize],
-        road.as_ref().map(|s| &s.grid),
-        &cfg.lanes,
-    )?;
+    // The lanes' footprint: the laser's road where the laser saw any. Lane lines come from
+    // the laser's marking points only, and the image cloud's ground beyond the drive (its
+    // labels the weaker ones: a road-coloured yard or verge joins the road) turns the
+    // footprint's skeleton away from the carriageways the lines lie on. An image-only
+    // cloud keeps its own road.
+    let lane_road = match laser_road {
+        0 => &by_class[label::ROAD_SURFACE as usize][..],
+        n => &by_class[label::ROAD_SURFACE as usize][..n],
+    };
+    let lane_graph =
+        lanes(lane_road, &by_class[label::ROAD_MARKING as usize], road.as_ref().map(|s| &s.grid), &cfg.lanes)?;
     tick("lanes_s", t);
 
     let t = Instant::now();

@@ -490,6 +490,16 @@ pub(crate) fn close_mask(mask: &[bool], w: usize, h: usize, r: usize) -> Vec<boo
     morph(&dilated, w, h, r, false)
 }
 
+/// Morphological opening (erode then dilate by a square of radius `r` cells): removes
+/// everything thinner than `2r + 1` cells.
+pub(crate) fn open_mask(mask: &[bool], w: usize, h: usize, r: usize) -> Vec<bool> {
+    if r == 0 {
+        return mask.to_vec();
+    }
+    let eroded = morph(mask, w, h, r, false);
+    morph(&eroded, w, h, r, true)
+}
+
 /// Separable square dilation (`grow`) or erosion; outside the grid counts as empty for
 /// dilation and as full for erosion (so closing never eats the border).
 fn morph(mask: &[bool], w: usize, h: usize, r: usize, grow: bool) -> Vec<bool> {

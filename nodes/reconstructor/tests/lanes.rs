@@ -134,12 +134,12 @@ fn score(rec: &Lanes, truth: &[Vec<P2>], inside: &dyn Fn(P2) -> bool) -> Score {
     }
 }
 
-#[test]
-fn demo_drive_centerlines_match_the_true_lanes() {
-    let d = common::demo_drive();
-    let road = common::of_class(&d.estimated, &[1]);
-    let marks = common::of_class(&d.estimated, &[0]);
-    let ground = common::of_class(&d.estimated, &[0, 1]);
+/// The demo drive's lanes from `pts` (georeferenced points with their true class),
+/// scored against the true lanes.
+fn drive_lanes(d: &common::DemoDrive, pts: &[(tjy_lidar_ingest::GeoPoint, u8)], name: &str) -> Score {
+    let road = common::of_class(pts, &[1]);
+    let marks = common::of_class(pts, &[0]);
+    let ground = common::of_class(pts, &[0, 1]);
     let surface = reconstruct_surface(&ground, &SurfaceConfig::default()).expect("surface");
     let rec = lanes(&road, &marks, Some(&surface.grid), &LaneConfig::default()).expect("lanes");
     let js: serde_json::Value =
@@ -165,6 +165,7 @@ fn demo_drive_centerlines_match_the_true_lanes() {
         (-1..=1).any(|a| (-1..=1).any(|b| scanned.contains(&(i + a, j + b))))
     };
     let s = score(&rec, &truth, &inside);
+    eprintln!("== {name}");
     for seg in &rec.segments {
         let a = seg.axis.first().copied().unwrap_or_default();
         let b = seg.axis.last().copied().unwrap_or_default();
@@ -202,11 +203,45 @@ fn demo_drive_centerlines_match_the_true_lanes() {
         s.true_lanes_hit,
         truth.len()
     );
-    // Issue 8 asks for 5 cm RMS; the centerlines are at 14 cm today (cause not found
-    // yet): this bound guards what is reached, the goal stays open.
-    assert!(s.rms <= 0.20, "RMS {:.4}", s.rms);
-    assert!(s.coverage >= 0.5, "coverage {:.3}", s.coverage);
+    s
+}
+
+#[test]
+fn demo_drive_centerlines_match_the_true_lanes() {
+    let d = common::demo_drive();
+    // The same rays georeferenced with the true trajectory: what the lane fit alone does,
+    // apart from the trajectory's error.
+    let t = drive_lanes(&d, &d.true_track, "true trajectory");
+    // The drive's own georeferencing error across the road, for scale: each ray's
+    // estimated minus its true position, horizontally.
+    let key = |p: &tjy_lidar_ingest::GeoPoint| (p.scanner, p.scan_ns, p.ray);
+    let truth_at: std::collections::HashMap<_, [f64; 3]> = d.true_track.iter().map(|(p, _)| (key(p), p.xyz)).collect();
+    let (mut h2, mut n) = (0.0, 0usize);
+    for (p, _) in &d.estimated {
+        if let Some(b) = truth_at.get(&key(p)) {
+            h2 += (p.xyz[0] - b[0]).powi(2) + (p.xyz[1] - b[1]).powi(2);
+            n += 1;
+        }
+    }
+    let h2 = h2 / n.max(1) as f64;
+    eprintln!("estimated vs true trajectory: horizontal point RMS {:.4} m over {n} rays", h2.sqrt());
+    let s = drive_lanes(&d, &d.estimated, "estimated trajectory");
+    // Issue 8 asks for 5 cm RMS; these bounds guard what is reached (11-12 cm on both
+    // trajectories), the goal stays open. The trajectory is not the limit (its error is
+    // millimetres); the scan pattern is: driving straight, each ray of a line scanner
+    // traces one line along the road, 10-15 cm from the next at the road's middle, so a
+    // 15 cm marking line is seen by one ray or none (one line of the centre's double line
+    // is missed where no ray crosses it), and its offset is the ray's.
+    assert!(s.rms <= 0.15, "RMS {:.4}", s.rms);
+    assert!(s.coverage >= 0.6, "coverage {:.3}", s.coverage);
     assert_eq!(s.unmatched, 0);
+    assert!(
+        t.rms <= 0.15 && t.coverage >= 0.6 && t.unmatched == 0,
+        "true trajectory: RMS {:.4}, coverage {:.3}, {} unmatched",
+        t.rms,
+        t.coverage,
+        t.unmatched
+    );
 }
 
 /// A 4-lane road: straight 40 m, then a left arc of radius 60 m through 60°. Road points
