@@ -196,6 +196,14 @@ struct Assets {
     centerlines: Option<String>,
 }
 
+/// `centerlines.json` against the truth's lanes ([`tjy_reconstructor::lane_score`]).
+#[derive(Debug, Serialize)]
+struct LaneAccuracy {
+    truth_file: String,
+    lanes: u64,
+    score: tjy_reconstructor::lane_score::LaneScore,
+}
+
 #[derive(Debug, Serialize)]
 struct TopicRow {
     topic: String,
@@ -270,6 +278,7 @@ struct Report {
     registration: Section<Registration>,
     reconstruction: Section<Reconstruction>,
     assets: Section<Assets>,
+    lanes: Section<LaneAccuracy>,
     bag: Section<BagSummary>,
     launch: Section<Value>,
 }
@@ -342,6 +351,11 @@ fn gather(a: &ReportArgs, html_path: &Path) -> Report {
     let registration = Section::from_result(registration(dir, bag_reports.get("/fuser/report")));
     let reconstruction = Section::from_result(reconstruction(dir, bag_reports.get("/recon/report")));
     let assets = Section::from_result(assets(dir));
+    let lanes = match (&a.truth, &fused) {
+        (None, _) => Section::Missing("no truth folder given (--truth DIR)".into()),
+        (Some(_), Err(e)) => Section::Missing(e.clone()),
+        (Some(t), Ok((_, c))) => Section::from_result(lane_accuracy(dir, c, t)),
+    };
     let launch = Section::from_result(read_json(&dir.join("launch.json")).map_err(|e| {
         if dir.join("launch.json").exists() {
             e
@@ -359,9 +373,54 @@ fn gather(a: &ReportArgs, html_path: &Path) -> Report {
         registration,
         reconstruction,
         assets,
+        lanes,
         bag,
         launch,
     }
+}
+
+/// The centre lines of `dir/centerlines.json` scored against `truth/roads.json` over the
+/// road the laser saw (the fused cloud's laser points labelled road surface or marking;
+/// every such point when the cloud does not say where its points came from).
+fn lane_accuracy(dir: &Path, c: &Cloud, truth: &Path) -> std::result::Result<LaneAccuracy, String> {
+    let roads = truth.join("roads.json");
+    if !roads.is_file() {
+        return Err(format!("no true lanes: {} not found", roads.display()));
+    }
+    let true_lanes = tjy_reconstructor::lane_score::true_lanes(&read_json(&roads)?)?;
+    let path = dir.join("centerlines.json");
+    let Value::Array(list) = read_json(&path)? else {
+        return Err(format!("{}: not a JSON array of lanes", path.display()));
+    };
+    let mut rec = Vec::with_capacity(list.len());
+    for (i, l) in list.iter().enumerate() {
+        let pts = l["points"].as_array().ok_or(format!("{}: lane {i} has no 'points'", path.display()))?;
+        let line = pts
+            .iter()
+            .map(|p| match (p[0].as_f64(), p[1].as_f64()) {
+                (Some(x), Some(y)) => Ok([x, y]),
+                _ => Err(format!("{}: lane {i} holds a point that is not [x, y, z]", path.display())),
+            })
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        rec.push(line);
+    }
+    let labels = c.label.as_ref().ok_or("the fused cloud has no 'label' column")?;
+    let from = column(c, "fused_from");
+    let ground: Vec<[f64; 3]> = c
+        .xyz
+        .iter()
+        .zip(labels)
+        .enumerate()
+        .filter(|(i, (_, &l))| {
+            (l == label::ROAD_SURFACE || l == label::ROAD_MARKING) && from.is_none_or(|f| f[*i] == 0.0)
+        })
+        .map(|(_, (p, _))| *p)
+        .collect();
+    Ok(LaneAccuracy {
+        truth_file: roads.display().to_string(),
+        lanes: rec.len() as u64,
+        score: tjy_reconstructor::lane_score::score(&rec, &true_lanes, &ground),
+    })
 }
 
 fn read_json(p: &Path) -> std::result::Result<Value, String> {
@@ -1278,6 +1337,35 @@ fn html(r: &Report) -> String {
                 }
                 None => missing(&mut h, "no centerlines.json found"),
             }
+        }
+    }
+    h.push_str("<h3>Lane centre lines against the truth</h3>");
+    match &r.lanes {
+        Section::Missing(why) => missing(&mut h, why),
+        Section::Ok(l) => {
+            let _ = write!(
+                h,
+                "<p class=\"note\">Each true lane of <code>{}</code> sampled every 0.5 m where the laser saw road; each \
+                 reconstructed lane matched to the nearest true lane of its direction (median distance ≤ 1 m); a sample \
+                 is covered when it projects inside a lane matched to it.</p>",
+                esc(&l.truth_file)
+            );
+            let s = &l.score;
+            let rows = vec![
+                ("reconstructed lanes".to_string(), int(l.lanes)),
+                ("matched / unmatched".to_string(), format!("{} / {}", int(s.matched as u64), int(s.unmatched as u64))),
+                (
+                    "true lanes found".to_string(),
+                    format!("{} of {}", int(s.true_lanes_found as u64), int(s.true_lanes as u64)),
+                ),
+                ("true-lane samples in the scanned road".to_string(), int(s.samples as u64)),
+                ("coverage".to_string(), pct(Some(s.coverage))),
+                (
+                    "centre-line RMS over covered samples (m)".to_string(),
+                    opt(s.rms_m.is_finite().then_some(s.rms_m), 3),
+                ),
+            ];
+            kv_table(&mut h, ("metric", "value"), &rows);
         }
     }
 

@@ -225,6 +225,11 @@ fn report_names_every_section_embeds_the_pictures_and_measures_the_bag() {
     let assets = &r["assets"]["ok"];
     assert!(assets["total"].as_u64().unwrap() > 0);
     assert!(assets["rows"].as_array().unwrap().iter().any(|a| a["class"] == "building"), "{assets}");
+    // The centre lines scored against the truth's lanes (this thinned cloud may give none).
+    let lanes = &r["lanes"]["ok"];
+    assert_eq!(lanes["score"]["true_lanes"], 6, "{lanes}");
+    assert!(lanes["score"]["samples"].as_u64().unwrap() > 0, "{lanes}");
+    assert!(html.contains("Lane centre lines against the truth"));
     // The bag: counts per topic and the lags written into it.
     let bag = &r["bag"]["ok"];
     let topic = |t: &str| bag["topics"].as_array().unwrap().iter().find(|x| x["topic"] == t).unwrap().clone();

@@ -19,6 +19,7 @@ pub mod assets;
 pub mod distance;
 pub mod error;
 pub mod gltf;
+pub mod lane_score;
 pub mod lanes;
 pub mod markings;
 pub mod mesh;

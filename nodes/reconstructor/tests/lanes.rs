@@ -1,142 +1,22 @@
 //! Lane centerlines: against the test world's true lanes (`roads.json`) on the demo drive's
-//! road and marking points, on a synthetic curved road, and on bad input.
-//!
-//! The demo-drive figure: every true lane is sampled every 0.5 m; a sample is in the
-//! scanned road when a road or marking point lies within 0.5 m (its 0.5 m cell or a
-//! neighbour holds one). Each reconstructed lane is matched to the true lane of the same
-//! driving direction nearest to it (median distance of its points, at most 1 m). A sample
-//! is covered when it projects inside one of the lanes matched to its true lane; the RMS is
-//! the distance to the nearest of them over the covered samples, the coverage the covered
-//! share of the samples in the scanned road.
+//! road and marking points, on a synthetic curved road, and on bad input. The figures are
+//! [`tjy_reconstructor::lane_score`]'s (the ones `tjy report` shows for the demo).
 
 mod common;
 
-use std::collections::HashSet;
-
+use tjy_reconstructor::lane_score::{self, LaneScore, Polyline};
 use tjy_reconstructor::lanes::{lanes, LaneConfig, Lanes};
 use tjy_reconstructor::surface::{reconstruct_surface, SurfaceConfig};
 
-type P2 = [f64; 2];
-
-/// Distance from `q` to the polyline, and whether the foot lies strictly inside it (not
-/// clamped to an end).
-fn to_polyline(line: &[P2], q: P2) -> (f64, bool) {
-    let mut best = (f64::INFINITY, false);
-    for (i, w) in line.windows(2).enumerate() {
-        let (a, b) = (w[0], w[1]);
-        let t = [b[0] - a[0], b[1] - a[1]];
-        let l2 = t[0] * t[0] + t[1] * t[1];
-        if l2 <= 0.0 {
-            continue;
-        }
-        let u = ((q[0] - a[0]) * t[0] + (q[1] - a[1]) * t[1]) / l2;
-        let inside = !(i == 0 && u < 0.0) && !(i + 2 == line.len() && u > 1.0);
-        let u = u.clamp(0.0, 1.0);
-        let d = ((q[0] - a[0] - u * t[0]).powi(2) + (q[1] - a[1] - u * t[1]).powi(2)).sqrt();
-        if d < best.0 {
-            best = (d, inside);
-        }
-    }
-    best
-}
-
-/// The tangent of the polyline nearest `q`.
-fn tangent_at(line: &[P2], q: P2) -> P2 {
-    let mut best = (f64::INFINITY, [1.0, 0.0]);
-    for w in line.windows(2) {
-        let m = [(w[0][0] + w[1][0]) * 0.5, (w[0][1] + w[1][1]) * 0.5];
-        let d = (m[0] - q[0]).powi(2) + (m[1] - q[1]).powi(2);
-        if d < best.0 {
-            best = (d, [w[1][0] - w[0][0], w[1][1] - w[0][1]]);
-        }
-    }
-    best.1
-}
-
-/// Samples every `step` metres along a polyline.
-fn sample(line: &[P2], step: f64) -> Vec<P2> {
-    let mut out = Vec::new();
-    let mut carry = 0.0;
-    for w in line.windows(2) {
-        let (a, b) = (w[0], w[1]);
-        let l = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt();
-        let mut s = carry;
-        while s < l {
-            out.push([a[0] + (b[0] - a[0]) * s / l, a[1] + (b[1] - a[1]) * s / l]);
-            s += step;
-        }
-        carry = s - l;
-    }
-    out
-}
-
-struct Score {
-    rms: f64,
-    coverage: f64,
-    matched: usize,
-    unmatched: usize,
-    true_lanes_hit: usize,
-    samples: usize,
-}
-
-/// Scores `rec` against the true lanes `truth` over the samples `inside` accepts.
-fn score(rec: &Lanes, truth: &[Vec<P2>], inside: &dyn Fn(P2) -> bool) -> Score {
-    let rec2: Vec<Vec<P2>> = rec.lanes.iter().map(|l| l.points.iter().map(|p| [p[0], p[1]]).collect()).collect();
-    // Match each reconstructed lane to the nearest true lane of its direction.
-    let mut matched_to: Vec<Option<usize>> = Vec::new();
-    for r in &rec2 {
-        let mut best: Option<(f64, usize)> = None;
-        for (ti, t) in truth.iter().enumerate() {
-            let mut ds: Vec<f64> = Vec::new();
-            let mut agree = 0.0;
-            for w in r.windows(2) {
-                ds.push(to_polyline(t, w[0]).0);
-                let tt = tangent_at(t, w[0]);
-                agree += (w[1][0] - w[0][0]) * tt[0] + (w[1][1] - w[0][1]) * tt[1];
-            }
-            if ds.is_empty() || agree <= 0.0 {
-                continue;
-            }
-            ds.sort_by(f64::total_cmp);
-            let med = ds[ds.len() / 2];
-            if med < 1.0 && best.is_none_or(|b| med < b.0) {
-                best = Some((med, ti));
-            }
-        }
-        matched_to.push(best.map(|b| b.1));
-    }
-    let (mut sum2, mut covered, mut total) = (0.0, 0usize, 0usize);
-    let mut hit = 0;
-    for (ti, t) in truth.iter().enumerate() {
-        let mine: Vec<&Vec<P2>> =
-            rec2.iter().zip(&matched_to).filter(|(_, m)| **m == Some(ti)).map(|(r, _)| r).collect();
-        hit += usize::from(!mine.is_empty());
-        for q in sample(t, 0.5) {
-            if !inside(q) {
-                continue;
-            }
-            total += 1;
-            let best =
-                mine.iter().map(|r| to_polyline(r, q)).filter(|d| d.1).map(|d| d.0).fold(f64::INFINITY, f64::min);
-            if best.is_finite() {
-                covered += 1;
-                sum2 += best * best;
-            }
-        }
-    }
-    Score {
-        rms: if covered > 0 { (sum2 / covered as f64).sqrt() } else { f64::NAN },
-        coverage: covered as f64 / total.max(1) as f64,
-        matched: matched_to.iter().filter(|m| m.is_some()).count(),
-        unmatched: matched_to.iter().filter(|m| m.is_none()).count(),
-        true_lanes_hit: hit,
-        samples: total,
-    }
+/// Scores `rec` against the true lanes over the road `ground` covers.
+fn score(rec: &Lanes, truth: &[Polyline], ground: &[[f64; 3]]) -> LaneScore {
+    let polylines: Vec<Polyline> = rec.lanes.iter().map(|l| l.points.iter().map(|p| [p[0], p[1]]).collect()).collect();
+    lane_score::score(&polylines, truth, ground)
 }
 
 /// The demo drive's lanes from `pts` (georeferenced points with their true class),
 /// scored against the true lanes.
-fn drive_lanes(d: &common::DemoDrive, pts: &[(tjy_lidar_ingest::GeoPoint, u8)], name: &str) -> Score {
+fn drive_lanes(d: &common::DemoDrive, pts: &[(tjy_lidar_ingest::GeoPoint, u8)], name: &str) -> LaneScore {
     let road = common::of_class(pts, &[1]);
     let marks = common::of_class(pts, &[0]);
     let ground = common::of_class(pts, &[0, 1]);
@@ -145,26 +25,8 @@ fn drive_lanes(d: &common::DemoDrive, pts: &[(tjy_lidar_ingest::GeoPoint, u8)], 
     let js: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(d.truth_dir.join("roads.json")).expect("roads.json"))
             .expect("json");
-    let truth: Vec<Vec<P2>> = js["lanes"]
-        .as_array()
-        .expect("lanes")
-        .iter()
-        .map(|l| {
-            l["centerline"]
-                .as_array()
-                .expect("centerline")
-                .iter()
-                .map(|p| [p[0].as_f64().expect("x"), p[1].as_f64().expect("y")])
-                .collect()
-        })
-        .collect();
-    let cell = |q: P2| ((q[0] / 0.5).floor() as i64, (q[1] / 0.5).floor() as i64);
-    let scanned: HashSet<(i64, i64)> = ground.iter().map(|p| cell([p[0], p[1]])).collect();
-    let inside = |q: P2| {
-        let (i, j) = cell(q);
-        (-1..=1).any(|a| (-1..=1).any(|b| scanned.contains(&(i + a, j + b))))
-    };
-    let s = score(&rec, &truth, &inside);
+    let truth = lane_score::true_lanes(&js).expect("true lanes");
+    let s = score(&rec, &truth, &ground);
     eprintln!("== {name}");
     for seg in &rec.segments {
         let a = seg.axis.first().copied().unwrap_or_default();
@@ -195,13 +57,13 @@ fn drive_lanes(d: &common::DemoDrive, pts: &[(tjy_lidar_ingest::GeoPoint, u8)], 
     eprintln!(
         "lanes: {:?}; centerline RMS {:.4} m over {} scanned true-lane samples, coverage {:.3}, {} lanes matched ({} unmatched), {} of {} true lanes found",
         rec.stats,
-        s.rms,
+        s.rms_m,
         s.samples,
         s.coverage,
         s.matched,
         s.unmatched,
-        s.true_lanes_hit,
-        truth.len()
+        s.true_lanes_found,
+        s.true_lanes
     );
     s
 }
@@ -232,13 +94,13 @@ fn demo_drive_centerlines_match_the_true_lanes() {
     // traces one line along the road, 10-15 cm from the next at the road's middle, so a
     // 15 cm marking line is seen by one ray or none (one line of the centre's double line
     // is missed where no ray crosses it), and its offset is the ray's.
-    assert!(s.rms <= 0.15, "RMS {:.4}", s.rms);
+    assert!(s.rms_m <= 0.15, "RMS {:.4}", s.rms_m);
     assert!(s.coverage >= 0.6, "coverage {:.3}", s.coverage);
     assert_eq!(s.unmatched, 0);
     assert!(
-        t.rms <= 0.15 && t.coverage >= 0.6 && t.unmatched == 0,
+        t.rms_m <= 0.15 && t.coverage >= 0.6 && t.unmatched == 0,
         "true trajectory: RMS {:.4}, coverage {:.3}, {} unmatched",
-        t.rms,
+        t.rms_m,
         t.coverage,
         t.unmatched
     );
@@ -247,13 +109,13 @@ fn demo_drive_centerlines_match_the_true_lanes() {
 /// A 4-lane road: straight 40 m, then a left arc of radius 60 m through 60°. Road points
 /// every 10 cm over ±7.7 m, a double centre line (±0.15), dashed dividers (6 m / 9 m) at
 /// ±3.75, edge lines at ±7.25, all 15 cm wide; height a gentle slope.
-fn curved_road() -> (Vec<[f64; 3]>, Vec<[f64; 3]>, Vec<Vec<P2>>) {
+fn curved_road() -> (Vec<[f64; 3]>, Vec<[f64; 3]>, Vec<Polyline>) {
     let r = 60.0;
     let straight = 40.0;
     let arc = r * std::f64::consts::FRAC_PI_3;
     let total = straight + arc;
     // Position and left normal at arc length s.
-    let at = |s: f64, d: f64| -> P2 {
+    let at = |s: f64, d: f64| -> [f64; 2] {
         if s <= straight {
             [s, d]
         } else {
@@ -262,7 +124,7 @@ fn curved_road() -> (Vec<[f64; 3]>, Vec<[f64; 3]>, Vec<Vec<P2>>) {
             [straight + (r - d) * th.sin(), r - (r - d) * th.cos()]
         }
     };
-    let z = |p: P2| 0.01 * p[0] - 0.004 * p[1];
+    let z = |p: [f64; 2]| 0.01 * p[0] - 0.004 * p[1];
     let mut road = Vec::new();
     let mut marks = Vec::new();
     let lines: [(f64, bool); 7] =
@@ -290,7 +152,7 @@ fn curved_road() -> (Vec<[f64; 3]>, Vec<[f64; 3]>, Vec<Vec<P2>>) {
     // True lanes: right of the centre along s, left against it.
     let mut truth = Vec::new();
     for off in [-5.625, -1.875, 1.875, 5.625] {
-        let mut l: Vec<P2> = (0..=(total as usize)).map(|i| at(i as f64, off)).collect();
+        let mut l: Polyline = (0..=(total as usize)).map(|i| at(i as f64, off)).collect();
         if off > 0.0 {
             l.reverse();
         }
@@ -304,19 +166,8 @@ fn curved_road() -> (Vec<[f64; 3]>, Vec<[f64; 3]>, Vec<Vec<P2>>) {
 fn curved_synthetic_road_gives_its_four_lanes() {
     let (road, marks, truth) = curved_road();
     let rec = lanes(&road, &marks, None, &LaneConfig::default()).expect("lanes");
-    let s = score(&rec, &truth, &|_| true);
-    for l in &rec.lanes {
-        let ds: Vec<String> = l
-            .points
-            .iter()
-            .step_by(10)
-            .map(|p| {
-                let d = truth.iter().map(|t| to_polyline(t, [p[0], p[1]]).0).fold(f64::INFINITY, f64::min);
-                format!("({:.1},{:.1}):{:.3}", p[0], p[1], d)
-            })
-            .collect();
-        eprintln!("lane {} dir {}: {}", l.id, l.direction, ds.join(" "));
-    }
+    let ground: Vec<[f64; 3]> = road.iter().chain(&marks).copied().collect();
+    let s = score(&rec, &truth, &ground);
     eprintln!(
         "synthetic: {:?}, lines {:?}; RMS {:.4} m, coverage {:.3}, matched {}",
         rec.stats,
@@ -324,15 +175,15 @@ fn curved_synthetic_road_gives_its_four_lanes() {
             .iter()
             .map(|s| s.lines.iter().map(|l| (l.kind.clone(), l.offset_m)).collect::<Vec<_>>())
             .collect::<Vec<_>>(),
-        s.rms,
+        s.rms_m,
         s.coverage,
         s.matched
     );
     assert_eq!(rec.stats.segments, 1);
     assert_eq!(rec.lanes.len(), 4);
     assert_eq!(s.unmatched, 0);
-    assert_eq!(s.true_lanes_hit, 4);
-    assert!(s.rms < 0.03, "RMS {:.4}", s.rms);
+    assert_eq!(s.true_lanes_found, 4);
+    assert!(s.rms_m < 0.03, "RMS {:.4}", s.rms_m);
     assert!(s.coverage > 0.9, "coverage {:.3}", s.coverage);
     // Heights follow the slope (no surface given: the segment's height model).
     for l in &rec.lanes {
