@@ -1163,24 +1163,44 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
         // The skeleton follows the footprint, which may bend where the road does not (a
         // ragged scan end): the reference is refitted along the segment's best-covered
         // marking line (shifted back to its mean offset), so every line runs parallel to it.
-        let range0 = (0.0, r0.len());
-        let m0: Vec<(f64, f64, f64)> = marks0.iter().map(|m| (m[4], m[5], m[3])).collect();
-        let guide = detect_lines(&m0, range0, cfg)
-            .into_iter()
-            .max_by(|a, b| a.cells.cmp(&b.cells).then(b.offset.total_cmp(&a.offset)));
-        let reference = match guide {
-            Some(f) if (f.s_hi - f.s_lo) >= 0.3 * r0.len() => {
-                let n = (r0.len() / cfg.grid_m).ceil().max(2.0) as usize;
-                let pts: Vec<[f64; 2]> = (0..=n)
-                    .map(|k| {
-                        let s = r0.len() * k as f64 / n as f64;
-                        r0.point(s, f.sp.eval(s) - f.offset)
-                    })
-                    .collect();
-                Reference::new(&pts, cfg.knot_m, cfg.smoothing, 0.0).unwrap_or(r0)
+        // The guide line is tracked only while it stays near the straight extrapolation of
+        // its fit, so where the road bends away from the reference (a curve beyond the
+        // skeleton's end) it stops short; refitting along it and tracking it again on the
+        // new reference follows the bend further, round by round, while its span grows.
+        let mut reference = r0;
+        let mut span = 0.0;
+        for _ in 0..4 {
+            let on_ref: Vec<(f64, f64, f64)> = marks0
+                .iter()
+                .filter_map(|m| {
+                    let (s, d) = reference.project([m[0], m[1]], reference.index_at(m[4]));
+                    (s > 0.0 && s < reference.len()).then_some((s, d, m[3]))
+                })
+                .collect();
+            let Some(f) = detect_lines(&on_ref, (0.0, reference.len()), cfg)
+                .into_iter()
+                .max_by(|a, b| a.cells.cmp(&b.cells).then(b.offset.total_cmp(&a.offset)))
+            else {
+                break;
+            };
+            let f_span = f.s_hi - f.s_lo;
+            if f_span < 0.3 * reference.len() || f_span <= span + cfg.grid_m {
+                break;
             }
-            _ => r0,
-        };
+            span = f_span;
+            let n = (reference.len() / cfg.grid_m).ceil().max(2.0) as usize;
+            let pts: Vec<[f64; 2]> = (0..=n)
+                .map(|k| {
+                    let s = reference.len() * k as f64 / n as f64;
+                    reference.point(s, f.sp.eval(s) - f.offset)
+                })
+                .collect();
+            match Reference::new(&pts, cfg.knot_m, cfg.smoothing, 0.0) {
+                Some(r) => reference = r,
+                None => break,
+            }
+        }
+        let reference = reference;
         let sd = |cells: &[[f64; 6]]| -> Vec<(f64, f64, f64, f64)> {
             cells
                 .iter()

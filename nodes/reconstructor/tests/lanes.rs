@@ -88,7 +88,7 @@ fn demo_drive_centerlines_match_the_true_lanes() {
     let h2 = h2 / n.max(1) as f64;
     eprintln!("estimated vs true trajectory: horizontal point RMS {:.4} m over {n} rays", h2.sqrt());
     let s = drive_lanes(&d, &d.estimated, "estimated trajectory");
-    // Issue 8 asks for 5 cm RMS; these bounds guard what is reached (11-12 cm on both
+    // Issue 8 asks for 5 cm RMS; these bounds guard what is reached (10-11 cm on both
     // trajectories), the goal stays open. The trajectory is not the limit (its error is
     // millimetres); the scan pattern is: driving straight, each ray of a line scanner
     // traces one line along the road, 10-15 cm from the next at the road's middle, so a
