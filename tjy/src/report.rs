@@ -392,18 +392,14 @@ fn lane_accuracy(dir: &Path, c: &Cloud, truth: &Path) -> std::result::Result<Lan
     let Value::Array(list) = read_json(&path)? else {
         return Err(format!("{}: not a JSON array of lanes", path.display()));
     };
-    let mut rec = Vec::with_capacity(list.len());
-    for (i, l) in list.iter().enumerate() {
-        let pts = l["points"].as_array().ok_or(format!("{}: lane {i} has no 'points'", path.display()))?;
-        let line = pts
-            .iter()
-            .map(|p| match (p[0].as_f64(), p[1].as_f64()) {
-                (Some(x), Some(y)) => Ok([x, y]),
-                _ => Err(format!("{}: lane {i} holds a point that is not [x, y, z]", path.display())),
-            })
-            .collect::<std::result::Result<Vec<_>, _>>()?;
-        rec.push(line);
-    }
+    let rec = list
+        .iter()
+        .enumerate()
+        .map(|(i, l)| {
+            tjy_reconstructor::lane_score::polyline(&l["points"])
+                .ok_or(format!("{}: lane {i}'s 'points' is not an array of [x, y, z] points", path.display()))
+        })
+        .collect::<std::result::Result<Vec<_>, _>>()?;
     let labels = c.label.as_ref().ok_or("the fused cloud has no 'label' column")?;
     let from = column(c, "fused_from");
     let ground: Vec<[f64; 3]> = c

@@ -145,6 +145,12 @@ pub fn score(rec: &[Polyline], truth: &[Polyline], ground: &[[f64; 3]]) -> LaneS
     }
 }
 
+/// A polyline from a JSON array of points (`[x, y]` or `[x, y, z]`; z dropped); `None`
+/// when it is not one.
+pub fn polyline(points: &serde_json::Value) -> Option<Polyline> {
+    points.as_array()?.iter().map(|p| Some([p[0].as_f64()?, p[1].as_f64()?])).collect()
+}
+
 /// The true lanes' centre lines of a test world's `roads.json` (`{"lanes": [{"centerline":
 /// [[x, y], ...]}]}`).
 ///
@@ -156,13 +162,8 @@ pub fn true_lanes(roads: &serde_json::Value) -> Result<Vec<Polyline>, String> {
         .iter()
         .enumerate()
         .map(|(i, l)| {
-            let pts = l["centerline"].as_array().ok_or(format!("roads.json: lanes[{i}] has no 'centerline'"))?;
-            pts.iter()
-                .map(|p| match (p[0].as_f64(), p[1].as_f64()) {
-                    (Some(x), Some(y)) => Ok([x, y]),
-                    _ => Err(format!("roads.json: lanes[{i}].centerline holds a point that is not [x, y]")),
-                })
-                .collect()
+            polyline(&l["centerline"])
+                .ok_or(format!("roads.json: lanes[{i}].centerline is not an array of [x, y] points"))
         })
         .collect()
 }

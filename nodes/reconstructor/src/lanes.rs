@@ -1169,14 +1169,18 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
         // new reference follows the bend further, round by round, while its span grows.
         let mut reference = r0;
         let mut span = 0.0;
-        for _ in 0..4 {
-            let on_ref: Vec<(f64, f64, f64)> = marks0
-                .iter()
-                .filter_map(|m| {
-                    let (s, d) = reference.project([m[0], m[1]], reference.index_at(m[4]));
-                    (s > 0.0 && s < reference.len()).then_some((s, d, m[3]))
-                })
-                .collect();
+        for round in 0..4 {
+            let on_ref: Vec<(f64, f64, f64)> = if round == 0 {
+                marks0.iter().map(|m| (m[4], m[5], m[3])).collect()
+            } else {
+                marks0
+                    .iter()
+                    .filter_map(|m| {
+                        let (s, d) = reference.project([m[0], m[1]], reference.index_at(m[4]));
+                        (s > 0.0 && s < reference.len()).then_some((s, d, m[3]))
+                    })
+                    .collect()
+            };
             let Some(f) = detect_lines(&on_ref, (0.0, reference.len()), cfg)
                 .into_iter()
                 .max_by(|a, b| a.cells.cmp(&b.cells).then(b.offset.total_cmp(&a.offset)))
@@ -1200,7 +1204,6 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
                 None => break,
             }
         }
-        let reference = reference;
         let sd = |cells: &[[f64; 6]]| -> Vec<(f64, f64, f64, f64)> {
             cells
                 .iter()
