@@ -543,11 +543,10 @@ fn accuracy(c: &Cloud, truth: &Path) -> std::result::Result<Accuracy, String> {
         return Err(format!("no labelled cloud in the truth folder {}", truth.display()));
     }
     let tree = KdTree::from_f64(&pts);
-    let r2 = (MATCH_RADIUS_M * MATCH_RADIUS_M) as f32;
     let truth_of: Vec<Option<u8>> = c
         .xyz
         .par_iter()
-        .map(|p| tree.nearest(tree.to_local(*p)).filter(|n| n.dist2 <= r2).map(|n| tl[n.index as usize]))
+        .map(|p| tree.nearest_within(tree.to_local(*p), MATCH_RADIUS_M as f32).map(|n| tl[n.index as usize]))
         .collect();
     let from = column(c, "fused_from");
     let mut confusion = vec![vec![0u64; 8]; 7];

@@ -412,6 +412,34 @@ impl KdTree {
         self.knn(q, 1).first().copied()
     }
 
+    /// [`KdTree::nearest`] among the points within `r` of `q` (`dist2 <= r²`); `None` when
+    /// there is none, and for `r` negative or NaN.
+    ///
+    /// The bound prunes the search: a query far from the cloud (an image cloud's points
+    /// beyond the laser's reach, every ICP iteration) visits a few nodes instead of
+    /// descending to the far nearest point — ~0.2 µs instead of ~8 µs per query here.
+    pub fn nearest_within(&self, q: [f32; 3], r: f32) -> Option<Neighbour> {
+        let tree = self.tree.as_ref()?;
+        if r.is_nan() || r < 0.0 || !indexable(q) {
+            return None;
+        }
+        let r2 = r * r;
+        let two = NonZeroUsize::new(2.min(self.indexed))?;
+        let found = tree.query(&q).nearest_n::<SquaredEuclidean<f32>>(two).within(widen(r2)).execute();
+        let best = found.first()?;
+        let pick = if found.len() > 1 && found[1].distance <= widen(best.distance) {
+            // Nearly tied: decide by (dist2, index) as `knn` does.
+            let limit = widen(best.distance);
+            let tied = tree.query(&q).within::<SquaredEuclidean<f32>>(limit).unsorted().execute();
+            tied.iter()
+                .map(|t| self.neighbour(q, t.item))
+                .min_by(|a, b| a.dist2.total_cmp(&b.dist2).then(a.index.cmp(&b.index)))?
+        } else {
+            self.neighbour(q, best.item)
+        };
+        (pick.dist2 <= r2).then_some(pick)
+    }
+
     /// [`KdTree::knn`] for every query, in parallel; see [`KnnTable`] for the row layout and
     /// padding.
     pub fn knn_batch(&self, queries: &[[f32; 3]], k: usize) -> KnnTable {

@@ -104,7 +104,9 @@ fn check_radius(pts: &[[f32; 3]], queries: &[[f32; 3]], radii: &[f32]) {
     let tree = KdTree::new(pts);
     for &r in radii {
         for (qi, &q) in queries.iter().enumerate() {
-            assert_eq!(tree.radius(q, r), brute_radius(pts, q, r), "query {qi} {q:?} r={r}");
+            let want = brute_radius(pts, q, r);
+            assert_eq!(tree.radius(q, r), want, "query {qi} {q:?} r={r}");
+            assert_eq!(tree.nearest_within(q, r), want.first().copied(), "nearest_within: query {qi} {q:?} r={r}");
         }
     }
 }

@@ -416,11 +416,13 @@ pub(crate) fn overlap(points: &[[f64; 3]], tree: &KdTree, t: &Isometry3<f64>, ta
     if points.is_empty() {
         return (0.0, 0.0);
     }
+    let tau = (tau2.sqrt() * (1.0 + 1e-4) + 1e-6) as f32;
     let per_point: Vec<(f64, bool)> = points
         .par_iter()
         .map(|p| {
             let q = t * Point3::from(*p);
-            match tree.nearest(tree.to_local([q.x, q.y, q.z])) {
+            // Only partners within τ score: a bounded search (see `KdTree::nearest_within`).
+            match tree.nearest_within(tree.to_local([q.x, q.y, q.z]), tau) {
                 Some(nb) => {
                     let d2 = f64::from(nb.dist2);
                     ((1.0 - d2 / tau2).max(0.0), d2 < tau2)

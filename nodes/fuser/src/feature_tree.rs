@@ -32,6 +32,28 @@ pub fn feature_distance2<const D: usize>(a: &[f32; D], b: &[f32; D]) -> f32 {
     s
 }
 
+/// [`feature_distance2`], or `None` as soon as its partial sum exceeds `bound`: the sum
+/// (the same terms in the same order) only grows, so the full distance would exceed it too,
+/// and a point that cannot be offered costs a fraction of the dimensions.
+#[inline]
+fn feature_distance2_within<const D: usize>(a: &[f32; D], b: &[f32; D], bound: f32) -> Option<f32> {
+    const BLOCK: usize = 8;
+    let mut s = 0.0f32;
+    let mut d = 0;
+    while d < D {
+        let end = (d + BLOCK).min(D);
+        while d < end {
+            let x = a[d] - b[d];
+            s += x * x;
+            d += 1;
+        }
+        if s > bound {
+            return None;
+        }
+    }
+    Some(s)
+}
+
 enum Node {
     /// Points `order[start..end]`.
     Leaf { start: u32, end: u32 },
@@ -105,7 +127,9 @@ impl<'a, const D: usize> FeatureTree<'a, D> {
         match self.nodes[node as usize] {
             Node::Leaf { start, end } => {
                 for &i in &self.order[start as usize..end as usize] {
-                    best.offer(i, feature_distance2(q, &self.features[i as usize]));
+                    if let Some(d) = feature_distance2_within(q, &self.features[i as usize], best.b.1) {
+                        best.offer(i, d);
+                    }
                 }
             }
             Node::Split { dim, value, left, right } => {

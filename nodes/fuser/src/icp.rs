@@ -47,7 +47,7 @@ use std::str::FromStr;
 use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, Matrix6, Point3, SymmetricEigen, Translation3, Vector3, Vector6};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use tjy_cloud::{KdTree, Neighbour};
+use tjy_cloud::KdTree;
 
 use crate::surface::local_normals;
 use crate::{CloudRole, FuseError};
@@ -112,7 +112,10 @@ pub struct IcpOptions {
     /// Convergence: an update smaller than both of these stops the loop.
     pub translation_eps_m: f64,
     pub rotation_eps_rad: f64,
-    /// Neighbours (the point itself included) of the local planes.
+    /// Neighbours (the point itself included) of the local planes. Default 10, as
+    /// small_gicp's covariances: on the real small_gicp pair 20 left GICP 0.41° from the
+    /// reference and 10 0.06° (`scripts/bench_fuser_peers.py`), on the test world both
+    /// give the same error, and 10 costs half the neighbour search.
     pub neighbours: usize,
     /// Directions whose point-to-plane information is below this fraction of the largest
     /// are held (see the module docs).
@@ -157,7 +160,7 @@ impl Default for IcpOptions {
             max_iterations: 64,
             translation_eps_m: 1e-5,
             rotation_eps_rad: 1e-6,
-            neighbours: 20,
+            neighbours: 10,
             degenerate_ratio: 1e-3,
             robust_kernel_m: 0.0,
             free: Directions::All,
@@ -321,18 +324,23 @@ pub fn icp(
         .max(1e-3);
 
     let max_d2 = opts.max_correspondence_m * opts.max_correspondence_m;
+    let search_r = (opts.max_correspondence_m * (1.0 + 1e-4) + 1e-6) as f32;
     let accumulate = |t: &Isometry3<f64>| -> Sums {
         let pivot = (t * Point3::from(centroid)).coords;
         let rotation = t.rotation.to_rotation_matrix().into_inner();
         let chunks: Vec<Sums> = source
             .par_chunks(CHUNK)
             .enumerate()
-            .map_init(Vec::<Neighbour>::new, |buf, (c, chunk)| {
+            .map(|(c, chunk)| {
                 let mut s = Sums::zero();
                 for (j, p) in chunk.iter().enumerate() {
                     let pt = t * Point3::from(*p);
-                    target.tree.knn_into(target.tree.to_local([pt.x, pt.y, pt.z]), 1, buf);
-                    let Some(nb) = buf.first() else { continue };
+                    // Bounded search (a little wider than the f64 test below, for the f32
+                    // local frame): a point without a partner costs a few tree nodes.
+                    let Some(nb) = target.tree.nearest_within(target.tree.to_local([pt.x, pt.y, pt.z]), search_r)
+                    else {
+                        continue;
+                    };
                     let q = Vector3::from(target.points[nb.index as usize]);
                     let d = q - pt.coords;
                     let d2 = d.norm_squared();
