@@ -531,14 +531,18 @@ impl KdTree {
     }
 
     /// [`KdTree::knn_within`] into a caller-owned buffer (cleared first).
+    ///
+    /// Searched as a radius query, then the first `k` of it: the same answer as the first
+    /// `k` of [`KdTree::knn`] within `r`, and for the neighbourhoods this is made for
+    /// (normals and FPFH on a voxel grid, where the radius holds fewer than `k` points)
+    /// about half the cost of a `k + 1` nearest search, which keeps a sorted heap.
     pub fn knn_within_into(&self, q: [f32; 3], k: usize, r: f32, out: &mut Vec<Neighbour>) {
-        if r.is_nan() || r < 0.0 {
+        if k == 0 {
             out.clear();
             return;
         }
-        self.knn_into(q, k, out);
-        let r2 = r * r;
-        out.retain(|n| n.dist2 <= r2);
+        self.radius_into(q, r, out);
+        out.truncate(k);
     }
 
     /// The neighbourhood `n` of `q` into a caller-owned buffer (cleared first), sorted by

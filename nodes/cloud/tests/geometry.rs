@@ -107,6 +107,10 @@ fn check_radius(pts: &[[f32; 3]], queries: &[[f32; 3]], radii: &[f32]) {
             let want = brute_radius(pts, q, r);
             assert_eq!(tree.radius(q, r), want, "query {qi} {q:?} r={r}");
             assert_eq!(tree.nearest_within(q, r), want.first().copied(), "nearest_within: query {qi} {q:?} r={r}");
+            for k in [1, 3, 30] {
+                let hybrid: Vec<Neighbour> = brute_knn(pts, q, k).into_iter().filter(|n| n.dist2 <= r * r).collect();
+                assert_eq!(tree.knn_within(q, k, r), hybrid, "knn_within: query {qi} {q:?} k={k} r={r}");
+            }
         }
     }
 }

@@ -31,7 +31,11 @@
 //! instead of being fitted to weak, biased information (a road's crown for yaw).
 //!
 //! **Stopping.** After `max_iterations` updates, or when an update moves less than
-//! `rotation_eps_rad` and `translation_eps_m`, or when fewer than 6 pairs are left.
+//! `rotation_eps_rad` and `translation_eps_m`, or when fewer than 6 pairs are left, or when
+//! the transform comes back to within those bounds of one of the last [`CYCLE_WINDOW`]
+//! transforms: the pairs are discrete, so ICP can cycle through a few pair sets for ever
+//! (seen on the 3DMatch pair with 10-neighbour planes: the RMSE repeating to 0.01 mm for
+//! 64 iterations); the loop has then converged as far as it can.
 //!
 //! **Report.** `curve_m[k]` is the RMSE (Euclidean pair distance) of the pairs under the
 //! transform after `k` updates, so it has `iterations + 1` entries and its last entry is
@@ -54,6 +58,9 @@ use crate::{CloudRole, FuseError};
 
 /// Source points per accumulation chunk (fixed, so sums do not depend on threads).
 pub const CHUNK: usize = 1024;
+
+/// Transforms remembered for the cycle test (see the module docs on stopping).
+pub const CYCLE_WINDOW: usize = 8;
 
 /// GICP's covariance along the local normal, relative to 1 in the plane.
 pub const GICP_EPSILON: f64 = 1e-3;
@@ -402,6 +409,7 @@ pub fn icp(
     let mut iterations = 0;
     let mut converged = false;
     let mut unconstrained = 0;
+    let mut history: std::collections::VecDeque<Isometry3<f64>> = std::collections::VecDeque::new();
     let mut sums = accumulate(&t);
     loop {
         curve.push(rmse(&sums));
@@ -415,9 +423,18 @@ pub fn icp(
         let about_pivot = Translation3::from(pivot + v)
             * Isometry3::from_parts(Translation3::identity(), nalgebra::UnitQuaternion::from_scaled_axis(omega))
             * Translation3::from(-pivot);
+        history.push_back(t);
+        if history.len() > CYCLE_WINDOW {
+            history.pop_front();
+        }
         t = about_pivot * t;
         iterations += 1;
-        converged = omega.norm() < opts.rotation_eps_rad && v.norm() < opts.translation_eps_m;
+        let close = |a: &Isometry3<f64>| {
+            let d = a.inverse() * t;
+            d.rotation.angle() < opts.rotation_eps_rad && d.translation.vector.norm() < opts.translation_eps_m
+        };
+        converged =
+            (omega.norm() < opts.rotation_eps_rad && v.norm() < opts.translation_eps_m) || history.iter().any(close);
         sums = accumulate(&t);
     }
     Ok(IcpResult {

@@ -122,6 +122,9 @@ fn three_dmatch_pair_from_an_unknown_start() {
     }
     let fine = &f.report.fine[0];
     println!("  fine: {} iterations, rmse {:.4} m, fitness {:.3}", fine.iterations, fine.rmse_m, fine.fitness);
+    // With 10-neighbour planes this pair's pairs cycle; the cycle test stops the loop (17
+    // iterations here) instead of the iteration limit.
+    assert!(fine.iterations < config.fine.max_iterations, "fine ICP ran to its limit: {} iterations", fine.iterations);
     let t = f.target_from_source;
     assert!(rotation_difference_rad(&t, &truth).to_degrees() <= 2.0);
     assert!(translation_difference_m(&t, &truth) <= 0.15);
