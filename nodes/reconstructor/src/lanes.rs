@@ -329,6 +329,13 @@ impl Spline {
     /// Σ w (f(s) − y)² + λ Σ (Δ²c)², λ = `smoothing` × (Σw / coefficients), so the penalty
     /// keeps its weight whatever the point count. `None` without data.
     fn fit(data: &[(f64, f64, f64)], s0: f64, s1: f64, h: f64, smoothing: f64) -> Option<Spline> {
+        Self::fit_order(data, s0, s1, h, smoothing, 2)
+    }
+
+    /// [`Spline::fit`] with a penalty on the differences of order `order` (2: curvature,
+    /// so the fit runs on straight where data end; 3: change of curvature, so it runs on
+    /// with the curvature it had).
+    fn fit_order(data: &[(f64, f64, f64)], s0: f64, s1: f64, h: f64, smoothing: f64, order: usize) -> Option<Spline> {
         let wsum: f64 = data.iter().map(|d| d.2).sum();
         if data.is_empty() || !(wsum > 0.0) || !(s1 >= s0) || !s0.is_finite() || !s1.is_finite() {
             return None;
@@ -352,10 +359,10 @@ impl Spline {
             }
         }
         let lambda = smoothing * wsum / n as f64;
-        for k in 0..n.saturating_sub(2) {
-            let d = [1.0, -2.0, 1.0];
-            for p in 0..3 {
-                for q in 0..3 {
+        let d: &[f64] = if order >= 3 { &[-1.0, 3.0, -3.0, 1.0] } else { &[1.0, -2.0, 1.0] };
+        for k in 0..n.saturating_sub(d.len() - 1) {
+            for p in 0..d.len() {
+                for q in 0..d.len() {
                     a[(k + p, k + q)] += lambda * d[p] * d[q];
                 }
             }
@@ -650,6 +657,7 @@ fn prune(g: &Raster, s: &mut [bool], min_m: f64, keep_m: f64) {
 // The reference curve
 
 /// A dense polyline (every `STEP` metres) with arc length, for (s, d) ↔ (x, y).
+#[derive(Clone)]
 struct Reference {
     p: Vec<[f64; 2]>,
     s: Vec<f64>,
@@ -835,14 +843,19 @@ struct Fitted {
 }
 
 /// One marking line from the marking points `(s, d, w)` whose aligned offsets lie near
-/// `d0`: per-cell medians fitted, then tracked (points near the current fit, which
-/// extrapolates straight, join it) until the fit stops growing.
+/// `d0`: per-cell medians fitted, then tracked (points near the current fit, extrapolated
+/// beyond its data by the spline's penalty, join it) until the fit stops growing.
+///
+/// `order` is the spline's penalty order ([`Spline::fit_order`]): 3 for the guide line,
+/// which must run on round a bend beyond the reference's reach, 2 for the lines
+/// themselves, whose patchy data a curvature penalty holds straighter.
 fn fit_line(
     marks: &[(f64, f64, f64)],
     aligned: &[f64],
     d0: f64,
     range: (f64, f64),
     cfg: &LaneConfig,
+    order: usize,
 ) -> Option<Fitted> {
     let g = cfg.grid_m;
     let bins = |sel: &dyn Fn(usize) -> bool| -> Vec<(f64, f64, f64)> {
@@ -863,7 +876,7 @@ fn fit_line(
     if data.len() < 3 {
         return None;
     }
-    let mut sp = Spline::fit(&data, range.0, range.1, cfg.knot_m, cfg.smoothing)?;
+    let mut sp = Spline::fit_order(&data, range.0, range.1, cfg.knot_m, cfg.smoothing, order)?;
     let mut last = 0;
     for round in 0..8 {
         let tol = if round < 4 { 0.15 } else { 0.1 };
@@ -871,7 +884,7 @@ fn fit_line(
         if data.len() < 3 {
             return None;
         }
-        sp = Spline::fit(&data, range.0, range.1, cfg.knot_m, cfg.smoothing)?;
+        sp = Spline::fit_order(&data, range.0, range.1, cfg.knot_m, cfg.smoothing, order)?;
         if round >= 4 && data.len() == last {
             break;
         }
@@ -888,7 +901,7 @@ fn fit_line(
 /// the offsets are aligned to the strongest line, the peaks of their histogram fitted
 /// ([`fit_line`]), lines shorter than `min_line_m` dropped, and of two fits of one line
 /// (closer than 10 cm) the one with more cells kept.
-fn detect_lines(marks: &[(f64, f64, f64)], range: (f64, f64), cfg: &LaneConfig) -> Vec<Fitted> {
+fn detect_lines(marks: &[(f64, f64, f64)], range: (f64, f64), cfg: &LaneConfig, order: usize) -> Vec<Fitted> {
     if marks.len() < 10 {
         return Vec::new();
     }
@@ -908,16 +921,16 @@ fn detect_lines(marks: &[(f64, f64, f64)], range: (f64, f64), cfg: &LaneConfig) 
     let raw: Vec<f64> = marks.iter().map(|m| m.1).collect();
     let (a0, h0) = hist(&raw);
     let d_strong = a0 + (argmax(&h0) as f64 + 0.5) * BIN;
-    let aligned: Vec<f64> = match fit_line(marks, &raw, d_strong, range, cfg) {
+    let aligned: Vec<f64> = match fit_line(marks, &raw, d_strong, range, cfg, order) {
         Some(f) => marks.iter().map(|m| m.1 - (f.sp.eval(m.0) - d_strong)).collect(),
         None => raw,
     };
     let (a1, h1) = hist(&aligned);
     let top = h1.iter().copied().fold(0.0, f64::max);
-    let mut order: Vec<usize> = (0..h1.len()).filter(|&k| h1[k] > 0.0 && h1[k] >= 0.03 * top).collect();
-    order.sort_by(|&a, &b| h1[b].total_cmp(&h1[a]).then(a.cmp(&b)));
+    let mut by_height: Vec<usize> = (0..h1.len()).filter(|&k| h1[k] > 0.0 && h1[k] >= 0.03 * top).collect();
+    by_height.sort_by(|&a, &b| h1[b].total_cmp(&h1[a]).then(a.cmp(&b)));
     let mut peaks: Vec<usize> = Vec::new();
-    for k in order {
+    for k in by_height {
         // Local maxima only, 20 cm apart (a double line's two lines are 30 cm apart).
         let local = (k == 0 || h1[k - 1] <= h1[k]) && (k + 1 == h1.len() || h1[k + 1] <= h1[k]);
         if local && peaks.iter().all(|&p| p.abs_diff(k) > 4) {
@@ -927,7 +940,7 @@ fn detect_lines(marks: &[(f64, f64, f64)], range: (f64, f64), cfg: &LaneConfig) 
     let mut found: Vec<Fitted> = Vec::new();
     for p in peaks {
         let d0 = a1 + (p as f64 + 0.5) * BIN;
-        let Some(f) = fit_line(marks, &aligned, d0, range, cfg) else {
+        let Some(f) = fit_line(marks, &aligned, d0, range, cfg, order) else {
             continue;
         };
         if f.s_hi - f.s_lo < cfg.min_line_m || f.cells < 6 {
@@ -946,6 +959,49 @@ fn detect_lines(marks: &[(f64, f64, f64)], range: (f64, f64), cfg: &LaneConfig) 
     }
     found.sort_by(|a, b| a.offset.total_cmp(&b.offset));
     found
+}
+
+/// The segment's reference refitted along its guide line (see [`lanes`]) in rounds, with
+/// the guide's penalty `order`, and the guide's final span (0 when no round took).
+fn track_guide(r0: Reference, marks0: &[[f64; 6]], cfg: &LaneConfig, order: usize) -> (f64, Reference) {
+    let mut reference = r0;
+    let mut span = 0.0;
+    for round in 0..4 {
+        let on_ref: Vec<(f64, f64, f64)> = if round == 0 {
+            marks0.iter().map(|m| (m[4], m[5], m[3])).collect()
+        } else {
+            marks0
+                .iter()
+                .filter_map(|m| {
+                    let (s, d) = reference.project([m[0], m[1]], reference.index_at(m[4]));
+                    (s > 0.0 && s < reference.len()).then_some((s, d, m[3]))
+                })
+                .collect()
+        };
+        let Some(f) = detect_lines(&on_ref, (0.0, reference.len()), cfg, order)
+            .into_iter()
+            .max_by(|a, b| a.cells.cmp(&b.cells).then(b.offset.total_cmp(&a.offset)))
+        else {
+            break;
+        };
+        let f_span = f.s_hi - f.s_lo;
+        if f_span < 0.3 * reference.len() || f_span <= span + cfg.grid_m {
+            break;
+        }
+        span = f_span;
+        let n = (reference.len() / cfg.grid_m).ceil().max(2.0) as usize;
+        let pts: Vec<[f64; 2]> = (0..=n)
+            .map(|k| {
+                let s = reference.len() * k as f64 / n as f64;
+                reference.point(s, f.sp.eval(s) - f.offset)
+            })
+            .collect();
+        match Reference::new(&pts, cfg.knot_m, cfg.smoothing, 0.0) {
+            Some(r) => reference = r,
+            None => break,
+        }
+    }
+    (span, reference)
 }
 
 /// Lane centerlines from road surface and road marking points (non-finite points
@@ -1163,47 +1219,22 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
         // The skeleton follows the footprint, which may bend where the road does not (a
         // ragged scan end): the reference is refitted along the segment's best-covered
         // marking line (shifted back to its mean offset), so every line runs parallel to it.
-        // The guide line is tracked only while it stays near the straight extrapolation of
-        // its fit, so where the road bends away from the reference (a curve beyond the
-        // skeleton's end) it stops short; refitting along it and tracking it again on the
-        // new reference follows the bend further, round by round, while its span grows.
-        let mut reference = r0;
-        let mut span = 0.0;
-        for round in 0..4 {
-            let on_ref: Vec<(f64, f64, f64)> = if round == 0 {
-                marks0.iter().map(|m| (m[4], m[5], m[3])).collect()
-            } else {
-                marks0
-                    .iter()
-                    .filter_map(|m| {
-                        let (s, d) = reference.project([m[0], m[1]], reference.index_at(m[4]));
-                        (s > 0.0 && s < reference.len()).then_some((s, d, m[3]))
-                    })
-                    .collect()
-            };
-            let Some(f) = detect_lines(&on_ref, (0.0, reference.len()), cfg)
-                .into_iter()
-                .max_by(|a, b| a.cells.cmp(&b.cells).then(b.offset.total_cmp(&a.offset)))
-            else {
-                break;
-            };
-            let f_span = f.s_hi - f.s_lo;
-            if f_span < 0.3 * reference.len() || f_span <= span + cfg.grid_m {
-                break;
-            }
-            span = f_span;
-            let n = (reference.len() / cfg.grid_m).ceil().max(2.0) as usize;
-            let pts: Vec<[f64; 2]> = (0..=n)
-                .map(|k| {
-                    let s = reference.len() * k as f64 / n as f64;
-                    reference.point(s, f.sp.eval(s) - f.offset)
-                })
-                .collect();
-            match Reference::new(&pts, cfg.knot_m, cfg.smoothing, 0.0) {
-                Some(r) => reference = r,
-                None => break,
+        // The guide line is tracked only while it stays near the extrapolation of its fit,
+        // so where the road bends away from the reference (a curve beyond the skeleton's
+        // end) a fit that runs on straight stops short; refitting along it and tracking it
+        // again on the new reference follows the bend further, round by round, while its
+        // span grows. Tracked twice: with a curvature penalty (the guide runs on straight
+        // where its data end) and with a penalty on the change of curvature (it runs on
+        // round a bend: the synthetic 60 m arc 0.55 m → 1.7 cm RMS); the reference whose
+        // guide line spans further is kept, the first on a tie.
+        let mut best: Option<(f64, Reference)> = None;
+        for order in [2, 3] {
+            let (span, reference) = track_guide(r0.clone(), &marks0, cfg, order);
+            if best.as_ref().is_none_or(|b| span > b.0) {
+                best = Some((span, reference));
             }
         }
+        let Some((_, reference)) = best else { continue };
         let sd = |cells: &[[f64; 6]]| -> Vec<(f64, f64, f64, f64)> {
             cells
                 .iter()
@@ -1220,18 +1251,30 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
         }
         // The 50 cm grid along the segment: cell centroids and lateral extents.
         let gm = cfg.grid_m;
-        let mut cells: BTreeMap<i64, ([f64; 4], f64, f64)> = BTreeMap::new();
+        let mut cells: BTreeMap<i64, ([f64; 6], f64, f64)> = BTreeMap::new();
         for &(s, d, z, wt) in &road_sd {
-            let e = cells.entry((s / gm).floor() as i64).or_insert(([0.0; 4], f64::MAX, f64::MIN));
+            let e = cells.entry((s / gm).floor() as i64).or_insert(([0.0; 6], f64::MAX, f64::MIN));
             e.0[0] += s * wt;
             e.0[1] += d * wt;
             e.0[2] += z * wt;
             e.0[3] += wt;
+            e.0[4] += d * d * wt;
+            e.0[5] += d * z * wt;
             e.1 = e.1.min(d);
             e.2 = e.2.max(d);
         }
         let centroids: Vec<[f64; 5]> =
             cells.values().map(|(a, dl, dh)| [a[0] / a[3], a[1] / a[3], a[2] / a[3], *dl, *dh]).collect();
+        // Each cell's cross slope dz/dd (least squares over its points), where it is at
+        // least 2 m wide.
+        let cross: Vec<(f64, f64, f64)> = cells
+            .values()
+            .filter_map(|(a, dl, dh)| {
+                let (sm, dm, zm) = (a[0] / a[3], a[1] / a[3], a[2] / a[3]);
+                let var = a[4] / a[3] - dm * dm;
+                (dh - dl >= 2.0 && var > 1e-6).then(|| (sm, (a[5] / a[3] - dm * zm) / var, 1.0))
+            })
+            .collect();
         if centroids.len() < 3 {
             continue;
         }
@@ -1268,12 +1311,25 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
         };
         let height_rms =
             (xyz.iter().map(|p| (z_model(p[0], p[1]) - p[2]).powi(2)).sum::<f64>() / xyz.len() as f64).sqrt();
-        let z_at = |x: f64, y: f64| surface.and_then(|sf| sf.height(x, y)).unwrap_or_else(|| z_model(x, y));
+        // Heights: the surface where given; else along the road, the centroids' height
+        // and the cells' cross slope as smoothing splines of s, i.e.
+        // z(s, d) = z̄(s) + g(s) (d − axis(s)). The paper's radial model (above) is fitted
+        // and reported, but one radial bowl cannot follow a road that climbs round a bend
+        // (6 cm off at the end of the synthetic arc).
+        let z_spline = fit(2);
+        let slope =
+            if cross.len() >= 3 { Spline::fit(&cross, range.0, range.1, cfg.knot_m, cfg.smoothing) } else { None };
+        let z_at = |s: f64, d: f64, p: [f64; 2]| {
+            surface.and_then(|sf| sf.height(p[0], p[1])).unwrap_or_else(|| match &z_spline {
+                Some(zs) => zs.eval(s) + slope.as_ref().map_or(0.0, |g| g.eval(s)) * (d - axis.eval(s)),
+                None => z_model(p[0], p[1]),
+            })
+        };
 
         // Marking lines; two lines closer than `double_line_max_m` are one double line.
         let marks: Vec<(f64, f64, f64)> = mark_sd.iter().map(|m| (m.0, m.1, m.3)).collect();
         let mut lines: Vec<Line> = Vec::new();
-        let mut it = detect_lines(&marks, range, cfg).into_iter().peekable();
+        let mut it = detect_lines(&marks, range, cfg, 2).into_iter().peekable();
         while let Some(f) = it.next() {
             if let Some(n) = it.next_if(|n| n.offset - f.offset <= cfg.double_line_max_m) {
                 lines.push(Line {
@@ -1365,7 +1421,7 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
                 .map(|&s| {
                     let d = 0.5 * (bounds[k].eval(s) + bounds[k + 1].eval(s));
                     let p = reference.point(s, d);
-                    [p[0], p[1], z_at(p[0], p[1])]
+                    [p[0], p[1], z_at(s, d, p)]
                 })
                 .collect();
             if !forward {
@@ -1399,7 +1455,7 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
             .iter()
             .map(|&s| {
                 let p = reference.point(s, axis.eval(s));
-                [p[0], p[1], z_at(p[0], p[1])]
+                [p[0], p[1], z_at(s, axis.eval(s), p)]
             })
             .collect();
         out.segments.push(RoadSegment {

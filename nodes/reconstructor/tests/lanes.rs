@@ -161,8 +161,10 @@ fn curved_road() -> (Vec<[f64; 3]>, Vec<[f64; 3]>, Vec<Polyline>) {
     (road, marks, truth)
 }
 
+/// Measured 1.7 cm RMS, coverage 0.996 (0.55 m before the guide line was also tracked
+/// with a penalty on the change of curvature: a curvature penalty ran it on straight past
+/// the skeleton's end, 12 m short of the road's).
 #[test]
-#[ignore = "issue 8, open: on a 60 m-radius arc the lanes are 0.55 m RMS off (cause not found yet); the goal is 3 cm"]
 fn curved_synthetic_road_gives_its_four_lanes() {
     let (road, marks, truth) = curved_road();
     let rec = lanes(&road, &marks, None, &LaneConfig::default()).expect("lanes");
