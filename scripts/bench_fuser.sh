@@ -9,14 +9,7 @@ set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/tjyroad/target}"
 out="${1:-out/bench_fuser}"
-venv="${TJY_BENCH_VENV:-$HOME/.cache/tjyroad/bench-venv}"
-if [[ ! -x "$venv/bin/python" ]]; then
-  python3 -m venv "$venv"
-fi
-"$venv/bin/python" -m pip install --quiet --disable-pip-version-check "open3d==0.20.0" small_gicp numpy
-if [[ "$(id -u)" == "0" ]] && ! ldconfig -p | grep -q libusb-1.0; then
-  apt-get install -y -q libusb-1.0-0 >/dev/null
-fi
+source scripts/bench_venv.sh "open3d==0.20.0" small_gicp numpy
 mkdir -p "$out"
 cargo build --release --workspace --bin tjy
 OMP_NUM_THREADS=2 "$venv/bin/python" scripts/bench_fuser_peers.py "$CARGO_TARGET_DIR/release/tjy" "$out" \

@@ -10,14 +10,7 @@ set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/tjyroad/target}"
 out="${1:-out/bench_surface}"
-venv="${TJY_BENCH_VENV:-$HOME/.cache/tjyroad/bench-venv}"
-if [[ ! -x "$venv/bin/python" ]]; then
-  python3 -m venv "$venv"
-fi
-"$venv/bin/python" -m pip install --quiet --disable-pip-version-check "open3d==0.20.0" "pymeshlab>=2023.12" "matplotlib>=3.8" numpy
-if [[ "$(id -u)" == "0" ]] && ! ldconfig -p | grep -q libusb-1.0; then
-  apt-get install -y -q libusb-1.0-0 >/dev/null
-fi
+source scripts/bench_venv.sh "open3d==0.20.0" "pymeshlab>=2023.12" "matplotlib>=3.8" numpy
 mkdir -p "$out"
 cargo build --release -p tjy_reconstructor --example surface_bench
 bench="$CARGO_TARGET_DIR/release/examples/surface_bench"
