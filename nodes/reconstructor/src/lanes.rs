@@ -846,9 +846,9 @@ struct Fitted {
 /// `d0`: per-cell medians fitted, then tracked (points near the current fit, extrapolated
 /// beyond its data by the spline's penalty, join it) until the fit stops growing.
 ///
-/// `order` is the spline's penalty order ([`Spline::fit_order`]): 3 for the guide line,
-/// which must run on round a bend beyond the reference's reach, 2 for the lines
-/// themselves, whose patchy data a curvature penalty holds straighter.
+/// `order` is the spline's penalty order ([`Spline::fit_order`]): the guide line is
+/// tracked with 2 and with 3 (which runs on round a bend beyond the reference's reach),
+/// the lines themselves with 2, whose patchy data a curvature penalty holds straighter.
 fn fit_line(
     marks: &[(f64, f64, f64)],
     aligned: &[f64],
