@@ -110,17 +110,17 @@ def o3d_pipeline(src, tgt, voxel, fine_voxel, max_corr, start=None):
     else:
         coarse = start
     t1 = time.perf_counter()
-    s2, t2 = src.voxel_down_sample(fine_voxel), tgt.voxel_down_sample(fine_voxel)
-    t2.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
-    fine = reg.registration_icp(s2, t2, max_corr, coarse, reg.TransformationEstimationPointToPlane(),
+    fine_src, fine_tgt = src.voxel_down_sample(fine_voxel), tgt.voxel_down_sample(fine_voxel)
+    fine_tgt.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
+    fine = reg.registration_icp(fine_src, fine_tgt, max_corr, coarse, reg.TransformationEstimationPointToPlane(),
                                 reg.ICPConvergenceCriteria(max_iteration=64))
-    t3 = time.perf_counter()
-    return (t3 - t0, t1 - t0, t3 - t1), np.asarray(coarse), np.asarray(fine.transformation), fine.fitness
+    t2 = time.perf_counter()
+    return (t2 - t0, t1 - t0, t2 - t1), np.asarray(coarse), np.asarray(fine.transformation), fine.fitness
 
 
 def o3d_case(case, src, tgt, gt, centroid, voxel, fine_voxel, max_corr, start=None, label="open3d"):
     runs = [o3d_pipeline(src, tgt, voxel, fine_voxel, max_corr, start) for _ in range(args.repeat)]
-    (tot, co, fi), coarse, fine, fitness = runs[-1]
+    _, coarse, fine, fitness = runs[-1]
     emit(case=case, method=label, seconds_median=statistics.median(r[0][0] for r in runs),
          coarse_s=statistics.median(r[0][1] for r in runs), fine_s=statistics.median(r[0][2] for r in runs),
          coarse=err(coarse, gt, centroid), **err(fine, gt, centroid), fitness=fitness)
