@@ -200,63 +200,67 @@ fn precheck_chunk_table(path: &Path, d: &[u8], offset: u64, count: u64) -> Resul
 
 /// LAZ 1.4 (point formats 6–10) stores each chunk as layers whose byte sizes precede
 /// them; laz sizes a buffer from each before reading it, so a corrupt size is a
-/// multi-gigabyte allocation. Checked here: the layer sizes of every chunk must fit in
-/// the rest of the file.
-fn precheck_layers(path: &Path, data: &[u8], offset: u64, count: u64) -> Result<(), IoError> {
+/// multi-gigabyte allocation. Checked here, for every chunk laz will read: its layer
+/// sizes must fit in the rest of the file.
+///
+/// The walk follows laz 0.13's sequential decompressor step by step: the VLR, point count
+/// and compressor are the ones `las` hands it (its own header parse, which can move an
+/// EVLR of an old version into the VLRs); the layered decoder is chosen by the first
+/// item's version (3 or 4), not by the point format; a chunk is the raw first point (the
+/// decoders' field sizes, not the VLR's item sizes), a u32 point count, the layer sizes
+/// and the layers; the next chunk starts where the last layer ends; a chunk holds
+/// `chunk_size` points (fixed), the chunk table's count (variable: laz reads one chunk
+/// past the table before it fails), the chunk's own count (variable, no table), or all
+/// points (point-wise).
+fn precheck_layers(path: &Path, data: &[u8]) -> Result<(), IoError> {
     use laz::laszip::{ChunkTable, LazItemType, LazVlr};
-    // The laszip VLR, found by walking the VLRs the header precheck already bounded.
-    let header_size = u64::from(u16_at(data, 94).unwrap_or(0));
-    let n_vlrs = u32_at(data, 100).unwrap_or(0);
-    let mut at = header_size as usize;
-    let mut lazvlr = None;
-    for _ in 0..n_vlrs {
-        let (Some(id), Some(len)) = (u16_at(data, at + 18), u16_at(data, at + 20)) else { break };
-        let user = data.get(at + 2..at + 18).map(cstr).unwrap_or_default();
-        let body = data.get(at + 54..at + 54 + usize::from(len));
-        if user == LazVlr::USER_ID && id == LazVlr::RECORD_ID {
-            lazvlr = body.and_then(|b| LazVlr::read_from(b).ok());
-            break;
-        }
-        at += 54 + usize::from(len);
-    }
-    let Some(vlr) = lazvlr else { return Ok(()) };
-    let mut layers = 0u64;
-    let mut layered = false;
-    for item in vlr.items() {
-        match item.item_type() {
-            LazItemType::Point14 => {
-                layers += 9;
-                layered = true;
-            }
-            LazItemType::RGB14 | LazItemType::WavePacket14 => layers += 1,
-            LazItemType::RGBNIR14 => layers += 2,
-            LazItemType::Byte14(n) => layers += u64::from(n),
-            _ => {}
-        }
-    }
-    if !layered {
+    let Ok(header) = las::Header::new(Cursor::new(data)) else { return Ok(()) };
+    if !header.point_format().is_compressed {
         return Ok(());
     }
-    let len = data.len() as u64;
-    // Where chunks start: laz reads them one after the other (a chunk ends where its
-    // last layer ends), and the chunk table says where they should be; both are checked.
-    let mut cursor = Cursor::new(data);
-    cursor.set_position(offset);
-    let table = ChunkTable::read_from(&mut cursor, &vlr).ok();
-    let n_chunks = match &table {
-        // Fixed-size chunks: laz moves to the next chunk every `chunk_size` points,
-        // whatever the table lists.
-        Some(t) if vlr.uses_variable_size_chunks() => t.len() as u64,
-        Some(t) => (t.len() as u64).max(count.div_ceil(u64::from(vlr.chunk_size()).max(1))),
-        None => count.div_ceil(u64::from(vlr.chunk_size()).max(1)),
+    let Some(raw) = header.vlrs().iter().find(|v| v.user_id == LazVlr::USER_ID && v.record_id == LazVlr::RECORD_ID)
+    else {
+        return Ok(());
+    };
+    let Ok(vlr) = LazVlr::from_buffer(&raw.data) else { return Ok(()) };
+    let compressor = raw.data.get(..2).map_or(0, |b| u16::from_le_bytes([b[0], b[1]]));
+    if !vlr.items().first().is_some_and(|i| matches!(i.version(), 3 | 4)) {
+        return Ok(()); // the point-wise decoders read no layer sizes
     }
-    .clamp(1, 1 << 20); // laz reads a first chunk even when the table lists none
-                        // Returns where the chunk after the one at `start` begins.
-    let check = |start: u64| -> Result<Option<u64>, IoError> {
-        let sizes_at = start + vlr.items_size() + 4;
+    let (mut first_len, mut layers) = (0u64, 0u64);
+    for item in vlr.items() {
+        let (len, n) = match item.item_type() {
+            LazItemType::Point14 => (30, 9),
+            LazItemType::RGB14 => (6, 1),
+            LazItemType::RGBNIR14 => (8, 2),
+            LazItemType::WavePacket14 => (29, 1),
+            LazItemType::Byte14(n) => (u64::from(n), u64::from(n)),
+            _ => return Ok(()), // laz refuses the item list before reading a chunk
+        };
+        first_len += len;
+        layers += n;
+    }
+    let len = data.len() as u64;
+    let offset = u64::from(u32_at(data, 96).unwrap_or(0));
+    let count = header.number_of_points();
+    // 1: point-wise (one chunk, no chunk table offset); 2, 3: chunked.
+    let (start, table) = match compressor {
+        1 => (offset, None),
+        2 | 3 => {
+            let mut cursor = Cursor::new(data);
+            cursor.set_position(offset);
+            (offset + 8, ChunkTable::read_from(&mut cursor, &vlr).ok())
+        }
+        _ => return Ok(()),
+    };
+    // The chunk at `at`: its own point count and where the next one starts, or None
+    // where laz fails reading it (past the end of the file) before allocating.
+    let chunk = |at: u64| -> Result<Option<(u64, u64)>, IoError> {
+        let count_at = at + first_len;
+        let Some(own) = u32_at(data, count_at as usize) else { return Ok(None) };
+        let sizes_at = count_at + 4;
         let mut total = 0u64;
         for k in 0..layers {
-            // Past the end of the file laz fails reading the size, before allocating.
             let Some(s) = u32_at(data, (sizes_at + 4 * k) as usize) else { return Ok(None) };
             total += u64::from(s);
         }
@@ -272,23 +276,26 @@ fn precheck_layers(path: &Path, data: &[u8], offset: u64, count: u64) -> Result<
                 max: available,
             });
         }
-        Ok(Some(data_at + total))
+        Ok(Some((u64::from(own), data_at + total)))
     };
-    let mut at = offset + 8;
-    for _ in 0..n_chunks {
-        match check(at)? {
-            Some(next) if next < len => at = next,
-            _ => break,
+    let (mut at, mut read, mut k) = (start, 0u64, 0usize);
+    while read < count && at < len {
+        let Some((own, next)) = chunk(at)? else { break };
+        let points = match (compressor, &table) {
+            (1, _) => u64::from(u32::MAX),
+            _ if !vlr.uses_variable_size_chunks() => u64::from(vlr.chunk_size()),
+            (_, Some(t)) => match t.as_ref().get(k) {
+                Some(e) => e.point_count,
+                None => break, // laz indexes past the table here and fails
+            },
+            (_, None) => own,
+        };
+        if points == 0 {
+            break; // laz never leaves a chunk it counts no points in
         }
-    }
-    if let Some(t) = &table {
-        let mut at = offset + 8;
-        for e in t.as_ref() {
-            if at >= len || check(at)?.is_none() {
-                break;
-            }
-            at = at.saturating_add(e.byte_count);
-        }
+        read = read.saturating_add(points);
+        at = next;
+        k += 1;
     }
     Ok(())
 }
@@ -397,11 +404,87 @@ pub fn read_bytes(path: &Path, data: &[u8]) -> Result<Cloud, IoError> {
 /// As [`read_bytes`].
 pub fn read_owned(path: &Path, data: Vec<u8>) -> Result<Cloud, IoError> {
     precheck(path, &data)?;
+    let compressed = data.get(104).is_some_and(|f| f & 0xC0 != 0);
+    if !compressed {
+        return decode_caught(path, data, compressed);
+    }
+    // LAZ decodes on a thread of its own with a large (lazily committed) stack, so that
+    // the recursion guard of `StackGuarded` trips long before the stack ends.
+    std::thread::scope(|s| {
+        let worker = std::thread::Builder::new()
+            .name("laz-decode".into())
+            .stack_size(LAZ_STACK_BYTES)
+            .spawn_scoped(s, || decode_caught(path, data, compressed));
+        match worker {
+            Ok(h) => h.join().unwrap_or_else(|_| {
+                Err(IoError::Corrupt { path: path.to_path_buf(), at: At::Byte(0), what: "LAZ decoder failed".into() })
+            }),
+            Err(e) => Err(IoError::Io { path: path.to_path_buf(), error: e }),
+        }
+    })
+}
+
+/// Stack of the LAZ decoding thread: virtual, committed only as far as it is used.
+const LAZ_STACK_BYTES: usize = 1 << 30;
+
+/// Deepest the LAZ decoder may recurse (stack bytes below where decoding began) before
+/// its next read from the file is refused. laz 0.13's GPS-time decoders recurse once per
+/// "switch sequence" symbol, and a corrupt stream can repeat that symbol without end
+/// (found by fuzzing: a stack overflow, which no `catch_unwind` can catch; the case kept
+/// in the regression tests reaches 23 MB). A valid stream switches at most once per
+/// point, a few kB deep. At most ~10^5 symbols decode per byte read
+/// (LASzip's models keep every symbol's count at least 1 in 2^16), so the stack grows by
+/// far less than `LAZ_STACK_BYTES - LAZ_MAX_DEPTH` between two reads.
+const LAZ_MAX_DEPTH: usize = 8 << 20;
+
+/// The file's bytes as the `las` reader sees them, refusing reads once the decoding
+/// thread's stack has grown [`LAZ_MAX_DEPTH`] below the depth at which decoding began.
+struct StackGuarded {
+    inner: Cursor<Vec<u8>>,
+    base: usize,
+    tripped: std::sync::Arc<std::sync::atomic::AtomicBool>,
+}
+
+/// The address of a local: how deep the stack is here (it grows downwards).
+#[inline(never)]
+fn stack_here() -> usize {
+    let marker = 0u8;
+    std::hint::black_box(std::ptr::addr_of!(marker)) as usize
+}
+
+impl std::io::Read for StackGuarded {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        if self.base.saturating_sub(stack_here()) > LAZ_MAX_DEPTH {
+            self.tripped.store(true, std::sync::atomic::Ordering::Relaxed);
+            return Err(std::io::Error::other("LAZ decoder recursion too deep"));
+        }
+        self.inner.read(buf)
+    }
+}
+
+impl std::io::Seek for StackGuarded {
+    fn seek(&mut self, pos: std::io::SeekFrom) -> std::io::Result<u64> {
+        self.inner.seek(pos)
+    }
+}
+
+/// [`decode`], with a panic inside the decoder, or the recursion guard tripping, turned
+/// into [`IoError::Corrupt`].
+fn decode_caught(path: &Path, data: Vec<u8>, compressed: bool) -> Result<Cloud, IoError> {
+    let tripped = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let source = StackGuarded { inner: Cursor::new(data), base: stack_here(), tripped: tripped.clone() };
+    let corrupt = |what: String| IoError::Corrupt { path: path.to_path_buf(), at: At::Byte(0), what };
     // The laz crate's arithmetic decoder indexes its tables with values read from the
     // stream and panics on some corrupt streams (found by fuzzing, laz 0.13.0). Such a
     // panic is turned into an error here; nothing it touched outlives the call.
-    let compressed = data.get(104).is_some_and(|f| f & 0xC0 != 0);
-    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| decode(path, data))) {
+    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| decode(path, source)));
+    if tripped.load(std::sync::atomic::Ordering::Relaxed) {
+        return Err(corrupt(format!(
+            "LAZ decoder recursed more than {} MiB deep (a corrupt GPS-time stream)",
+            LAZ_MAX_DEPTH >> 20
+        )));
+    }
+    match result {
         Ok(r) => r,
         Err(payload) => {
             let msg = payload
@@ -409,23 +492,14 @@ pub fn read_owned(path: &Path, data: Vec<u8>) -> Result<Cloud, IoError> {
                 .map(|s| s.to_string())
                 .or_else(|| payload.downcast_ref::<String>().cloned())
                 .unwrap_or_default();
-            Err(IoError::Corrupt {
-                path: path.to_path_buf(),
-                at: At::Byte(0),
-                what: format!("{} decoder failed: {msg}", if compressed { "LAZ" } else { "LAS" }),
-            })
+            Err(corrupt(format!("{} decoder failed: {msg}", if compressed { "LAZ" } else { "LAS" })))
         }
     }
 }
 
-fn decode(path: &Path, data: Vec<u8>) -> Result<Cloud, IoError> {
-    let offset = u64::from(u32_at(&data, 96).unwrap_or(0));
-    let count = match (data.get(25), u64_at(&data, 247)) {
-        (Some(4), Some(n)) if n > 0 => n,
-        _ => u64::from(u32_at(&data, 107).unwrap_or(0)),
-    };
-    precheck_layers(path, &data, offset, count)?;
-    let mut reader = las::Reader::new(Cursor::new(data)).map_err(las_err(path))?;
+fn decode(path: &Path, source: StackGuarded) -> Result<Cloud, IoError> {
+    precheck_layers(path, source.inner.get_ref())?;
+    let mut reader = las::Reader::new(source).map_err(las_err(path))?;
     let header = reader.header().clone();
     let fmt = *header.point_format();
     let count = header.number_of_points();
@@ -746,6 +820,40 @@ mod tests {
             // Car has no ASPRS class (1), road surface is 11.
             assert_eq!(back.extra("classification").unwrap().values, vec![1.0, 11.0]);
         }
+    }
+
+    #[test]
+    fn reads_are_refused_past_the_depth_limit() {
+        use std::io::Read;
+        // Recurses, reading one byte per frame of a little over 4 kB: the guard must
+        // refuse a read once the stack is LAZ_MAX_DEPTH below where the source was made,
+        // long before the 1 MiB of data runs out.
+        fn probe(src: &mut StackGuarded, levels: &mut usize) -> std::io::Result<usize> {
+            *levels += 1;
+            let mut pad = [0u8; 4096];
+            std::hint::black_box(&mut pad);
+            src.read_exact(&mut pad[..1])?;
+            let below = probe(src, levels)?;
+            Ok(below + usize::from(pad[0]))
+        }
+        let levels = std::thread::Builder::new()
+            .stack_size(LAZ_STACK_BYTES)
+            .spawn(|| {
+                let tripped = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+                let mut src = StackGuarded {
+                    inner: Cursor::new(vec![0u8; 1 << 20]),
+                    base: stack_here(),
+                    tripped: tripped.clone(),
+                };
+                let mut levels = 0;
+                assert!(probe(&mut src, &mut levels).is_err());
+                assert!(tripped.load(std::sync::atomic::Ordering::Relaxed), "stopped by the end of the data");
+                levels
+            })
+            .unwrap()
+            .join()
+            .unwrap();
+        assert!((1000..=2100).contains(&levels), "{levels} levels of ~4 kB for an 8 MiB limit");
     }
 
     #[test]
