@@ -677,7 +677,7 @@ impl Ingest {
         let dt = (t1 - t0) as f64 * 1e-9;
         let d = z1 - z0;
         let yaw = d.y.atan2(d.x);
-        // Wheel speeds over [t0, t1] give the speed at t0 and the forward acceleration.
+        // Wheel speeds over [t0, t1]: the speed at t0 and the forward acceleration.
         let odo: Vec<(i64, f64)> = self
             .pre
             .iter()
@@ -686,17 +686,17 @@ impl Ingest {
                 _ => None,
             })
             .collect();
-        // Least-squares line through the wheel speeds: speed at t0 and acceleration.
-        let (speed0, accel) = if odo.len() >= 2 {
-            let n = odo.len() as f64;
-            let ts: Vec<f64> = odo.iter().map(|o| (o.0 - t0) as f64 * 1e-9).collect();
-            let (mt, mv) = (ts.iter().sum::<f64>() / n, odo.iter().map(|o| o.1).sum::<f64>() / n);
-            let sxx: f64 = ts.iter().map(|t| (t - mt).powi(2)).sum();
-            let sxy: f64 = ts.iter().zip(&odo).map(|(t, o)| (t - mt) * (o.1 - mv)).sum();
-            let a = if sxx > 0.0 { sxy / sxx } else { 0.0 };
-            (mv - a * mt, a)
-        } else {
-            (odo.first().map_or(d.xy().norm() / dt, |o| o.1), 0.0)
+        // The speed at each end of the window from the wheel speeds nearest it, and the
+        // mean acceleration between them: the IMU's mean specific force over the window is
+        // exactly that velocity change over the time, whatever the speed did in between (a
+        // line fitted through the speeds is not, when the vehicle pulls away in a jolt).
+        let (speed0, accel, mean_speed) = match (odo.first(), odo.last()) {
+            (Some(a), Some(b)) if b.0 > a.0 => {
+                let mean = odo.iter().map(|o| o.1).sum::<f64>() / odo.len() as f64;
+                (a.1, (b.1 - a.1) / ((b.0 - a.0) as f64 * 1e-9), mean)
+            }
+            (Some(a), _) => (a.1, 0.0, a.1),
+            _ => (d.xy().norm() / dt, 0.0, d.xy().norm() / dt),
         };
         // Means over the same window as the wheel-speed acceleration, [t0, t1]: IMU samples
         // are interval means, so their mean is the mean specific force over the window,
@@ -715,7 +715,7 @@ impl Ingest {
         let fm = imu.iter().map(|s| s.1).sum::<V3>() / imu.len() as f64;
         let wm = imu.iter().map(|s| s.0).sum::<V3>() / imu.len() as f64;
         let fx = fm.x - accel;
-        let fy = fm.y - (speed0 + 0.5 * accel * dt) * wm.z;
+        let fy = fm.y - mean_speed * wm.z;
         let pitch = (-fx / GRAVITY).clamp(-1.0, 1.0).asin();
         let roll = fy.atan2(fm.z);
         let q = Uq::from_euler_angles(roll, pitch, yaw);

@@ -74,6 +74,15 @@ impl NavState {
 }
 
 /// Noise model. IMU noise is per sample (what `sensor_msgs/Imu` covariances state).
+///
+/// The defaults are an IP-S2-class vehicle's sensor figures (a tactical-grade IMU: 0.02
+/// m/s² and 2 mrad/s per 200 Hz sample, biases to 0.01 m/s² and 0.5 mrad/s), with the
+/// non-holonomic constraint at 1 cm/s, as for a rigidly mounted sensor head on a car that
+/// neither slips nor bounces. On a vehicle with soft suspension raise `nhc_sigma` to
+/// 0.05–0.1 m/s; on a consumer-grade IMU raise the noise and bias figures to its data
+/// sheet's. Set to the sensor figures, the smoother beats looser "safety" floors on the
+/// test world (`BENCHMARKS.md`, lidar_ingest): the looser constraint let pitch trade
+/// against the accelerometer bias on straight road.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct NoiseModel {
@@ -108,19 +117,19 @@ pub struct NoiseModel {
 impl Default for NoiseModel {
     fn default() -> Self {
         Self {
-            accel_sigma: 0.1,
-            gyro_sigma: 0.01,
+            accel_sigma: 0.02,
+            gyro_sigma: 0.002,
             accel_bias_walk: 1e-4,
             gyro_bias_walk: 1e-6,
             scale_walk: 1e-6,
             odom_speed_sigma: 0.02,
-            nhc_sigma: 0.05,
+            nhc_sigma: 0.01,
             gnss_sigma: 0.02,
             gnss_gate_sigma: 6.0,
             init_tilt_deg: 1.0,
             init_yaw_deg: 2.0,
-            init_accel_bias: 0.05,
-            init_gyro_bias: 0.002,
+            init_accel_bias: 0.01,
+            init_gyro_bias: 0.0005,
             init_scale: 0.01,
         }
     }

@@ -109,11 +109,12 @@ fn demo_drive_georeferencing_error() {
     );
     assert!(est.rmse <= 0.02, "RMSE {:.4} m > 2 cm", est.rmse);
     assert!(est.p99 <= 0.05, "p99 {:.4} m > 5 cm", est.p99);
-    // The issue asks for ≤ 1.2× the true-trajectory error; this gets ~1.45× (BENCHMARKS.md,
-    // "lidar_ingest"). The bound guards what is reached; the 1.2× goal is still open.
+    // The issue asks for ≤ 1.2× the true-trajectory error; this drive gets ~1.27× (longer
+    // drives get 0.95–0.99×: BENCHMARKS.md, "lidar_ingest"). The bound guards what is
+    // reached; the 1.2× goal is still open on this drive.
     assert!(
-        est.rmse <= 1.5 * reference.rmse,
-        "RMSE {:.4} m > 1.5 × {:.4} m (true trajectory)",
+        est.rmse <= 1.35 * reference.rmse,
+        "RMSE {:.4} m > 1.35 × {:.4} m (true trajectory)",
         est.rmse,
         reference.rmse
     );
