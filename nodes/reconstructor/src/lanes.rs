@@ -200,6 +200,11 @@ pub struct MarkingLine {
     pub length_m: f64,
     /// Fraction of that span's grid cells holding its points.
     pub coverage: f64,
+    /// Each painted line's centre over the span, every `grid_m` (one for a single line,
+    /// two for a double line), z from the road; what [`crate::markings`] sweeps a painted
+    /// line along where the scan rays missed it. Not serialised.
+    #[serde(skip)]
+    pub parts: Vec<Vec<[f64; 3]>>,
 }
 
 /// A road segment between junctions (or free ends).
@@ -1471,6 +1476,22 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
                     kind: l.kind.to_string(),
                     length_m: l.s_hi - l.s_lo,
                     coverage: l.coverage,
+                    parts: l
+                        .parts
+                        .iter()
+                        .map(|sp| {
+                            let n = ((l.s_hi - l.s_lo) / cfg.grid_m).ceil().max(1.0) as usize;
+                            (0..=n)
+                                .map(|k| {
+                                    let s = l.s_lo + (l.s_hi - l.s_lo) * k as f64 / n as f64;
+                                    let d = sp.eval(s);
+                                    let p = reference.point(s, d);
+                                    [p[0], p[1], z_at(s, d, p)]
+                                })
+                                .filter(|p| p.iter().all(|v| v.is_finite()))
+                                .collect()
+                        })
+                        .collect(),
                 })
                 .collect(),
         });

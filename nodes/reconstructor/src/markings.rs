@@ -9,9 +9,20 @@
 //! `link_m` apart along it, then into equal lengths of at most `segment_m`, each on the
 //! chord through its neighbours' centres (curved lines become polylines). Each strip is
 //! the rectangle of its points along that axis, `pad_m` longer at both ends, as wide as
-//! its points spread across (2nd–98th percentile), but never less than a painted line
+//! its points spread across (2nd–98th percentile) plus half the spacing of its ray tracks
+//! on each side (the outermost rays lie inside the paint; at most `pad_m`), but never less than a painted line
 //! (`min_width_m`, 15 cm) nor more than `max_width_m`. So a line crossed by one scan ray
 //! per profile (a few points 15–20 cm apart) still becomes the full painted strip.
+//!
+//! **Swept lines** (template path, `sweep_lines`): a line scanner driving along the road
+//! hits a 15 cm line with one ray per profile or none, so for metres at a time a line
+//! gets no points at all. The lane fit ([`crate::lanes`]) follows every solid, edge and
+//! double line as a spline through its points and bridges those gaps; the painted line
+//! template (`min_width_m` wide, two for a double line) is swept along each, over the span
+//! of its points, as strips of `drape_m`, and the point strips lying on a swept line
+//! (centre within 10 cm of its edge, axis within 20° of it, no wider than two lines) are
+//! dropped for it. Dashed lines, stop lines and zebras keep their point strips: their
+//! pieces are where the paint is.
 //!
 //! **Raster path** (`method: raster`): marking points are binned on a fine grid (10 cm),
 //! the occupied cells closed by one cell (the scan lines leave gaps along the drive) and
@@ -65,6 +76,10 @@ pub struct MarkingConfig {
     pub pad_m: f64,
     /// Template path: the strips' mesh follows the road every this many metres.
     pub drape_m: f64,
+    /// Template path: sweep a painted line (`min_width_m` wide) along every solid, edge
+    /// and double line the lane fit found, over the span of its points, replacing the
+    /// point strips that lie on it (see the module docs).
+    pub sweep_lines: bool,
 }
 
 impl Default for MarkingConfig {
@@ -82,6 +97,7 @@ impl Default for MarkingConfig {
             max_width_m: 0.6,
             pad_m: 0.075,
             drape_m: 0.5,
+            sweep_lines: true,
         }
     }
 }
@@ -117,8 +133,11 @@ pub struct MarkingStats {
     pub points: usize,
     pub cells: usize,
     pub pieces: usize,
-    /// Template path: strips fitted (each one rectangle draped on the road).
+    /// Template path: strips fitted (each one rectangle draped on the road), swept ones
+    /// included.
     pub strips: usize,
+    /// Template path: strips swept along the lane fit's lines.
+    pub swept_strips: usize,
     pub dropped_specks: usize,
     pub area_m2: f64,
     pub triangles: usize,
@@ -139,13 +158,62 @@ pub struct Markings {
 /// # Errors
 /// [`ReconError::Param`] for a cell that is not positive and finite.
 pub fn markings(points: &[[f64; 3]], surface: Option<&HeightGrid>, cfg: &MarkingConfig) -> Result<Markings> {
+    markings_with_lines(points, surface, &[], cfg)
+}
+
+/// [`markings`], with the centre polylines of the solid lines found by the lane fit to
+/// sweep painted lines along (template path with `sweep_lines`; see the module docs).
+///
+/// # Errors
+/// As [`markings`].
+pub fn markings_with_lines(
+    points: &[[f64; 3]],
+    surface: Option<&HeightGrid>,
+    lines: &[Vec<[f64; 3]>],
+    cfg: &MarkingConfig,
+) -> Result<Markings> {
     cfg.check()?;
     let finite: Vec<[f64; 3]> = points.iter().filter(|p| p.iter().all(|v| v.is_finite())).copied().collect();
     let heights = Heights::new(&finite, surface, cfg.cell_m, cfg.lift_m);
+    let lines: &[Vec<[f64; 3]>] = if cfg.sweep_lines { lines } else { &[] };
     match cfg.method {
-        MarkingMethod::Template => Ok(template(&finite, &heights, cfg)),
+        MarkingMethod::Template => Ok(template(&finite, lines, &heights, cfg)),
         MarkingMethod::Raster => raster(&finite, &heights, cfg),
     }
+}
+
+/// Strips of one painted line (`half_w` each side) along the polyline `line`, one per
+/// pair of its points (non-finite points and zero-length steps skipped).
+fn swept_strips(line: &[[f64; 3]], half_w: f64) -> Vec<Strip> {
+    let pts: Vec<[f64; 2]> = line.iter().filter(|p| p[0].is_finite() && p[1].is_finite()).map(|p| [p[0], p[1]]).collect();
+    pts.windows(2)
+        .filter_map(|w| {
+            let d = [w[1][0] - w[0][0], w[1][1] - w[0][1]];
+            let len = (d[0] * d[0] + d[1] * d[1]).sqrt();
+            (len > 1e-6).then(|| Strip {
+                c: [0.5 * (w[0][0] + w[1][0]), 0.5 * (w[0][1] + w[1][1])],
+                u: [d[0] / len, d[1] / len],
+                a0: -0.5 * len,
+                a1: 0.5 * len,
+                half_w,
+            })
+        })
+        .collect()
+}
+
+/// Whether the point strip `p` lies on one of the swept strips: its centre within 10 cm
+/// of a swept strip's edge, its axis within 20° of it, and no wider than two lines.
+fn on_swept(p: &Strip, swept: &[Strip], min_width: f64) -> bool {
+    if 2.0 * p.half_w > 2.0 * min_width + 1e-9 {
+        return false;
+    }
+    let cos_max = 20f64.to_radians().cos();
+    swept.iter().any(|s| {
+        let d = [p.c[0] - s.c[0], p.c[1] - s.c[1]];
+        let a = d[0] * s.u[0] + d[1] * s.u[1];
+        let b = -d[0] * s.u[1] + d[1] * s.u[0];
+        a >= s.a0 - 0.1 && a <= s.a1 + 0.1 && b.abs() <= s.half_w + 0.1 && (p.u[0] * s.u[0] + p.u[1] * s.u[1]).abs() >= cos_max
+    })
 }
 
 /// The paint's height at `(x, y)`: the road surface when it covers it, else the mean
@@ -247,6 +315,31 @@ fn across_bounds(sorted: &[f64]) -> (f64, f64) {
     }
 }
 
+/// The spacing of the ray tracks across a strip: a line scanner's rays each trace a line
+/// along the road, so the sorted across-offsets of a strip's points fall into tracks
+/// (values within 3 cm of the previous); the median gap between neighbouring tracks'
+/// means, 0 with fewer than two tracks.
+fn track_spacing(sorted_across: &[f64]) -> f64 {
+    let mut tracks: Vec<(f64, usize)> = Vec::new();
+    let mut prev = f64::NEG_INFINITY;
+    for &a in sorted_across {
+        match tracks.last_mut() {
+            Some(t) if a - prev <= 0.03 => {
+                t.0 += a;
+                t.1 += 1;
+            }
+            _ => tracks.push((a, 1)),
+        }
+        prev = a;
+    }
+    if tracks.len() < 2 {
+        return 0.0;
+    }
+    let means: Vec<f64> = tracks.iter().map(|t| t.0 / t.1 as f64).collect();
+    let gaps = sorted(means.windows(2).map(|w| w[1] - w[0]).collect());
+    gaps[gaps.len() / 2]
+}
+
 fn project(pts: &[[f64; 2]], c: [f64; 2], axis: [f64; 2]) -> Vec<f64> {
     pts.iter().map(|p| (p[0] - c[0]) * axis[0] + (p[1] - c[1]) * axis[1]).collect()
 }
@@ -261,7 +354,13 @@ fn strip_on_axis(pts: &[[f64; 2]], u: [f64; 2], cfg: &MarkingConfig) -> Strip {
     let c = principal(pts, u).0;
     let v = [-u[1], u[0]];
     let along = sorted(project(pts, c, u));
-    let (lo, hi) = across_bounds(&sorted(project(pts, c, v)));
+    let across = sorted(project(pts, c, v));
+    let (lo, hi) = across_bounds(&across);
+    // The outermost rays lie inside the paint: half a ray spacing more on each side.
+    let (lo, hi) = {
+        let pad = 0.5 * track_spacing(&across).min(2.0 * cfg.pad_m);
+        (lo - pad, hi + pad)
+    };
     let mid = 0.5 * (lo + hi);
     Strip {
         c: [c[0] + mid * v[0], c[1] + mid * v[1]],
@@ -446,7 +545,7 @@ fn link_pieces(pts: &[[f64; 2]], link: f64) -> Vec<Vec<usize>> {
 }
 
 /// The template path, on finite points.
-fn template(finite: &[[f64; 3]], heights: &Heights, cfg: &MarkingConfig) -> Markings {
+fn template(finite: &[[f64; 3]], lines: &[Vec<[f64; 3]>], heights: &Heights, cfg: &MarkingConfig) -> Markings {
     let mut stats = MarkingStats { points: finite.len(), ..MarkingStats::default() };
     let xy: Vec<[f64; 2]> = finite.iter().map(|p| [p[0], p[1]]).collect();
     let mut strips = Vec::new();
@@ -457,6 +556,12 @@ fn template(finite: &[[f64; 3]], heights: &Heights, cfg: &MarkingConfig) -> Mark
         }
         stats.pieces += 1;
         split_piece(piece.iter().map(|&i| xy[i]).collect(), [1.0, 0.0], 0, cfg, &mut strips);
+    }
+    if !lines.is_empty() {
+        let swept: Vec<Strip> = lines.iter().flat_map(|l| swept_strips(l, 0.5 * cfg.min_width_m)).collect();
+        strips.retain(|p| !on_swept(p, &swept, cfg.min_width_m));
+        stats.swept_strips = swept.len();
+        strips.extend(swept);
     }
     stats.strips = strips.len();
     let mut mesh = Mesh::default();

@@ -17,7 +17,7 @@ use crate::assets::{self, Asset, BuildingConfig, PoleConfig, VegetationConfig};
 use crate::error::{ReconError, Result};
 use crate::gltf::{write_glb, GlbPart};
 use crate::lanes::{lanes, LaneConfig, Lanes};
-use crate::markings::{markings, MarkingConfig, Markings};
+use crate::markings::{markings_with_lines, MarkingConfig, Markings};
 use crate::mesh::{write_atomic, write_obj, Mesh, ObjPart};
 use crate::surface::{reconstruct_surface, Surface, SurfaceConfig};
 
@@ -172,10 +172,6 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
     tick("road_s", t);
 
     let t = Instant::now();
-    let marks = markings(&by_class[label::ROAD_MARKING as usize], road.as_ref().map(|s| &s.grid), &cfg.markings)?;
-    tick("markings_s", t);
-
-    let t = Instant::now();
     // The lanes' footprint: the laser's road where the laser saw any. Lane lines come from
     // the laser's marking points only, and the image cloud's ground beyond the drive (its
     // labels the weaker ones: a road-coloured yard or verge joins the road) turns the
@@ -188,6 +184,23 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
     let lane_graph =
         lanes(lane_road, &by_class[label::ROAD_MARKING as usize], road.as_ref().map(|s| &s.grid), &cfg.lanes)?;
     tick("lanes_s", t);
+
+    let t = Instant::now();
+    // The solid lines the lane fit followed, swept where the rays missed them.
+    let solid: Vec<Vec<[f64; 3]>> = lane_graph
+        .segments
+        .iter()
+        .flat_map(|sg| sg.lines.iter())
+        .filter(|l| l.kind != "dashed")
+        .flat_map(|l| l.parts.iter().cloned())
+        .collect();
+    let marks = markings_with_lines(
+        &by_class[label::ROAD_MARKING as usize],
+        road.as_ref().map(|s| &s.grid),
+        &solid,
+        &cfg.markings,
+    )?;
+    tick("markings_s", t);
 
     let t = Instant::now();
     let (mut veg_assets, vegetation) = assets::vegetation(&by_class[label::TREE as usize], &cfg.vegetation)?;

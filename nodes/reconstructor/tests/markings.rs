@@ -7,7 +7,8 @@ mod common;
 
 use std::collections::HashSet;
 
-use tjy_reconstructor::markings::{markings, MarkingConfig, MarkingMethod};
+use tjy_reconstructor::lanes::{lanes, LaneConfig};
+use tjy_reconstructor::markings::{markings_with_lines, MarkingConfig, MarkingMethod};
 use tjy_reconstructor::mesh::Mesh;
 use tjy_reconstructor::surface::{reconstruct_surface, SurfaceConfig};
 
@@ -71,7 +72,9 @@ fn marking_meshes_overlap_the_true_polygons() {
         serde_json::from_str(&std::fs::read_to_string(d.truth_dir.join("markings.json")).expect("markings.json"))
             .expect("json");
     let mut truth: HashSet<(i64, i64)> = HashSet::new();
+    let mut kind_of: std::collections::BTreeMap<(i64, i64), String> = Default::default();
     for mk in js["markings"].as_array().expect("array") {
+        let kind = mk["kind"].as_str().unwrap_or("?").to_string();
         let poly: Vec<[f64; 2]> = mk["polygon"]
             .as_array()
             .expect("polygon")
@@ -92,39 +95,73 @@ fn marking_meshes_overlap_the_true_polygons() {
                 let (x, y) = ((i as f64 + 0.5) * RES, (j as f64 + 0.5) * RES);
                 if near.contains(&(i, j)) && inside(&poly, x, y) {
                     truth.insert((i, j));
+                    kind_of.insert((i, j), kind.clone());
                 }
             }
         }
     }
+    // The solid lines the lane fit follows (what `tjy reconstruct` sweeps).
+    let road = common::of_class(&d.estimated, &[1]);
+    let lane_graph = lanes(&road, &marks, Some(&surface.grid), &LaneConfig::default()).expect("lanes");
+    let solid: Vec<Vec<[f64; 3]>> = lane_graph
+        .segments
+        .iter()
+        .flat_map(|sg| sg.lines.iter())
+        .filter(|l| l.kind != "dashed")
+        .flat_map(|l| l.parts.iter().cloned())
+        .collect();
     let mut iou_of = Vec::new();
-    for method in [MarkingMethod::Template, MarkingMethod::Raster] {
-        let mc = MarkingConfig { method, ..MarkingConfig::default() };
-        let m = markings(&marks, Some(&surface.grid), &mc).expect("markings");
+    let runs = [
+        ("template + swept lines", MarkingMethod::Template, true),
+        ("template, points only", MarkingMethod::Template, false),
+        ("raster", MarkingMethod::Raster, false),
+    ];
+    for (name, method, sweep_lines) in runs {
+        let mc = MarkingConfig { method, sweep_lines, ..MarkingConfig::default() };
+        let m = markings_with_lines(&marks, Some(&surface.grid), &solid, &mc).expect("markings");
         let pred: HashSet<(i64, i64)> = mesh_cells(&m.mesh).into_iter().filter(|k| near.contains(k)).collect();
         let inter = pred.intersection(&truth).count() as f64;
         let iou = inter / pred.union(&truth).count() as f64;
         let precision = inter / pred.len() as f64;
         let recall = inter / truth.len() as f64;
         eprintln!(
-            "markings ({method:?}): {} points -> {} pieces, {} strips, {} triangles; IoU {iou:.3} (precision {precision:.3}, recall {recall:.3}) over {:.1} m² of true marking in the scanned road",
+            "markings ({name}): {} points -> {} pieces, {} strips ({} swept), {} triangles; IoU {iou:.3} (precision {precision:.3}, recall {recall:.3}) over {:.1} m² of true marking in the scanned road",
             marks.len(),
             m.stats.pieces,
             m.stats.strips,
+            m.stats.swept_strips,
             m.mesh.triangles.len(),
             truth.len() as f64 * RES * RES
         );
+        let mut per_kind: std::collections::BTreeMap<&str, (usize, usize)> = Default::default();
+        for (k, kind) in &kind_of {
+            let e = per_kind.entry(kind.as_str()).or_default();
+            e.1 += 1;
+            if pred.contains(k) {
+                e.0 += 1;
+            }
+        }
+        let kinds: Vec<String> = per_kind
+            .iter()
+            .map(|(k, (hit, all))| format!("{k} {:.2} of {:.1} m²", *hit as f64 / *all as f64, *all as f64 * RES * RES))
+            .collect();
+        eprintln!("  recall by kind: {}", kinds.join(", "));
         iou_of.push((iou, precision));
     }
     // The issue asks for IoU ≥ 0.8. 86 % of the true paint is within 30 cm of a marking
     // point but only ~10 % of its 5 cm cells hold one: far lines are hit by one ray per
-    // profile, every 15 cm. The strips (template path) restore a line's width and length
-    // where it was hit (IoU ~0.53, raster ~0.48); lines never hit along metres of their
-    // length, and the widths of single-ray lines (15 cm assumed), are what is left. The
-    // test holds what is reached.
+    // profile, every 15 cm, or for metres by none. The strips restore a line's width and
+    // length where it was hit, the swept lines bridge the solid lines the lane fit follows
+    // (IoU ~0.58, points only ~0.56, raster ~0.48); what is left is the lines the fit does
+    // not find (far edge lines), the zebra bars and dashes never hit, and the widths of
+    // single-ray lines (15 cm assumed). The test holds what is reached.
     let (iou, precision) = iou_of[0];
-    assert!(iou >= 0.5, "template IoU {iou:.3}");
-    assert!(precision >= 0.78, "template precision {precision:.3}");
+    assert!(iou >= 0.56, "template + swept lines IoU {iou:.3}");
+    assert!(precision >= 0.78, "template + swept lines precision {precision:.3}");
     let (iou, precision) = iou_of[1];
+    assert!(iou >= 0.53, "template IoU {iou:.3}");
+    assert!(precision >= 0.78, "template precision {precision:.3}");
+    let (iou, precision) = iou_of[2];
     assert!(iou >= 0.42, "raster IoU {iou:.3}");
     assert!(precision >= 0.75, "raster precision {precision:.3}");
 }
