@@ -243,6 +243,18 @@ pub struct Lanes {
 }
 
 impl Lanes {
+    /// The centre polylines of every painted line the fit followed as solid, edge or
+    /// double (two for a double line): what [`crate::markings::markings_with_lines`]
+    /// sweeps. Dashed lines are left to their points.
+    pub fn solid_lines(&self) -> Vec<Vec<[f64; 3]>> {
+        self.segments
+            .iter()
+            .flat_map(|sg| sg.lines.iter())
+            .filter(|l| l.kind != "dashed")
+            .flat_map(|l| l.parts.iter().cloned())
+            .collect()
+    }
+
     /// The `centerlines.json` array: `[{"id", "points": [[x, y, z], ...], "segment",
     /// "direction", "index", "width_m", "successors"}]`, points in driving order.
     pub fn centerlines_json(&self) -> serde_json::Value {

@@ -185,7 +185,8 @@ pub fn markings_with_lines(
 /// Strips of one painted line (`half_w` each side) along the polyline `line`, one per
 /// pair of its points (non-finite points and zero-length steps skipped).
 fn swept_strips(line: &[[f64; 3]], half_w: f64) -> Vec<Strip> {
-    let pts: Vec<[f64; 2]> = line.iter().filter(|p| p[0].is_finite() && p[1].is_finite()).map(|p| [p[0], p[1]]).collect();
+    let pts: Vec<[f64; 2]> =
+        line.iter().filter(|p| p[0].is_finite() && p[1].is_finite()).map(|p| [p[0], p[1]]).collect();
     pts.windows(2)
         .filter_map(|w| {
             let d = [w[1][0] - w[0][0], w[1][1] - w[0][1]];
@@ -212,7 +213,10 @@ fn on_swept(p: &Strip, swept: &[Strip], min_width: f64) -> bool {
         let d = [p.c[0] - s.c[0], p.c[1] - s.c[1]];
         let a = d[0] * s.u[0] + d[1] * s.u[1];
         let b = -d[0] * s.u[1] + d[1] * s.u[0];
-        a >= s.a0 - 0.1 && a <= s.a1 + 0.1 && b.abs() <= s.half_w + 0.1 && (p.u[0] * s.u[0] + p.u[1] * s.u[1]).abs() >= cos_max
+        a >= s.a0 - 0.1
+            && a <= s.a1 + 0.1
+            && b.abs() <= s.half_w + 0.1
+            && (p.u[0] * s.u[0] + p.u[1] * s.u[1]).abs() >= cos_max
     })
 }
 

@@ -187,13 +187,7 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
 
     let t = Instant::now();
     // The solid lines the lane fit followed, swept where the rays missed them.
-    let solid: Vec<Vec<[f64; 3]>> = lane_graph
-        .segments
-        .iter()
-        .flat_map(|sg| sg.lines.iter())
-        .filter(|l| l.kind != "dashed")
-        .flat_map(|l| l.parts.iter().cloned())
-        .collect();
+    let solid = lane_graph.solid_lines();
     let marks = markings_with_lines(
         &by_class[label::ROAD_MARKING as usize],
         road.as_ref().map(|s| &s.grid),

@@ -103,13 +103,7 @@ fn marking_meshes_overlap_the_true_polygons() {
     // The solid lines the lane fit follows (what `tjy reconstruct` sweeps).
     let road = common::of_class(&d.estimated, &[1]);
     let lane_graph = lanes(&road, &marks, Some(&surface.grid), &LaneConfig::default()).expect("lanes");
-    let solid: Vec<Vec<[f64; 3]>> = lane_graph
-        .segments
-        .iter()
-        .flat_map(|sg| sg.lines.iter())
-        .filter(|l| l.kind != "dashed")
-        .flat_map(|l| l.parts.iter().cloned())
-        .collect();
+    let solid = lane_graph.solid_lines();
     let mut iou_of = Vec::new();
     let runs = [
         ("template + swept lines", MarkingMethod::Template, true),
