@@ -9,7 +9,7 @@
 //! brute-force scan.
 //!
 //! Invariants:
-//! - distances are squared Euclidean, summed in `f32` over dimensions in order
+//! - distances are squared Euclidean, summed in `f32` in eight lanes in a fixed order
 //!   ([`feature_distance2`]); among equal distances the smaller index wins, so answers are
 //!   a pure function of the features and the query;
 //! - features with a non-finite component are not indexed and such queries find nothing;
@@ -21,37 +21,64 @@ use rayon::prelude::*;
 /// Most points in a leaf.
 pub const LEAF_SIZE: usize = 12;
 
-/// The squared Euclidean distance between two descriptors, as every query reports it.
-#[inline]
-pub fn feature_distance2<const D: usize>(a: &[f32; D], b: &[f32; D]) -> f32 {
-    let mut s = 0.0f32;
-    for d in 0..D {
-        let x = a[d] - b[d];
-        s += x * x;
+/// Lanes of the distance sums: dimension `d` adds into lane `d % LANES`.
+const LANES: usize = 8;
+
+/// Adds the squared differences of dimensions `from..to` into their lanes.
+#[inline(always)]
+fn add_lanes<const D: usize>(a: &[f32; D], b: &[f32; D], from: usize, to: usize, acc: &mut [f32; LANES]) {
+    let mut d = from;
+    while d + LANES <= to {
+        for l in 0..LANES {
+            let x = a[d + l] - b[d + l];
+            acc[l] += x * x;
+        }
+        d += LANES;
     }
-    s
+    while d < to {
+        let x = a[d] - b[d];
+        acc[d % LANES] += x * x;
+        d += 1;
+    }
 }
 
-/// [`feature_distance2`], or `None` as soon as its partial sum exceeds `bound`: the sum
-/// (the same terms in the same order) only grows, so the full distance would exceed it too,
-/// and a point that cannot be offered costs a fraction of the dimensions.
+/// The lanes summed in a fixed tree.
+#[inline(always)]
+fn lane_sum(acc: &[f32; LANES]) -> f32 {
+    ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]))
+}
+
+/// The squared Euclidean distance between two descriptors, as every query reports it:
+/// summed in `f32` in [`LANES`] independent lanes (dimension `d` into lane `d % 8`, in
+/// order), then the lanes in a fixed tree. Eight independent sums instead of one chain
+/// of 33 dependent additions: the compiler vectorises them, and the result is the same
+/// bits on any machine (the order of every addition is fixed, with no fused multiply-add).
+#[inline]
+pub fn feature_distance2<const D: usize>(a: &[f32; D], b: &[f32; D]) -> f32 {
+    let mut acc = [0.0f32; LANES];
+    add_lanes(a, b, 0, D, &mut acc);
+    lane_sum(&acc)
+}
+
+/// [`feature_distance2`], or `None` as soon as a partial sum exceeds `bound`: after every
+/// 16 dimensions the lanes' sum is checked; each lane only grows and the fixed tree of
+/// additions is monotone in them (rounding is monotone), so the full distance would exceed
+/// the bound too, and a point that cannot be offered costs a fraction of the dimensions.
 #[inline]
 fn feature_distance2_within<const D: usize>(a: &[f32; D], b: &[f32; D], bound: f32) -> Option<f32> {
-    const BLOCK: usize = 8;
-    let mut s = 0.0f32;
+    const BLOCK: usize = 2 * LANES;
+    let mut acc = [0.0f32; LANES];
     let mut d = 0;
-    while d < D {
-        let end = (d + BLOCK).min(D);
-        while d < end {
-            let x = a[d] - b[d];
-            s += x * x;
-            d += 1;
-        }
-        if s > bound {
+    while d + BLOCK < D {
+        add_lanes(a, b, d, d + BLOCK, &mut acc);
+        d += BLOCK;
+        if lane_sum(&acc) > bound {
             return None;
         }
     }
-    Some(s)
+    add_lanes(a, b, d, D, &mut acc);
+    let s = lane_sum(&acc);
+    (s <= bound).then_some(s)
 }
 
 enum Node {
