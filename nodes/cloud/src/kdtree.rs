@@ -406,29 +406,6 @@ impl KdTree {
         out.truncate(want);
     }
 
-    /// [`KdTree::knn_into`], searched first as a radius query of `*radius` (when positive):
-    /// when that holds at least `k` points, its first `k` are the answer (every point
-    /// outside is farther than all inside), else the `k + 1` nearest search runs. On return
-    /// `*radius` is 1.25 × the k-th distance found, the guess for a next query nearby: for
-    /// queries in spatial order (a cloud's own points, a voxel grid's cells) the radius
-    /// query holds about 1.5–2 k points and costs less than the sorted heap of a nearest
-    /// search. The same answer as [`KdTree::knn_into`] whatever `*radius` is.
-    pub fn knn_into_hinted(&self, q: [f32; 3], k: usize, radius: &mut f32, out: &mut Vec<Neighbour>) {
-        let want = k.min(self.indexed);
-        if want > 0 && radius.is_finite() && *radius > 0.0 {
-            self.radius_into(q, *radius, out);
-            if out.len() >= want {
-                out.truncate(want);
-                *radius = 1.25 * out[want - 1].dist2.sqrt();
-                return;
-            }
-        }
-        self.knn_into(q, k, out);
-        if out.len() == want && want > 0 {
-            *radius = 1.25 * out[want - 1].dist2.sqrt();
-        }
-    }
-
     /// The nearest indexed point to `q` (smallest index among equidistant ones); `None` for
     /// an empty tree or a non-finite `q`.
     pub fn nearest(&self, q: [f32; 3]) -> Option<Neighbour> {

@@ -94,21 +94,8 @@ fn brute_radius(pts: &[[f32; 3]], q: [f32; 3], r: f32) -> Vec<Neighbour> {
 fn check_knn(pts: &[[f32; 3]], queries: &[[f32; 3]], ks: &[usize]) {
     let tree = KdTree::new(pts);
     for &k in ks {
-        // The hinted search carries its radius from query to query, as its callers do,
-        // and is also tried with hints too small, exact and too large.
-        let mut carried = 0.0f32;
-        let mut buf = Vec::new();
         for (qi, &q) in queries.iter().enumerate() {
-            let want = brute_knn(pts, q, k);
-            assert_eq!(tree.knn(q, k), want, "query {qi} {q:?} k={k}");
-            tree.knn_into_hinted(q, k, &mut carried, &mut buf);
-            assert_eq!(buf, want, "knn_into_hinted (carried radius): query {qi} {q:?} k={k}");
-            let exact = want.last().map_or(0.0, |n| n.dist2.sqrt());
-            for hint in [exact * 0.5, exact, exact * 3.0, f32::NAN, -1.0] {
-                let mut r = hint;
-                tree.knn_into_hinted(q, k, &mut r, &mut buf);
-                assert_eq!(buf, want, "knn_into_hinted (hint {hint}): query {qi} {q:?} k={k}");
-            }
+            assert_eq!(tree.knn(q, k), brute_knn(pts, q, k), "query {qi} {q:?} k={k}");
         }
     }
 }

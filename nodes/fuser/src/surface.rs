@@ -19,15 +19,10 @@ pub fn local_normals(tree: &KdTree, k: usize) -> Vec<Option<[f64; 3]>> {
     let points = tree.points();
     points
         .par_iter()
-        .map_init(
-            || (Vec::<Neighbour>::new(), 0.0f32),
-            |(buf, radius), &p| {
-                // Neighbouring points come in runs: the last k-th distance sizes a radius
-                // search that gives the same k nearest (`KdTree::knn_into_hinted`).
-                tree.knn_into_hinted(p, k, radius, buf);
-                pca_normal(points, buf).map(|(n, _)| n.map(f64::from))
-            },
-        )
+        .map_init(Vec::<Neighbour>::new, |buf, &p| {
+            tree.knn_into(p, k, buf);
+            pca_normal(points, buf).map(|(n, _)| n.map(f64::from))
+        })
         .collect()
 }
 

@@ -10,8 +10,8 @@
 //! chord through its neighbours' centres (curved lines become polylines). Each strip is
 //! the rectangle of its points along that axis, `pad_m` longer at both ends, as wide as
 //! its points spread across (2nd–98th percentile) plus half the spacing of its ray tracks
-//! on each side (the outermost rays lie inside the paint; at most `pad_m`), but never less than a painted line
-//! (`min_width_m`, 15 cm) nor more than `max_width_m`. So a line crossed by one scan ray
+//! on each side (the outermost rays lie inside the paint; at most `pad_m`), but never
+//! less than a painted line (`min_width_m`, 15 cm) nor more than `max_width_m`. So a line crossed by one scan ray
 //! per profile (a few points 15–20 cm apart) still becomes the full painted strip.
 //!
 //! **Swept lines** (template path, `sweep_lines`): a line scanner driving along the road
@@ -205,7 +205,7 @@ fn swept_strips(line: &[[f64; 3]], half_w: f64) -> Vec<Strip> {
 /// Whether the point strip `p` lies on one of the swept strips: its centre within 10 cm
 /// of a swept strip's edge, its axis within 20° of it, and no wider than two lines.
 fn on_swept(p: &Strip, swept: &[Strip], min_width: f64) -> bool {
-    if 2.0 * p.half_w > 2.0 * min_width + 1e-9 {
+    if p.half_w > min_width + 1e-9 {
         return false;
     }
     let cos_max = 20f64.to_radians().cos();
