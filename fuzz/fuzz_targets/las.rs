@@ -11,6 +11,9 @@ use std::path::Path;
 
 fuzz_target!(
     init: {
+        // The decoder runs in this process: libFuzzer sees coverage only here, and an
+        // abort inside it must stay a finding.
+        tjy_cloud::io::las::set_decode_in_child(false);
         std::panic::set_hook(Box::new(|info| {
             let in_laz = info.location().is_some_and(|l| l.file().contains("/laz-"));
             if !in_laz {

@@ -696,14 +696,24 @@ fn las_laz_gps_time_recursion_stack_overflow() {
     let e = io::las::read_bytes(Path::new("fuzz.laz"), DATA).expect_err("must be an error");
     assert!(matches!(e, io::IoError::Corrupt { .. }), "{e}");
     assert!(e.to_string().contains("recursed"), "{e}");
+    // On a stack smaller than the guard's depth the recursion overflows before a read is
+    // refused: the decode runs in a child process (`io::sandbox`), so that is an error.
+    #[cfg(target_os = "linux")]
+    for stack_mib in [1, 4] {
+        let e = io::las::read_laz(Path::new("fuzz.laz"), DATA.to_vec(), stack_mib << 20).expect_err("overflows");
+        assert!(matches!(e, io::IoError::Corrupt { .. }), "{e}");
+        assert!(e.to_string().contains("crashed (SIGSEGV"), "{stack_mib} MiB: {e}");
+    }
 }
 
 /// LAZ 1.4 (point format 6, layered items) whose GPS-time layer repeats the "switch
 /// sequence" symbol: laz 0.13's layered GPS-time decoder recurses on each one, ~290 MB
 /// deep here, over a layer it has already copied (so the read guard cannot stop it). It
 /// ran past libFuzzer's 10 s timeout under ASan on a busy machine; on the 1 GiB decoding
-/// stack it returns. Kept to hold that: any result, no abort (BENCHMARKS.md, "Fuzzing":
-/// a larger corrupt GPS layer can still exhaust the stack).
+/// stack it returns. In a release build the recursion is a loop (the tail call is
+/// eliminated: these bytes decode on a 1 MiB stack); where it is not, a corrupt GPS layer
+/// can exhaust any stack, and the decode runs in a child process (`io::sandbox`) so that
+/// this ends only the child (shown on the point-wise case above). Any result, no abort.
 #[test]
 fn las_laz14_gps_time_recursion_returns() {
     const DATA: &[u8] =

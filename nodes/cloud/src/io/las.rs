@@ -408,20 +408,54 @@ pub fn read_owned(path: &Path, data: Vec<u8>) -> Result<Cloud, IoError> {
     if !compressed {
         return decode_caught(path, data, compressed);
     }
+    read_laz(path, data, LAZ_STACK_BYTES)
+}
+
+/// [`read_owned`] for LAZ with a chosen decoding stack (tests use a small one to show
+/// that exhausting it is an error, not an abort).
+#[doc(hidden)]
+pub fn read_laz(path: &Path, data: Vec<u8>, stack_bytes: usize) -> Result<Cloud, IoError> {
     // LAZ decodes on a thread of its own with a large (lazily committed) stack, so that
-    // the recursion guard of `StackGuarded` trips long before the stack ends.
+    // the recursion guard of `StackGuarded` trips long before the stack ends; on Linux
+    // that thread forks and the decode runs in the child (`sandbox`): laz's LAZ 1.4
+    // GPS-time recursion cannot be guarded, and a stack overflow there ends only the
+    // child.
+    let corrupt = |what: String| IoError::Corrupt { path: path.to_path_buf(), at: At::Byte(0), what };
     std::thread::scope(|s| {
-        let worker = std::thread::Builder::new()
-            .name("laz-decode".into())
-            .stack_size(LAZ_STACK_BYTES)
-            .spawn_scoped(s, || decode_caught(path, data, compressed));
+        let worker =
+            std::thread::Builder::new().name("laz-decode".into()).stack_size(stack_bytes).spawn_scoped(s, || {
+                #[cfg(target_os = "linux")]
+                if DECODE_IN_CHILD.load(std::sync::atomic::Ordering::Relaxed) {
+                    match super::sandbox::run(|| decode_caught(path, data.clone(), true).ok()) {
+                        super::sandbox::Child::Decoded(cloud) => return Ok(cloud),
+                        super::sandbox::Child::Crashed(signal) => {
+                            return Err(corrupt(format!(
+                                "LAZ decoder crashed ({signal}; a corrupt stream the laz crate recursed on \
+                                 without end, or a fault in it): decoded in a child process, so only that ended"
+                            )));
+                        }
+                        // An error: decoding in-process gives its typed form (the child has
+                        // just shown that this input returns).
+                        super::sandbox::Child::Failed | super::sandbox::Child::Unavailable => {}
+                    }
+                }
+                decode_caught(path, data, true)
+            });
         match worker {
-            Ok(h) => h.join().unwrap_or_else(|_| {
-                Err(IoError::Corrupt { path: path.to_path_buf(), at: At::Byte(0), what: "LAZ decoder failed".into() })
-            }),
+            Ok(h) => h.join().unwrap_or_else(|_| Err(corrupt("LAZ decoder failed".into()))),
             Err(e) => Err(IoError::Io { path: path.to_path_buf(), error: e }),
         }
     })
+}
+
+#[cfg_attr(not(target_os = "linux"), allow(dead_code))]
+static DECODE_IN_CHILD: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// Whether LAZ decodes in a forked child process (Linux; on by default). Fuzz targets
+/// turn it off: libFuzzer sees coverage only in its own process, and an abort of the
+/// decoder must stay a finding there rather than become an error.
+pub fn set_decode_in_child(on: bool) {
+    DECODE_IN_CHILD.store(on, std::sync::atomic::Ordering::Relaxed);
 }
 
 /// Stack of the LAZ decoding thread: virtual, committed only as far as it is used.

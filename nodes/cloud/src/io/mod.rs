@@ -31,6 +31,8 @@ pub mod lzf;
 pub mod npy;
 pub mod pcd;
 pub mod ply;
+#[cfg(target_os = "linux")]
+mod sandbox;
 mod text;
 
 pub use error::{At, IoError};
