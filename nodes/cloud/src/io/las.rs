@@ -115,14 +115,18 @@ fn precheck(path: &Path, d: &[u8]) -> Result<(), IoError> {
     }
     let mut count = legacy_count;
     let mut points_end = len;
-    if minor >= 4 && header_size >= 375 {
+    // The LAS 1.4 fields are read whatever the header size claims: the las crate reads
+    // them (and then the EVLRs, each sized by its own u64 length) for every 1.4 file
+    // (found by fuzzing: a 256-byte "1.4 header" whose EVLR claimed 2^56 bytes, an
+    // allocation abort). It reads EVLRs only when both the start and the count are set.
+    if minor >= 4 {
         let evlr_start = u64_at(d, 235).unwrap_or(0);
         let n_evlrs = u64::from(u32_at(d, 243).unwrap_or(0));
         let count14 = u64_at(d, 247).unwrap_or(0);
         if count14 != 0 {
             count = count14;
         }
-        if n_evlrs > 0 {
+        if n_evlrs > 0 && evlr_start > 0 {
             if evlr_start < offset || evlr_start > len {
                 return Err(bad(235, format!("start of first EVLR {evlr_start} (file {len} bytes)")));
             }
