@@ -67,7 +67,7 @@ const SPATIAL_ORDER_MIN: usize = 4096;
 /// queries last. Running queries in this order keeps the tree's nodes in cache: on clouds
 /// stored in random order, KNN runs about 1.4–1.6× faster. Every batch uses it to *schedule*
 /// work only; results are stored by query index.
-pub(crate) fn spatial_order(queries: &[[f32; 3]]) -> Vec<u32> {
+pub fn spatial_order(queries: &[[f32; 3]]) -> Vec<u32> {
     let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
     for p in queries.iter().filter(|p| indexable(**p)) {
         for d in 0..3 {
@@ -108,6 +108,15 @@ pub(crate) fn spatial_order(queries: &[[f32; 3]]) -> Vec<u32> {
         .collect();
     keyed.par_sort_unstable();
     keyed.into_iter().map(|(_, i)| i).collect()
+}
+
+/// [`spatial_order`] of `f64` points (taken relative to the first finite one, so that
+/// UTM-sized coordinates keep their resolution in `f32`). Reordering a cloud this way
+/// before many queries from it (ICP's iterations) keeps the tree's nodes in cache.
+pub fn spatial_order_f64(points: &[[f64; 3]]) -> Vec<u32> {
+    let origin = points.iter().find(|p| p.iter().all(|c| c.is_finite())).copied().unwrap_or_default();
+    let local: Vec<[f32; 3]> = points.iter().map(|p| std::array::from_fn(|d| (p[d] - origin[d]) as f32)).collect();
+    spatial_order(&local)
 }
 
 /// `f(scratch, i)` for every query `i`, in parallel, scheduled in [`spatial_order`];
@@ -176,7 +185,27 @@ impl Neighbourhood {
 
 /// Sorts by `(dist2, index)`, the order of every answer.
 fn sort_canonical(v: &mut [Neighbour]) {
-    v.sort_unstable_by(|a, b| a.dist2.total_cmp(&b.dist2).then(a.index.cmp(&b.index)));
+    let order = |a: &Neighbour, b: &Neighbour| a.dist2.total_cmp(&b.dist2).then(a.index.cmp(&b.index));
+    // kiddo's sorted answers are nearly always in this order already (they differ only in
+    // exact ties and in rounding): one pass checks, and the sort runs only when needed.
+    if !v.is_sorted_by(|a, b| order(a, b).is_le()) {
+        v.sort_unstable_by(order);
+    }
+}
+
+/// The first `k` of `v` in `(dist2, index)` order, in that order (the rest dropped):
+/// a selection, then a sort of only those `k`.
+fn first_k_canonical(v: &mut Vec<Neighbour>, k: usize) {
+    if v.len() > k {
+        let order = |a: &Neighbour, b: &Neighbour| a.dist2.total_cmp(&b.dist2).then(a.index.cmp(&b.index));
+        if k == 0 {
+            v.clear();
+            return;
+        }
+        v.select_nth_unstable_by(k - 1, order);
+        v.truncate(k);
+    }
+    sort_canonical(v);
 }
 
 /// The `k` nearest neighbours of each of `rows` queries, flat and row-major: row `i` is
@@ -503,9 +532,19 @@ impl KdTree {
             return;
         }
         let r2 = r * r;
-        let found = tree.query(&q).within::<SquaredEuclidean<f32>>(widen(r2)).unsorted().execute();
-        out.extend(found.iter().map(|f| self.neighbour(q, f.item)).filter(|n| n.dist2 <= r2));
+        self.radius_unsorted(tree, q, r2, out);
         sort_canonical(out);
+    }
+
+    /// Every indexed point with `dist2 <= r2` into `out`, in traversal order (streamed:
+    /// no result vector of kiddo's in between).
+    fn radius_unsorted(&self, tree: &Tree, q: [f32; 3], r2: f32, out: &mut Vec<Neighbour>) {
+        tree.query(&q).within::<SquaredEuclidean<f32>>(widen(r2)).unsorted().visit(|f| {
+            let n = self.neighbour(q, f.item);
+            if n.dist2 <= r2 {
+                out.push(n);
+            }
+        });
     }
 
     /// [`KdTree::radius`] for every query, in parallel.
@@ -541,8 +580,13 @@ impl KdTree {
             out.clear();
             return;
         }
-        self.radius_into(q, r, out);
-        out.truncate(k);
+        out.clear();
+        let Some(tree) = &self.tree else { return };
+        if r.is_nan() || r < 0.0 || !indexable(q) {
+            return;
+        }
+        self.radius_unsorted(tree, q, r * r, out);
+        first_k_canonical(out, k);
     }
 
     /// The neighbourhood `n` of `q` into a caller-owned buffer (cleared first), sorted by

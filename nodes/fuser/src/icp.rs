@@ -51,6 +51,7 @@ use std::str::FromStr;
 use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, Matrix6, Point3, SymmetricEigen, Translation3, Vector3, Vector6};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use tjy_cloud::kdtree::spatial_order_f64;
 use tjy_cloud::KdTree;
 
 use crate::surface::local_normals;
@@ -246,8 +247,13 @@ impl IcpTarget {
     }
 }
 
+/// The finite points, in spatial (Morton) order: every ICP iteration queries the tree
+/// from each source point, and the target's points and planes are read by tree index, so
+/// neighbouring points next to each other keep both in cache (the inputs come in voxel
+/// key order, which jumps across the cloud at every row).
 fn finite(points: &[[f64; 3]]) -> Vec<[f64; 3]> {
-    points.iter().copied().filter(|p| p.iter().all(|c| c.is_finite())).collect()
+    let kept: Vec<[f64; 3]> = points.iter().copied().filter(|p| p.iter().all(|c| c.is_finite())).collect();
+    spatial_order_f64(&kept).into_iter().map(|i| kept[i as usize]).collect()
 }
 
 /// [`icp`] with a target built for this call.
