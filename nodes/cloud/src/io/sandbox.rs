@@ -17,7 +17,8 @@
 //!   the child has just shown that this input returns), a signal = crashed.
 //!
 //! Cost: one `fork` (page tables copied, pages shared copy-on-write) and one copy of the
-//! decoded columns through the pipe, small beside LAZ decoding itself.
+//! decoded columns through the pipe, small beside LAZ decoding itself; while the cloud
+//! crosses, it is in memory twice (the child's and the parent's copy).
 
 use crate::cloud::{Cloud, Extra, Organised, Scalar};
 use std::fs::File;
