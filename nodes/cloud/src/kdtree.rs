@@ -183,26 +183,25 @@ impl Neighbourhood {
     }
 }
 
-/// Sorts by `(dist2, index)`, the order of every answer.
+/// The order of every answer: by `dist2`, then by index.
+fn canonical(a: &Neighbour, b: &Neighbour) -> std::cmp::Ordering {
+    a.dist2.total_cmp(&b.dist2).then(a.index.cmp(&b.index))
+}
+
+/// Sorts by `(dist2, index)`. kiddo's sorted answers are nearly always in this order
+/// already (they differ only in exact ties and in rounding): one pass checks, and the
+/// sort runs only when needed.
 fn sort_canonical(v: &mut [Neighbour]) {
-    let order = |a: &Neighbour, b: &Neighbour| a.dist2.total_cmp(&b.dist2).then(a.index.cmp(&b.index));
-    // kiddo's sorted answers are nearly always in this order already (they differ only in
-    // exact ties and in rounding): one pass checks, and the sort runs only when needed.
-    if !v.is_sorted_by(|a, b| order(a, b).is_le()) {
-        v.sort_unstable_by(order);
+    if !v.is_sorted_by(|a, b| canonical(a, b).is_le()) {
+        v.sort_unstable_by(canonical);
     }
 }
 
-/// The first `k` of `v` in `(dist2, index)` order, in that order (the rest dropped):
-/// a selection, then a sort of only those `k`.
+/// Keeps the first `k` (≥ 1) of `v` in `(dist2, index)` order, sorted: a selection, then
+/// a sort of only those `k`.
 fn first_k_canonical(v: &mut Vec<Neighbour>, k: usize) {
-    if v.len() > k {
-        let order = |a: &Neighbour, b: &Neighbour| a.dist2.total_cmp(&b.dist2).then(a.index.cmp(&b.index));
-        if k == 0 {
-            v.clear();
-            return;
-        }
-        v.select_nth_unstable_by(k - 1, order);
+    if v.len() > k && k > 0 {
+        v.select_nth_unstable_by(k - 1, canonical);
         v.truncate(k);
     }
     sort_canonical(v);
@@ -526,19 +525,19 @@ impl KdTree {
 
     /// [`KdTree::radius`] into a caller-owned buffer (cleared first).
     pub fn radius_into(&self, q: [f32; 3], r: f32, out: &mut Vec<Neighbour>) {
+        self.radius_unsorted_into(q, r, out);
+        sort_canonical(out);
+    }
+
+    /// Every indexed point within `r` of `q` into `out` (cleared first), in traversal
+    /// order: streamed, with no result vector of kiddo's in between.
+    fn radius_unsorted_into(&self, q: [f32; 3], r: f32, out: &mut Vec<Neighbour>) {
         out.clear();
         let Some(tree) = &self.tree else { return };
         if r.is_nan() || r < 0.0 || !indexable(q) {
             return;
         }
         let r2 = r * r;
-        self.radius_unsorted(tree, q, r2, out);
-        sort_canonical(out);
-    }
-
-    /// Every indexed point with `dist2 <= r2` into `out`, in traversal order (streamed:
-    /// no result vector of kiddo's in between).
-    fn radius_unsorted(&self, tree: &Tree, q: [f32; 3], r2: f32, out: &mut Vec<Neighbour>) {
         tree.query(&q).within::<SquaredEuclidean<f32>>(widen(r2)).unsorted().visit(|f| {
             let n = self.neighbour(q, f.item);
             if n.dist2 <= r2 {
@@ -580,12 +579,7 @@ impl KdTree {
             out.clear();
             return;
         }
-        out.clear();
-        let Some(tree) = &self.tree else { return };
-        if r.is_nan() || r < 0.0 || !indexable(q) {
-            return;
-        }
-        self.radius_unsorted(tree, q, r * r, out);
+        self.radius_unsorted_into(q, r, out);
         first_k_canonical(out, k);
     }
 
