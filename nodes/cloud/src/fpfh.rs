@@ -64,11 +64,7 @@ pub fn pair_features(p1: [f64; 3], n1: [f64; 3], p2: [f64; 3], n2: [f64; 3]) -> 
     }
     let angle1 = dot(n1, d) / len;
     let angle2 = dot(n2, d) / len;
-    // Open3D and PCL compare `acos(|angle1|) > acos(|angle2|)`; acos falls on [0, 1] and
-    // is NaN above 1, so this is the same test without the two acos calls (they differ
-    // only where acos rounds two distinct cosines below 1e-16 to the same π/2).
-    let (c1, c2) = (angle1.abs(), angle2.abs());
-    let (u, n2, phi) = if c1 < c2 && c2 <= 1.0 {
+    let (u, n2, phi) = if angle1.abs().acos() > angle2.abs().acos() {
         d = d.map(|c| -c);
         (n2, n1, -angle2)
     } else {

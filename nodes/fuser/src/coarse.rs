@@ -75,11 +75,6 @@ const REFIT_PASSES: usize = 5;
 /// Neighbours of the normals of the polishing ICP (on the coarse voxel grid).
 const REFINE_NEIGHBOURS: usize = 10;
 
-/// Convergence of the polishing ICP (m, rad): an update below 0.1 mm and 0.1 mrad stops
-/// it. The polish only has to bring each mode to the bottom of its basin for a fair
-/// overlap score; the fine stage converges to its own, tighter, bounds.
-const REFINE_EPS: (f64, f64) = (1e-4, 1e-4);
-
 /// A bound on the answer: hypotheses farther than this from `target_from_source` are
 /// rejected (see the module docs).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -399,8 +394,6 @@ impl Scene<'_> {
                 max_correspondence_m: 2.0 * self.tau2.sqrt(),
                 max_iterations: self.opts.refine_iterations,
                 neighbours: REFINE_NEIGHBOURS,
-                translation_eps_m: REFINE_EPS.0,
-                rotation_eps_rad: REFINE_EPS.1,
                 ..IcpOptions::default()
             };
             if let Ok(r) = icp(&self.src.points, target, &t, &opts) {
