@@ -35,7 +35,9 @@
 //! (so every line parallel to it is one sharp peak), and the peaks of their offset
 //! histogram are the candidate lines; each is fitted as its own offset spline from per-cell
 //! medians, kept when it spans at least `min_line_m` (zebra bars, 4 m, do not), and two
-//! lines closer than `double_line_max_m` are one double line. The outermost solid line
+//! lines closer than `double_line_max_m` are one double line. Where the rays hit only one
+//! half of a 4-lane road's double centre line, the layout completes it (see
+//! `complete_double`: `double_line_sep_m`). The outermost solid line
 //! near the footprint edge on each side is an edge line, and the carriageway edge lies
 //! `edge_line_inset_m` outside it (the design standard); without one, the footprint edge
 //! is used. Lane boundaries are the interior lines plus the two carriageway edges; a lane
@@ -92,11 +94,19 @@ pub struct LaneConfig {
     pub min_line_m: f64,
     /// Two lines closer than this (m) are one double line.
     pub double_line_max_m: f64,
+    /// The centres of a double line's two painted lines lie this far apart (m). A 4-lane
+    /// bidirectional layout (dashed dividers on both sides) has a double centre line, so a
+    /// solid line found off the dividers' midpoint by about half this is the one half of
+    /// it the scan rays hit, and the other half is added at this spacing (0: never).
+    pub double_line_sep_m: f64,
     /// The carriageway edge lies this far (m) outside an edge line.
     pub edge_line_inset_m: f64,
     /// Lane widths accepted between consecutive boundaries (m).
     pub min_lane_m: f64,
     pub max_lane_m: f64,
+    /// A lane whose width (between its boundaries) varies by more than this along it (m)
+    /// is dropped: its boundaries are not one carriageway's parallel lines.
+    pub max_width_swing_m: f64,
     /// Spacing of the output polylines (m).
     pub sample_m: f64,
     /// A lane's successors start within this distance (m) of its end.
@@ -119,9 +129,11 @@ impl Default for LaneConfig {
             smoothing: 1.0,
             min_line_m: 5.0,
             double_line_max_m: 0.45,
+            double_line_sep_m: 0.3,
             edge_line_inset_m: 0.25,
             min_lane_m: 2.5,
             max_lane_m: 5.0,
+            max_width_swing_m: 0.6,
             sample_m: 1.0,
             successor_reach_m: 30.0,
         }
@@ -142,6 +154,7 @@ impl LaneConfig {
             ("lanes.smoothing", self.smoothing),
             ("lanes.sample_m", self.sample_m),
             ("lanes.max_lane_m", self.max_lane_m),
+            ("lanes.max_width_swing_m", self.max_width_swing_m),
         ];
         for (name, v) in pos {
             if !(v.is_finite() && v > 0.0) {
@@ -155,6 +168,7 @@ impl LaneConfig {
             ("lanes.min_segment_m", self.min_segment_m),
             ("lanes.min_line_m", self.min_line_m),
             ("lanes.double_line_max_m", self.double_line_max_m),
+            ("lanes.double_line_sep_m", self.double_line_sep_m),
             ("lanes.edge_line_inset_m", self.edge_line_inset_m),
             ("lanes.min_lane_m", self.min_lane_m),
             ("lanes.successor_reach_m", self.successor_reach_m),
@@ -833,6 +847,64 @@ impl Line {
     }
 }
 
+/// The outer boundary of the outermost lane on the `side` (-1: low offsets, +1: high) of
+/// a segment with no edge line there: its lines' layout has equal lane widths, so it lies
+/// one neighbour-lane width beyond the outermost interior line, when the footprint edge
+/// (`foot`, the mean offset of a sparsely scanned far side, which a 0.5 m raster places
+/// to within a few decimetres) agrees to within `OUTER_LANE_TOL_M`. `inner` is sorted by
+/// offset. None: the footprint edge is the boundary.
+fn outer_lane<'a>(inner: &[&'a Line], foot: f64, side: f64, cfg: &LaneConfig) -> Option<Boundary<'a>> {
+    const OUTER_LANE_TOL_M: f64 = 0.75;
+    if inner.len() < 2 {
+        return None;
+    }
+    let (outer, next) =
+        if side < 0.0 { (inner[0], inner[1]) } else { (inner[inner.len() - 1], inner[inner.len() - 2]) };
+    let w = (outer.offset - next.offset).abs();
+    let to_foot = (foot - outer.offset) * side;
+    let lane = (cfg.min_lane_m..=cfg.max_lane_m).contains(&w);
+    (lane && (to_foot - w).abs() <= OUTER_LANE_TOL_M).then_some(Boundary::Line { line: outer, shift: side * w })
+}
+
+/// The 4-lane layout's double centre line where the scan rays hit only one half of it:
+/// a solid interior line with a dashed divider on each side, each a lane width away
+/// (`min_lane_m`–`max_lane_m`), lying `sep / 2` (± `sep / 4`) off the dividers' midpoint,
+/// becomes a double line with its other half `sep` further from that midpoint. Lines
+/// are sorted by offset. A 2-lane road (no dividers) keeps its single centre line.
+fn complete_double(lines: &mut [Line], cfg: &LaneConfig) {
+    let sep = cfg.double_line_sep_m;
+    if sep <= 0.0 || lines.iter().any(|l| l.kind == "double") {
+        return;
+    }
+    let lane = |a: f64, b: f64| (cfg.min_lane_m..=cfg.max_lane_m).contains(&(b - a).abs());
+    let mut best: Option<(usize, f64)> = None;
+    for (i, l) in lines.iter().enumerate() {
+        if l.kind != "solid" {
+            continue;
+        }
+        let below = lines[..i].iter().rev().find(|o| o.kind == "dashed" && lane(o.offset, l.offset));
+        let above = lines[i + 1..].iter().find(|o| o.kind == "dashed" && lane(o.offset, l.offset));
+        let (Some(lo), Some(hi)) = (below, above) else {
+            continue;
+        };
+        let delta = l.offset - 0.5 * (lo.offset + hi.offset);
+        if (delta.abs() - 0.5 * sep).abs() <= 0.25 * sep && best.is_none_or(|(_, d)| delta.abs() < d.abs()) {
+            best = Some((i, delta));
+        }
+    }
+    if let Some((i, delta)) = best {
+        let l = &mut lines[i];
+        let shift = -sep * delta.signum();
+        let mut other = l.parts[0].clone();
+        for c in &mut other.coef {
+            *c += shift;
+        }
+        l.parts.push(other);
+        l.offset += 0.5 * shift;
+        l.kind = "double";
+    }
+}
+
 /// A lane boundary: a line shifted by `shift`, or a footprint edge.
 enum Boundary<'a> {
     Line { line: &'a Line, shift: f64 },
@@ -1369,6 +1441,11 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
                 });
             }
         }
+        complete_double(&mut lines, cfg);
+        // A patchy fit of a double line's half, off the pair and so left unpaired, is part
+        // of the double line, not a lane boundary of its own.
+        let doubles: Vec<f64> = lines.iter().filter(|l| l.kind == "double").map(|l| l.offset).collect();
+        lines.retain(|l| l.kind == "double" || doubles.iter().all(|d| (l.offset - d).abs() > cfg.double_line_max_m));
         // Edge lines: the outermost lines within 0.8 m of the footprint edge (a far edge line
         // is seen in pieces, so its kind does not count).
         let mean = |sp: &Spline| centroids.iter().map(|c| sp.eval(c[0])).sum::<f64>() / centroids.len() as f64;
@@ -1387,6 +1464,8 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
         let inner: Vec<&Line> = lines.iter().filter(|l| l.kind != "edge").collect();
         if edge_first {
             bounds.push(Boundary::Line { line: &lines[0], shift: -cfg.edge_line_inset_m });
+        } else if let Some(b) = outer_lane(&inner, foot_lo, -1.0, cfg) {
+            bounds.push(b);
         } else if inner.first().is_none_or(|l| l.offset - foot_lo > cfg.min_lane_m) {
             bounds.push(Boundary::Edge(&edge_lo));
         }
@@ -1395,6 +1474,8 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
         }
         if edge_last {
             bounds.push(Boundary::Line { line: &lines[n_lines - 1], shift: cfg.edge_line_inset_m });
+        } else if let Some(b) = outer_lane(&inner, foot_hi, 1.0, cfg) {
+            bounds.push(b);
         } else if inner.last().is_none_or(|l| foot_hi - l.offset > cfg.min_lane_m) {
             bounds.push(Boundary::Edge(&edge_hi));
         }
@@ -1424,6 +1505,16 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
         for k in 0..bounds.len().saturating_sub(1) {
             let width = offsets[k + 1] - offsets[k];
             if !(width >= cfg.min_lane_m && width <= cfg.max_lane_m) {
+                continue;
+            }
+            // Lines of one carriageway run parallel: a lane whose width swings along it is
+            // bounded by a line fitted to something else (a junction's corner, another
+            // road's edge line).
+            let (w_lo, w_hi) = samples.iter().fold((f64::MAX, f64::MIN), |(lo, hi), &s| {
+                let w = bounds[k + 1].eval(s) - bounds[k].eval(s);
+                (lo.min(w), hi.max(w))
+            });
+            if w_hi - w_lo > cfg.max_width_swing_m {
                 continue;
             }
             // Right of the centre (smaller offsets): along the reference.

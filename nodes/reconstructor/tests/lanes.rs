@@ -88,17 +88,18 @@ fn demo_drive_centerlines_match_the_true_lanes() {
     let h2 = h2 / n.max(1) as f64;
     eprintln!("estimated vs true trajectory: horizontal point RMS {:.4} m over {n} rays", h2.sqrt());
     let s = drive_lanes(&d, &d.estimated, "estimated trajectory");
-    // Issue 8 asks for 5 cm RMS; these bounds guard what is reached (10-11 cm on both
-    // trajectories), the goal stays open. The trajectory is not the limit (its error is
-    // millimetres); the scan pattern is: driving straight, each ray of a line scanner
-    // traces one line along the road, 10-15 cm from the next at the road's middle, so a
-    // 15 cm marking line is seen by one ray or none (one line of the centre's double line
-    // is missed where no ray crosses it), and its offset is the ray's.
-    assert!(s.rms_m <= 0.15, "RMS {:.4}", s.rms_m);
+    // Issue 8 asks for 5 cm RMS (reached: 4.4 cm on both trajectories). What it took,
+    // beyond the lines' own fits: the scan pattern (each ray of a line scanner traces one
+    // line along the road, 10-15 cm from the next at the road's middle) hits one half of
+    // the centre's double line and misses the other for 50 m, so the 4-lane layout
+    // completes the double line from its seen half; a far side without a seen edge line
+    // takes its outer lane's width from the lane beside it; a lane whose width swings
+    // (a line fitted across a junction's corner) is dropped.
+    assert!(s.rms_m <= 0.05, "RMS {:.4}", s.rms_m);
     assert!(s.coverage >= 0.6, "coverage {:.3}", s.coverage);
     assert_eq!(s.unmatched, 0);
     assert!(
-        t.rms_m <= 0.15 && t.coverage >= 0.6 && t.unmatched == 0,
+        t.rms_m <= 0.05 && t.coverage >= 0.6 && t.unmatched == 0,
         "true trajectory: RMS {:.4}, coverage {:.3}, {} unmatched",
         t.rms_m,
         t.coverage,

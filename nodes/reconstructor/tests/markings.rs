@@ -145,12 +145,13 @@ fn marking_meshes_overlap_the_true_polygons() {
     // The issue asks for IoU ≥ 0.8. 86 % of the true paint is within 30 cm of a marking
     // point but only ~10 % of its 5 cm cells hold one: far lines are hit by one ray per
     // profile, every 15 cm, or for metres by none. The strips restore a line's width and
-    // length where it was hit, the swept lines bridge the solid lines the lane fit follows
-    // (IoU ~0.58, points only ~0.56, raster ~0.48); what is left is the lines the fit does
-    // not find (far edge lines), the zebra bars and dashes never hit, and the widths of
-    // single-ray lines (15 cm assumed). The test holds what is reached.
+    // length where it was hit, the swept lines bridge the solid lines the lane fit follows,
+    // both halves of the double centre line where the rays hit one (IoU ~0.61, points only
+    // ~0.56, raster ~0.48); what is left is the lines the fit does not find (far edge
+    // lines), the zebra bars and dashes never hit, and the widths of single-ray lines
+    // (15 cm assumed). The test holds what is reached.
     let (iou, precision) = iou_of[0];
-    assert!(iou >= 0.56, "template + swept lines IoU {iou:.3}");
+    assert!(iou >= 0.59, "template + swept lines IoU {iou:.3}");
     assert!(precision >= 0.78, "template + swept lines precision {precision:.3}");
     let (iou, precision) = iou_of[1];
     assert!(iou >= 0.53, "template IoU {iou:.3}");
