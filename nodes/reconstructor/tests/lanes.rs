@@ -109,8 +109,9 @@ fn demo_drive_centerlines_match_the_true_lanes() {
 
 /// A 4-lane road: straight 40 m, then a left arc of radius 60 m through 60°. Road points
 /// every 10 cm over ±7.7 m, a double centre line (±0.15), dashed dividers (6 m / 9 m) at
-/// ±3.75, edge lines at ±7.25, all 15 cm wide; height a gentle slope.
-fn curved_road() -> (Vec<[f64; 3]>, Vec<[f64; 3]>, Vec<Polyline>) {
+/// ±3.75, edge lines at ±7.25, all 15 cm wide; height a gentle slope. The lines at the
+/// offsets in `unseen` give road points, as where no scan ray crossed them.
+fn curved_road(unseen: &[f64]) -> (Vec<[f64; 3]>, Vec<[f64; 3]>, Vec<Polyline>) {
     let r = 60.0;
     let straight = 40.0;
     let arc = r * std::f64::consts::FRAC_PI_3;
@@ -140,7 +141,9 @@ fn curved_road() -> (Vec<[f64; 3]>, Vec<[f64; 3]>, Vec<Polyline>) {
             let j = ((k >> 33) as f64 / (1u64 << 31) as f64 - 0.5) * 0.05;
             let p = at(s + j, d - j);
             let q = [p[0], p[1], z(p)];
-            let on = lines.iter().any(|&(o, dashed)| (d - j - o).abs() <= 0.075 && (!dashed || (s % 15.0) < 6.0));
+            let on = lines.iter().any(|&(o, dashed)| {
+                (d - j - o).abs() <= 0.075 && (!dashed || (s % 15.0) < 6.0) && !unseen.contains(&o)
+            });
             if on {
                 marks.push(q);
             } else {
@@ -167,7 +170,7 @@ fn curved_road() -> (Vec<[f64; 3]>, Vec<[f64; 3]>, Vec<Polyline>) {
 /// the skeleton's end, 12 m short of the road's).
 #[test]
 fn curved_synthetic_road_gives_its_four_lanes() {
-    let (road, marks, truth) = curved_road();
+    let (road, marks, truth) = curved_road(&[]);
     let rec = lanes(&road, &marks, None, &LaneConfig::default()).expect("lanes");
     let ground: Vec<[f64; 3]> = road.iter().chain(&marks).copied().collect();
     let s = score(&rec, &truth, &ground);
@@ -196,6 +199,38 @@ fn curved_synthetic_road_gives_its_four_lanes() {
     }
     // Deterministic.
     assert_eq!(lanes(&road, &marks, None, &LaneConfig::default()).expect("again"), rec);
+}
+
+/// The curved road with one half of its double centre line and the left edge line never
+/// hit: the 4-lane layout (dashed dividers on both sides) completes the double line from
+/// its seen half, and the left outer lane takes its neighbour's width.
+#[test]
+fn unseen_double_line_half_and_edge_line_are_completed() {
+    let (road, marks, truth) = curved_road(&[0.15, 7.25]);
+    let ground: Vec<[f64; 3]> = road.iter().chain(&marks).copied().collect();
+    let run = |cfg: &LaneConfig| {
+        let rec = lanes(&road, &marks, None, cfg).expect("lanes");
+        let kinds: Vec<(String, f64)> =
+            rec.segments.iter().flat_map(|s| s.lines.iter().map(|l| (l.kind.clone(), l.offset_m))).collect();
+        let s = score(&rec, &truth, &ground);
+        eprintln!(
+            "double_line_sep_m {}: lines {kinds:?}; RMS {:.4} m, coverage {:.3}",
+            cfg.double_line_sep_m, s.rms_m, s.coverage
+        );
+        (rec, kinds, s)
+    };
+    let (rec, kinds, s) = run(&LaneConfig::default());
+    let double = kinds.iter().find(|(k, _)| k == "double").expect("a double line");
+    assert!(double.1.abs() < 0.05, "double line at {:.3}", double.1);
+    let parts = &rec.segments[0].lines.iter().find(|l| l.kind == "double").expect("double").parts;
+    assert_eq!(parts.len(), 2, "both halves swept");
+    assert_eq!(rec.lanes.len(), 4);
+    assert_eq!(s.unmatched, 0);
+    assert!(s.rms_m < 0.03, "RMS {:.4}", s.rms_m);
+    // Without the layout's completion the seen half is the centre line (measured 6.8 cm
+    // RMS against 2.4 cm).
+    let (_, _, off) = run(&LaneConfig { double_line_sep_m: 0.0, ..LaneConfig::default() });
+    assert!(off.rms_m > s.rms_m + 0.03, "without completion RMS {:.4}", off.rms_m);
 }
 
 #[test]
