@@ -39,8 +39,10 @@
 //! half of a 4-lane road's double centre line, the layout completes it (see
 //! `complete_double`: `double_line_sep_m`). The outermost solid line
 //! near the footprint edge on each side is an edge line, and the carriageway edge lies
-//! `edge_line_inset_m` outside it (the design standard); without one, the footprint edge
-//! is used. Lane boundaries are the interior lines plus the two carriageway edges; a lane
+//! `edge_line_inset_m` outside it (the design standard); without one, the layout's equal
+//! lane widths place it (`inferred_edge`: the outer lane as wide as the one beside it,
+//! when the footprint edge agrees), else the footprint edge is used. A lane whose width
+//! swings by more than `max_width_swing_m` along it is dropped. Lane boundaries are the interior lines plus the two carriageway edges; a lane
 //! lies midway between consecutive boundaries `min_lane_m`–`max_lane_m` apart. The centre
 //! line (a double line, else the interior solid line nearest the middle) separates the
 //! directions: right-hand traffic, so lanes right of it run along the reference and
@@ -847,14 +849,16 @@ impl Line {
     }
 }
 
-/// The outer boundary of the outermost lane on the `side` (-1: low offsets, +1: high) of
-/// a segment with no edge line there: its lines' layout has equal lane widths, so it lies
-/// one neighbour-lane width beyond the outermost interior line, when the footprint edge
-/// (`foot`, the mean offset of a sparsely scanned far side, which a 0.5 m raster places
-/// to within a few decimetres) agrees to within `OUTER_LANE_TOL_M`. `inner` is sorted by
-/// offset. None: the footprint edge is the boundary.
-fn outer_lane<'a>(inner: &[&'a Line], foot: f64, side: f64, cfg: &LaneConfig) -> Option<Boundary<'a>> {
+/// The edge line of a segment's `side` (-1: low offsets, +1: high) where no ray saw one:
+/// the layout has equal lane widths, so the outermost lane is as wide as the one beside it
+/// and its carriageway edge lies one neighbour-lane width beyond the outermost interior
+/// line, with the edge line `edge_line_inset_m` inside that. Taken when the footprint
+/// edge (`foot`, the mean offset of a sparsely scanned far side, which the 0.5 m raster
+/// places to within a few decimetres) agrees to within `OUTER_LANE_TOL_M`. `lines` are
+/// sorted by offset, edge lines marked. The line's coverage is 0: no point of it was seen.
+fn inferred_edge(lines: &[Line], foot: f64, side: f64, cfg: &LaneConfig) -> Option<Line> {
     const OUTER_LANE_TOL_M: f64 = 0.75;
+    let inner: Vec<&Line> = lines.iter().filter(|l| l.kind != "edge").collect();
     if inner.len() < 2 {
         return None;
     }
@@ -863,7 +867,22 @@ fn outer_lane<'a>(inner: &[&'a Line], foot: f64, side: f64, cfg: &LaneConfig) ->
     let w = (outer.offset - next.offset).abs();
     let to_foot = (foot - outer.offset) * side;
     let lane = (cfg.min_lane_m..=cfg.max_lane_m).contains(&w);
-    (lane && (to_foot - w).abs() <= OUTER_LANE_TOL_M).then_some(Boundary::Line { line: outer, shift: side * w })
+    if !lane || (to_foot - w).abs() > OUTER_LANE_TOL_M || outer.parts.len() != 1 {
+        return None;
+    }
+    let shift = side * (w - cfg.edge_line_inset_m);
+    let mut sp = outer.parts[0].clone();
+    for c in &mut sp.coef {
+        *c += shift;
+    }
+    Some(Line {
+        parts: vec![sp],
+        offset: outer.offset + shift,
+        s_lo: outer.s_lo,
+        s_hi: outer.s_hi,
+        coverage: 0.0,
+        kind: "edge",
+    })
 }
 
 /// The 4-lane layout's double centre line where the scan rays hit only one half of it:
@@ -1451,8 +1470,8 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
         let mean = |sp: &Spline| centroids.iter().map(|c| sp.eval(c[0])).sum::<f64>() / centroids.len() as f64;
         let (foot_lo, foot_hi) = (mean(&edge_lo), mean(&edge_hi));
         let n_lines = lines.len();
-        let edge_first = n_lines >= 2 && lines[0].kind != "double" && lines[0].offset - foot_lo < 0.8;
-        let edge_last =
+        let mut edge_first = n_lines >= 2 && lines[0].kind != "double" && lines[0].offset - foot_lo < 0.8;
+        let mut edge_last =
             n_lines >= 2 && lines[n_lines - 1].kind != "double" && foot_hi - lines[n_lines - 1].offset < 0.8;
         if edge_first {
             lines[0].kind = "edge";
@@ -1460,12 +1479,23 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
         if edge_last {
             lines[n_lines - 1].kind = "edge";
         }
+        if !edge_first {
+            if let Some(l) = inferred_edge(&lines, foot_lo, -1.0, cfg) {
+                lines.insert(0, l);
+                edge_first = true;
+            }
+        }
+        if !edge_last {
+            if let Some(l) = inferred_edge(&lines, foot_hi, 1.0, cfg) {
+                lines.push(l);
+                edge_last = true;
+            }
+        }
+        let n_lines = lines.len();
         let mut bounds: Vec<Boundary<'_>> = Vec::new();
         let inner: Vec<&Line> = lines.iter().filter(|l| l.kind != "edge").collect();
         if edge_first {
             bounds.push(Boundary::Line { line: &lines[0], shift: -cfg.edge_line_inset_m });
-        } else if let Some(b) = outer_lane(&inner, foot_lo, -1.0, cfg) {
-            bounds.push(b);
         } else if inner.first().is_none_or(|l| l.offset - foot_lo > cfg.min_lane_m) {
             bounds.push(Boundary::Edge(&edge_lo));
         }
@@ -1474,8 +1504,6 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
         }
         if edge_last {
             bounds.push(Boundary::Line { line: &lines[n_lines - 1], shift: cfg.edge_line_inset_m });
-        } else if let Some(b) = outer_lane(&inner, foot_hi, 1.0, cfg) {
-            bounds.push(b);
         } else if inner.last().is_none_or(|l| foot_hi - l.offset > cfg.min_lane_m) {
             bounds.push(Boundary::Edge(&edge_hi));
         }

@@ -203,7 +203,7 @@ fn curved_synthetic_road_gives_its_four_lanes() {
 
 /// The curved road with one half of its double centre line and the left edge line never
 /// hit: the 4-lane layout (dashed dividers on both sides) completes the double line from
-/// its seen half, and the left outer lane takes its neighbour's width.
+/// its seen half, and the left edge line is placed one neighbour-lane width out.
 #[test]
 fn unseen_double_line_half_and_edge_line_are_completed() {
     let (road, marks, truth) = curved_road(&[0.15, 7.25]);
@@ -222,6 +222,8 @@ fn unseen_double_line_half_and_edge_line_are_completed() {
     let (rec, kinds, s) = run(&LaneConfig::default());
     let double = kinds.iter().find(|(k, _)| k == "double").expect("a double line");
     assert!(double.1.abs() < 0.05, "double line at {:.3}", double.1);
+    // The unseen left edge line is placed by the layout (its lane as wide as the next).
+    assert!(kinds.iter().any(|(k, o)| k == "edge" && (o - 7.25).abs() < 0.1), "no edge line near 7.25: {kinds:?}");
     let parts = &rec.segments[0].lines.iter().find(|l| l.kind == "double").expect("double").parts;
     assert_eq!(parts.len(), 2, "both halves swept");
     assert_eq!(rec.lanes.len(), 4);

@@ -146,12 +146,12 @@ fn marking_meshes_overlap_the_true_polygons() {
     // point but only ~10 % of its 5 cm cells hold one: far lines are hit by one ray per
     // profile, every 15 cm, or for metres by none. The strips restore a line's width and
     // length where it was hit, the swept lines bridge the solid lines the lane fit follows,
-    // both halves of the double centre line where the rays hit one (IoU ~0.61, points only
-    // ~0.56, raster ~0.48); what is left is the lines the fit does not find (far edge
-    // lines), the zebra bars and dashes never hit, and the widths of single-ray lines
+    // both halves of the double centre line where the rays hit one, and the far edge lines
+    // the layout places (IoU ~0.62, points only ~0.56, raster ~0.48); what is left is the
+    // lines the fit does not find (the side roads' edge lines), the zebra bars and dashes never hit, and the widths of single-ray lines
     // (15 cm assumed). The test holds what is reached.
     let (iou, precision) = iou_of[0];
-    assert!(iou >= 0.59, "template + swept lines IoU {iou:.3}");
+    assert!(iou >= 0.60, "template + swept lines IoU {iou:.3}");
     assert!(precision >= 0.78, "template + swept lines precision {precision:.3}");
     let (iou, precision) = iou_of[1];
     assert!(iou >= 0.53, "template IoU {iou:.3}");
