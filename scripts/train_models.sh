@@ -2,7 +2,7 @@
 # Trains the shipped segmentation models (models/laser, models/image, models/kitti) on
 # this machine (2 cores: each training run is sized to finish within ~40 minutes).
 #
-#   scripts/train_models.sh [laser|image|kitti|eval|all]   (default: all)
+#   scripts/train_models.sh [worlds|laser|image|kitti|kitti_scratch|eval|all]   (default: all)
 #
 # Data: test-world scenes of the `small` preset, seeds 11-13 for training, 14 for
 # validation (best-epoch selection); seed 99 is the held-out test scene and is never
@@ -10,6 +10,9 @@
 # labelled from the per-ray truth (`tjy ingest --drive --truth`); image clouds are the
 # photogrammetry-like UAV clouds with their truth labels. kitti fine-tunes the laser
 # model on SemanticKITTI 000700 (decoder layer 4 + a new head) and is evaluated on 000750.
+# kitti_scratch is the comparison for it: the same network trained on 000700 alone from
+# random weights with the same budget (15 x 20 steps), evaluated on 000750 beside it
+# (out/train/kitti_scratch, not shipped). `worlds` only generates the training scenes.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/tjyroad/target}"
@@ -53,6 +56,17 @@ if [ "$what" = kitti ] || [ "$what" = all ]; then
         --data "$DATA/semantickitti/points/000700.npy" --out "$WORK/kitti" \
         --points 4096 --batch 4 --epochs 15 --steps 20 --seed 1
     ship "$WORK/kitti" kitti
+fi
+if [ "$what" = kitti_scratch ] || [ "$what" = all ]; then
+    "$TJY" segment train --variant laser \
+        --data "$DATA/semantickitti/points/000700.npy" --out "$WORK/kitti_scratch" \
+        --points 4096 --batch 4 --epochs 15 --steps 20 --seed 1
+    "$TJY" segment infer --model "$WORK/kitti_scratch/model" --in "$DATA/semantickitti/points/000750.npy" \
+        --out "$WORK/k750.scratch.pred.ply" --points 4096
+    "$TJY" ingest "$DATA/semantickitti/points/000750.npy" --out "$WORK/k750.truth.ply"
+    "$TJY" segment eval --pred "$WORK/k750.scratch.pred.ply" --truth "$WORK/k750.truth.ply" --json \
+        > models/kitti_scratch.eval_000750.json
+    cp "$WORK/kitti_scratch/metrics.csv" models/kitti_scratch.metrics.csv
 fi
 if [ "$what" = eval ] || [ "$what" = all ]; then
     for m in laser image; do
