@@ -4,6 +4,9 @@
 #
 #   scripts/ablation.sh [EPOCHS] [STEPS]      (default: 6 epochs x 40 steps, batch 4)
 #
+# TJY_ABLATION_SEED (default 1) seeds training; TJY_ABLATION_ROWS (default all five)
+# picks rows, e.g. "baseline full" for a second seed of the two ends.
+#
 # The rows add one component at a time to the RandLA-Net-style baseline:
 #   baseline     every component off (random sampling, attentive pooling)
 #   +normals     RCE sees the centre normal
@@ -19,7 +22,10 @@ cargo build --release -p tjy
 TJY="$CARGO_TARGET_DIR/release/tjy"
 epochs="${1:-6}" steps="${2:-40}"
 WORK="${TJY_TRAIN_DIR:-out/train}"
+seed="${TJY_ABLATION_SEED:-1}"
 OUT="${TJY_ABLATION_DIR:-out/ablation}"
+[ "$seed" = 1 ] || OUT="${OUT}_seed$seed"
+only="${TJY_ABLATION_ROWS:-}"
 mkdir -p "$OUT"
 scripts/train_models.sh worlds
 
@@ -32,13 +38,14 @@ rows=(
 )
 for row in "${rows[@]}"; do
     name="${row%%|*}" sets="${row#*|}"
+    if [ -n "$only" ] && [[ " $only " != *" $name "* ]]; then continue; fi
     dir="$OUT/$name"
     args=()
     for s in $sets; do args+=(--set "$s"); done
     if [ ! -f "$dir/eval_w99.json" ]; then
         /usr/bin/time -v "$TJY" segment train --variant baseline "${args[@]}" \
             --data "$WORK"/w1{1,2,3}/laser.ply --val "$WORK/w14/laser.ply" --out "$dir" \
-            --points 4096 --batch 4 --epochs "$epochs" --steps "$steps" --val-crops 8 --seed 1 \
+            --points 4096 --batch 4 --epochs "$epochs" --steps "$steps" --val-crops 8 --seed "$seed" \
             2> "$dir.train.time"
         mv "$dir.train.time" "$dir/train.time"
         "$TJY" segment infer --model "$dir/model" --in "$WORK/w99/laser.ply" --out "$dir/w99.pred.ply" --points 4096
@@ -55,6 +62,8 @@ print("| network | parameters | train (min) | OA | mIoU | " + " | ".join(classes
 print("|---" * (5 + len(classes)) + "|")
 for n in names:
     d = os.path.join(out, n)
+    if not os.path.exists(os.path.join(d, "eval_w99.json")):
+        continue
     e = json.load(open(os.path.join(d, "eval_w99.json")))
     t = open(os.path.join(d, "train.time")).read()
     wall = re.search(r"Elapsed \(wall clock\) time \(h:mm:ss or m:ss\): (\S+)", t).group(1).split(":")
