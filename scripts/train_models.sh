@@ -9,7 +9,8 @@
 # seen in training. Laser clouds are the drive bags georeferenced by lidar_ingest's core,
 # labelled from the per-ray truth (`tjy ingest --drive --truth`); image clouds are the
 # photogrammetry-like UAV clouds with their truth labels. kitti fine-tunes the laser
-# model on SemanticKITTI 000700 (decoder layer 4 + a new head) and is evaluated on 000750.
+# model on SemanticKITTI 000700 (a new head, every layer trained at lr 0.01, which beat the
+# paper's decoder-layer-4-only setting here: BENCHMARKS.md) and is evaluated on 000750.
 # kitti_scratch is the comparison for it: the same network trained on 000700 alone from
 # random weights with the same budget (15 x 20 steps), evaluated on 000750 beside it
 # (out/train/kitti_scratch, not shipped). `worlds` only generates the training scenes.
@@ -52,7 +53,7 @@ if [ "$what" = image ] || [ "$what" = all ]; then
     ship "$WORK/image" image
 fi
 if [ "$what" = kitti ] || [ "$what" = all ]; then
-    "$TJY" segment finetune --model models/laser --classes 7 --decoder-layers 4 --lr 0.001 \
+    "$TJY" segment finetune --model models/laser --classes 7 --all-layers --lr 0.01 \
         --data "$DATA/semantickitti/points/000700.npy" --out "$WORK/kitti" \
         --points 4096 --batch 4 --epochs 15 --steps 20 --seed 1
     ship "$WORK/kitti" kitti
