@@ -41,10 +41,10 @@
 //! near the footprint edge on each side is an edge line, and the carriageway edge lies
 //! `edge_line_inset_m` outside it (the design standard); without one, the layout's equal
 //! lane widths place it (`inferred_edge`: the outer lane as wide as the one beside it,
-//! when the footprint edge agrees), else the footprint edge is used. A lane whose width
-//! swings by more than `max_width_swing_m` along it is dropped. Lane boundaries are the interior lines plus the two carriageway edges; a lane
-//! lies midway between consecutive boundaries `min_lane_m`–`max_lane_m` apart. The centre
-//! line (a double line, else the interior solid line nearest the middle) separates the
+//! when the footprint edge agrees), else the footprint edge is used. Lane boundaries are
+//! the interior lines plus the two carriageway edges; a lane lies midway between
+//! consecutive boundaries `min_lane_m`–`max_lane_m` apart whose width swings by no more
+//! than `max_width_swing_m` along it. The centre line (a double line, else the interior solid line nearest the middle) separates the
 //! directions: right-hand traffic, so lanes right of it run along the reference and
 //! lanes left of it against it (without a centre line every lane runs along it). Lanes
 //! come out every `sample_m` as 3-D polylines in driving order, z from the road surface's
@@ -317,6 +317,12 @@ fn bspline_basis(f: f64) -> ([f64; 4], [f64; 4]) {
 }
 
 impl Spline {
+    /// The same curve moved by `d` (the B-spline basis sums to one, and the linear
+    /// extension beyond the ends keeps its slope).
+    fn shifted(&self, d: f64) -> Spline {
+        Spline { coef: self.coef.iter().map(|c| c + d).collect(), ..self.clone() }
+    }
+
     fn spans(&self) -> usize {
         self.coef.len() - 3
     }
@@ -871,12 +877,8 @@ fn inferred_edge(lines: &[Line], foot: f64, side: f64, cfg: &LaneConfig) -> Opti
         return None;
     }
     let shift = side * (w - cfg.edge_line_inset_m);
-    let mut sp = outer.parts[0].clone();
-    for c in &mut sp.coef {
-        *c += shift;
-    }
     Some(Line {
-        parts: vec![sp],
+        parts: vec![outer.parts[0].shifted(shift)],
         offset: outer.offset + shift,
         s_lo: outer.s_lo,
         s_hi: outer.s_hi,
@@ -914,10 +916,7 @@ fn complete_double(lines: &mut [Line], cfg: &LaneConfig) {
     if let Some((i, delta)) = best {
         let l = &mut lines[i];
         let shift = -sep * delta.signum();
-        let mut other = l.parts[0].clone();
-        for c in &mut other.coef {
-            *c += shift;
-        }
+        let other = l.parts[0].shifted(shift);
         l.parts.push(other);
         l.offset += 0.5 * shift;
         l.kind = "double";
