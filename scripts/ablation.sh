@@ -18,7 +18,7 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/tjyroad/target}"
-cargo build --release -p tjy
+scripts/train_models.sh worlds # builds tjy and generates the scenes
 TJY="$CARGO_TARGET_DIR/release/tjy"
 epochs="${1:-6}" steps="${2:-40}"
 WORK="${TJY_TRAIN_DIR:-out/train}"
@@ -27,7 +27,6 @@ OUT="${TJY_ABLATION_DIR:-out/ablation}"
 [ "$seed" = 1 ] || OUT="${OUT}_seed$seed"
 only="${TJY_ABLATION_ROWS:-}"
 mkdir -p "$OUT"
-scripts/train_models.sh worlds
 
 rows=(
     "baseline|"

@@ -34,6 +34,10 @@ world() { # seed → $WORK/wSEED with laser and image clouds
 }
 for s in 11 12 13 14 99; do world "$s"; done
 
+kitti_truth() { # SemanticKITTI 000750 with its labels, as PLY, once
+    [ -f "$WORK/k750.truth.ply" ] || "$TJY" ingest "$DATA/semantickitti/points/000750.npy" --out "$WORK/k750.truth.ply"
+}
+
 ship() { # run dir → models/NAME
     cp "$1/model.json" "models/$2.json"
     cp "$1/model.bpk" "models/$2.bpk"
@@ -64,7 +68,7 @@ if [ "$what" = kitti_scratch ] || [ "$what" = all ]; then
         --points 4096 --batch 4 --epochs 15 --steps 20 --seed 1
     "$TJY" segment infer --model "$WORK/kitti_scratch/model" --in "$DATA/semantickitti/points/000750.npy" \
         --out "$WORK/k750.scratch.pred.ply" --points 4096
-    "$TJY" ingest "$DATA/semantickitti/points/000750.npy" --out "$WORK/k750.truth.ply"
+    kitti_truth
     "$TJY" segment eval --pred "$WORK/k750.scratch.pred.ply" --truth "$WORK/k750.truth.ply" --json \
         > models/kitti_scratch.eval_000750.json
     cp "$WORK/kitti_scratch/metrics.csv" models/kitti_scratch.metrics.csv
@@ -75,7 +79,7 @@ if [ "$what" = eval ] || [ "$what" = all ]; then
         "$TJY" segment eval --pred "$WORK/w99_$m.pred.ply" --truth "$WORK/w99/$m.ply" --json > "models/$m.eval_w99.json"
     done
     "$TJY" segment infer --model models/kitti --in "$DATA/semantickitti/points/000750.npy" --out "$WORK/k750.pred.ply" --points 4096
-    "$TJY" ingest "$DATA/semantickitti/points/000750.npy" --out "$WORK/k750.truth.ply"
+    kitti_truth
     "$TJY" segment eval --pred "$WORK/k750.pred.ply" --truth "$WORK/k750.truth.ply" --json > models/kitti.eval_000750.json
     cat models/*.eval_*.json
 fi
