@@ -556,13 +556,13 @@ fn a_turned_box_building_gives_its_rectangle() {
     assert!(!rect && poly.len() >= 5 && poly.len() <= 32);
 }
 
-/// A row of street trees whose crowns overlap in xy (by up to 0.6 m), built from the test
-/// world's own porous crown and trunk primitives and seen from above every 0.1 m and from
-/// the street (horizontal rays from 12 m away, every 0.1 m): the generator itself keeps
-/// its trees' boxes apart, so this is where crowns really interpenetrate.
-#[test]
-fn overlapping_crowns_are_split_into_their_trees() {
-    let mut rng = 0x5eed_u64;
+/// A row of 14 street trees whose crowns overlap in xy (by up to 0.6 m), built from the
+/// test world's own porous crown and trunk primitives and seen from above every 0.1 m and
+/// from the street (horizontal rays from 12 m away, every 0.1 m): the generator itself
+/// keeps its trees' boxes apart, so this is where crowns really interpenetrate. Returns
+/// the tree points and how many neighbour pairs overlap.
+fn crown_row(seed: u64) -> (Vec<Pt>, usize) {
+    let mut rng = seed;
     let mut rnd = |lo: f64, hi: f64| {
         rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
         lo + (hi - lo) * ((rng >> 11) as f64 / (1u64 << 53) as f64)
@@ -572,6 +572,7 @@ fn overlapping_crowns_are_split_into_their_trees() {
     let mut x = 0.0;
     let mut overlapping = 0;
     for k in 0..14u32 {
+        // The test world's three species (`tjy_drive_sim::scene`), in turn.
         let (trunk_h, trunk_r, radii, leaf) = match k % 3 {
             0 => {
                 let r = rnd(2.0, 3.5);
@@ -637,43 +638,43 @@ fn overlapping_crowns_are_split_into_their_trees() {
         }
         gx += 0.1;
     }
-    println!(
-        "overlapping crowns: {} trees in a row, {overlapping} neighbour pairs overlapping in xy, {} points",
-        crowns.len(),
-        pts.len()
-    );
-    assert!(overlapping >= 8, "{overlapping}");
-    let trees = of_class(&pts, 5);
+    (pts, overlapping)
+}
+
+/// Six seeded rows of [`crown_row`] (84 trees): the goal (≥ 95 % matched, ≤ 5 %
+/// spurious) over all of them, and the splitting's parts each shown to matter.
+#[test]
+fn overlapping_crowns_are_split_into_their_trees() {
     let cfg = VegetationConfig::default();
-    let (veg, _, stats) = vegetation_with_stats(&trees, &cfg).expect("vegetation");
-    println!("  stats: {stats:?}");
-    let truth = observed(&pts, 5);
-    let m = greedy(&truth, &veg);
-    let (recall, spurious) =
-        (m.len() as f64 / truth.len() as f64, (veg.len() - m.len()) as f64 / veg.len().max(1) as f64);
-    println!(
-        "  {} trees, {} predicted, {} matched one-to-one (recall {:.1} %), {} spurious ({:.1} %)",
-        truth.len(),
-        veg.len(),
-        m.len(),
-        100.0 * recall,
-        veg.len() - m.len(),
-        100.0 * spurious
-    );
-    if std::env::var("ASSETS_DEBUG").is_ok() {
-        for (t, o) in &truth {
-            println!("  truth {t} x {:.2}..{:.2} z {:.2}..{:.2}", o.0[0], o.1[0], o.0[2], o.1[2]);
+    let variants = [
+        ("default (trunk paths + Gaussian refinement)", cfg.clone()),
+        ("canopy watershed alone", VegetationConfig { geodesic_radius_m: 0.0, gaussian_iterations: 0, ..cfg.clone() }),
+        ("trunk paths, no refinement", VegetationConfig { gaussian_iterations: 0, ..cfg.clone() }),
+    ];
+    let mut totals = vec![(0usize, 0usize, 0usize); variants.len()];
+    // (Seed 5's row has a gap of over 1 m: three Euclidean clusters, not one.)
+    for seed in [0x5eed_u64, 1, 2, 3, 4, 6] {
+        let (pts, overlapping) = crown_row(seed);
+        assert!(overlapping >= 8, "row {seed}: {overlapping} overlapping pairs");
+        let trees = of_class(&pts, 5);
+        let truth = observed(&pts, 5);
+        let (unsplit, _) =
+            assets::vegetation(&trees, &VegetationConfig { split_touching: false, ..cfg.clone() }).expect("unsplit");
+        assert!(unsplit.len() <= 2, "row {seed} is one Euclidean cluster: {}", unsplit.len());
+        print!("row {seed}: {} trees, {overlapping} pairs overlapping, {} points;", truth.len(), pts.len());
+        for ((_, c), t) in variants.iter().zip(totals.iter_mut()) {
+            let (veg, _) = assets::vegetation(&trees, c).expect("vegetation");
+            let m = greedy(&truth, &veg).len();
+            print!(" {m}/{}", veg.len());
+            *t = (t.0 + truth.len(), t.1 + m, t.2 + veg.len() - m);
         }
-        for a in &veg {
-            println!("  pred x {:.2}..{:.2} z {:.2}..{:.2}", a.min[0], a.max[0], a.min[2], a.max[2]);
-        }
+        println!("  (matched / predicted per variant)");
     }
-    let (unsplit, _) = assets::vegetation(&trees, &VegetationConfig { split_touching: false, ..cfg }).expect("unsplit");
-    println!("  without splitting: {} predicted, {} matched", unsplit.len(), greedy(&truth, &unsplit).len());
-    assert!(unsplit.len() <= 2, "the row is one Euclidean cluster: {}", unsplit.len());
-    // The goal is 95 %; measured 78.6 % (11 of 14, none spurious): the three missed are the
-    // small ornamental crowns (tops 3.5-4.3 m) leaning on taller neighbours, whose trunks are
-    // found but whose cells the neighbours' floods take (their pieces fall under 100 points).
-    // Kept at what is achieved, not at the goal.
-    assert!(recall >= 0.78 && spurious <= 0.05, "recall {recall:.3}, spurious {spurious:.3}");
+    for ((name, _), &(n, m, spurious)) in variants.iter().zip(&totals) {
+        println!("  {name}: {m} of {n} matched one-to-one ({:.1} %), {spurious} spurious", 100.0 * m as f64 / n as f64);
+    }
+    let (n, m, spurious) = totals[0];
+    let (recall, spurious) = (m as f64 / n as f64, spurious as f64 / (m + spurious).max(1) as f64);
+    assert!(recall >= 0.95 && spurious <= 0.05, "recall {recall:.3}, spurious {spurious:.3}");
+    assert!(totals[1].1 < m && totals[2].1 < m, "each part of the splitting pays: {totals:?}");
 }
