@@ -21,8 +21,13 @@
 //! template (`min_width_m` wide, two for a double line) is swept along each, over the span
 //! of its points, as strips of `drape_m`, and the point strips lying on a swept line
 //! (centre within 10 cm of its edge, axis within 20° of it, no wider than two lines) are
-//! dropped for it. Dashed lines, stop lines and zebras keep their point strips: their
-//! pieces are where the paint is.
+//! dropped for it. Dashed lines and stop lines keep their point strips: their pieces are
+//! where the paint is.
+//!
+//! **Zebra crossings** (template path, `zebra_template`): rows of at least three wide
+//! parallel strips side by side are fitted with the crossing template as a whole (bars
+//! on a lattice, one width and one pair of ends for all, fitted to all their points;
+//! see [`zebra`]), which replaces their strips.
 //!
 //! **Raster path** (`method: raster`): marking points are binned on a fine grid (10 cm),
 //! the occupied cells closed by one cell (the scan lines leave gaps along the drive) and
@@ -30,6 +35,8 @@
 //!
 //! Either mesh is lifted 5 mm above the road surface (the solved height grid; the points'
 //! own height off the road).
+
+mod zebra;
 
 use std::collections::HashMap;
 
@@ -80,6 +87,9 @@ pub struct MarkingConfig {
     /// and double line the lane fit found, over the span of its points, replacing the
     /// point strips that lie on it (see the module docs).
     pub sweep_lines: bool,
+    /// Template path: fit the zebra crossing template (equal bars on a lattice, aligned
+    /// ends) to every row of at least three wide parallel strips (see [`zebra`]).
+    pub zebra_template: bool,
 }
 
 impl Default for MarkingConfig {
@@ -98,6 +108,7 @@ impl Default for MarkingConfig {
             pad_m: 0.075,
             drape_m: 0.5,
             sweep_lines: true,
+            zebra_template: true,
         }
     }
 }
@@ -138,6 +149,8 @@ pub struct MarkingStats {
     pub strips: usize,
     /// Template path: strips swept along the lane fit's lines.
     pub swept_strips: usize,
+    /// Template path: zebra crossings fitted with the template.
+    pub zebras: usize,
     pub dropped_specks: usize,
     pub area_m2: f64,
     pub triangles: usize,
@@ -560,6 +573,9 @@ fn template(finite: &[[f64; 3]], lines: &[Vec<[f64; 3]>], heights: &Heights, cfg
         }
         stats.pieces += 1;
         split_piece(piece.iter().map(|&i| xy[i]).collect(), [1.0, 0.0], 0, cfg, &mut strips);
+    }
+    if cfg.zebra_template {
+        stats.zebras = zebra::fit_zebras(&xy, &mut strips);
     }
     if !lines.is_empty() {
         let swept: Vec<Strip> = lines.iter().flat_map(|l| swept_strips(l, 0.5 * cfg.min_width_m)).collect();

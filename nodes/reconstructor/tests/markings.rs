@@ -108,10 +108,11 @@ fn marking_meshes_overlap_the_true_polygons() {
     let runs = [
         ("template + swept lines", MarkingMethod::Template, true),
         ("template, points only", MarkingMethod::Template, false),
+        ("template + swept lines, no zebra template", MarkingMethod::Template, true),
         ("raster", MarkingMethod::Raster, false),
     ];
-    for (name, method, sweep_lines) in runs {
-        let mc = MarkingConfig { method, sweep_lines, ..MarkingConfig::default() };
+    for (k, (name, method, sweep_lines)) in runs.into_iter().enumerate() {
+        let mc = MarkingConfig { method, sweep_lines, zebra_template: k != 2, ..MarkingConfig::default() };
         let m = markings_with_lines(&marks, Some(&surface.grid), &solid, &mc).expect("markings");
         let pred: HashSet<(i64, i64)> = mesh_cells(&m.mesh).into_iter().filter(|k| near.contains(k)).collect();
         let inter = pred.intersection(&truth).count() as f64;
@@ -119,11 +120,12 @@ fn marking_meshes_overlap_the_true_polygons() {
         let precision = inter / pred.len() as f64;
         let recall = inter / truth.len() as f64;
         eprintln!(
-            "markings ({name}): {} points -> {} pieces, {} strips ({} swept), {} triangles; IoU {iou:.3} (precision {precision:.3}, recall {recall:.3}) over {:.1} m² of true marking in the scanned road",
+            "markings ({name}): {} points -> {} pieces, {} strips ({} swept, {} zebras), {} triangles; IoU {iou:.3} (precision {precision:.3}, recall {recall:.3}) over {:.1} m² of true marking in the scanned road",
             marks.len(),
             m.stats.pieces,
             m.stats.strips,
             m.stats.swept_strips,
+            m.stats.zebras,
             m.mesh.triangles.len(),
             truth.len() as f64 * RES * RES
         );
@@ -147,16 +149,20 @@ fn marking_meshes_overlap_the_true_polygons() {
     // profile, every 15 cm, or for metres by none. The strips restore a line's width and
     // length where it was hit, the swept lines bridge the solid lines the lane fit follows,
     // both halves of the double centre line where the rays hit one, and the far edge lines
-    // the layout places (IoU ~0.62, points only ~0.56, raster ~0.48); what is left is the
-    // lines the fit does not find (the side roads' edge lines), the zebra bars and dashes never hit, and the widths of single-ray lines
-    // (15 cm assumed). The test holds what is reached.
+    // the layout places, and the zebra template gives each crossing its lattice of equal
+    // bars (IoU ~0.67; without the template ~0.62; points only ~0.60, raster ~0.48); what
+    // is left is the lines the fit does not find (the side roads' edge lines), the dashes
+    // never hit, and the widths of single-ray lines (15 cm assumed). The test holds what
+    // is reached.
     let (iou, precision) = iou_of[0];
-    assert!(iou >= 0.60, "template + swept lines IoU {iou:.3}");
-    assert!(precision >= 0.78, "template + swept lines precision {precision:.3}");
+    assert!(iou >= 0.65, "template + swept lines IoU {iou:.3}");
+    assert!(precision >= 0.80, "template + swept lines precision {precision:.3}");
     let (iou, precision) = iou_of[1];
-    assert!(iou >= 0.53, "template IoU {iou:.3}");
-    assert!(precision >= 0.78, "template precision {precision:.3}");
-    let (iou, precision) = iou_of[2];
+    assert!(iou >= 0.57, "template IoU {iou:.3}");
+    assert!(precision >= 0.80, "template precision {precision:.3}");
+    let (plain, _) = iou_of[2];
+    assert!(plain + 0.02 < iou_of[0].0, "the zebra template pays: {plain:.3} without, {:.3} with", iou_of[0].0);
+    let (iou, precision) = iou_of[3];
     assert!(iou >= 0.42, "raster IoU {iou:.3}");
     assert!(precision >= 0.75, "raster precision {precision:.3}");
 }
