@@ -142,6 +142,25 @@ fn marking_meshes_overlap_the_true_polygons() {
             .map(|(k, (hit, all))| format!("{k} {:.2} of {:.1} m²", *hit as f64 / *all as f64, *all as f64 * RES * RES))
             .collect();
         eprintln!("  recall by kind: {}", kinds.join(", "));
+        // Where the false cells are: the kind of the nearest true cell within 0.5 m.
+        let mut false_by: std::collections::BTreeMap<&str, usize> = Default::default();
+        for &(i, j) in pred.difference(&truth) {
+            let mut best: Option<(i64, &str)> = None;
+            for dj in -10i64..=10 {
+                for di in -10i64..=10 {
+                    if let Some(k) = kind_of.get(&(i + di, j + dj)) {
+                        let d2 = di * di + dj * dj;
+                        if d2 <= 100 && best.is_none_or(|b| d2 < b.0) {
+                            best = Some((d2, k.as_str()));
+                        }
+                    }
+                }
+            }
+            *false_by.entry(best.map_or("none within 0.5 m", |b| b.1)).or_default() += 1;
+        }
+        let falses: Vec<String> =
+            false_by.iter().map(|(k, n)| format!("{k} {:.1} m²", *n as f64 * RES * RES)).collect();
+        eprintln!("  false cells by nearest kind: {}", falses.join(", "));
         iou_of.push((iou, precision));
     }
     // The issue asks for IoU ≥ 0.8. 86 % of the true paint is within 30 cm of a marking
