@@ -16,10 +16,9 @@
 //!   length, so a bar seen only in part gets the whole; no `pad_m`: with 40 and more
 //!   profiles over each bar the extremes are the ends, within a few centimetres).
 //!
-//! On the demo drive (the `markings` test) the three crossings the scan saw fit with
-//! pitches of 1.044–1.058 m, bars 0.46–0.49 m wide and 3.95–4.00 m long (truth: 1.05,
-//! 0.45, 4.0); the zebra recall went 0.78 → 0.89 and the IoU of all markings 0.623 →
-//! 0.668.
+//! On the demo drive (the `markings` test) the three crossings the scan saw are fitted
+//! with bars 0.46–0.49 m wide and 3.96–4.04 m long (truth: 0.45 m, 4.0 m); the zebra
+//! recall went 0.78 → 0.89 and the IoU of all markings 0.623 → 0.670.
 
 use super::{quantile, sorted, Strip};
 
@@ -265,30 +264,100 @@ fn fit_crossing(xy: &[[f64; 2]], bars: &[&Bar]) -> Option<(Vec<Strip>, Vec<usize
         return None;
     }
     let bars: Vec<&Bar> = inliers.iter().map(|&k| bars[k]).collect();
-    let last = index[index.len() - 1] as i64;
-    // Every point over the crossing, by bar: its offset from its bar's lattice centre.
     let (lo_a, hi_a) = bars.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), b| {
         let t = dot(sub(b.c, o), u);
         (lo.min(t + b.a0), hi.max(t + b.a1))
     });
-    let mut offsets = Vec::new();
-    let mut ends: Vec<(f64, f64)> = vec![(f64::INFINITY, f64::NEG_INFINITY); last as usize + 1];
-    for q in xy {
-        let d = sub(*q, o);
-        let (a, b) = (dot(d, u), dot(d, v));
-        let i = ((b - b0) / p).round();
-        if a < lo_a - 0.5 || a > hi_a + 0.5 || i < 0.0 || i > last as f64 {
-            continue;
+    let (mut u, mut v, mut b0, mut p) = (u, v, b0, p);
+    let (first, last) = (0i64, index[index.len() - 1] as i64);
+    // Refined on the points, three rounds: each point goes to its nearest lattice bar
+    // (within 0.3 pitch across); the axis is the principal axis of the points about their
+    // own bar's mean (pooled over the bars seen: ≥ 10 points over a quarter of the
+    // crossing's length; the bars' common direction from thousands of points instead of a
+    // few strips); the lattice is refitted to those bars' centres across (the middle of
+    // each bar's 5th–95th percentiles). Adding bars beyond the outer ones where points
+    // lie one pitch out was tried: it found the crossings' missed end bars and as many
+    // that are not there (IoU 0.670 → 0.654 on the demo drive).
+    let assign = |u: [f64; 2], v: [f64; 2], b0: f64, p: f64, first: i64, last: i64| {
+        let mut by_bar: std::collections::BTreeMap<i64, Vec<[f64; 2]>> = Default::default();
+        for q in xy {
+            let d = sub(*q, o);
+            let (a, b) = (dot(d, u), dot(d, v));
+            let i = ((b - b0) / p).round();
+            if a < lo_a - 0.5 || a > hi_a + 0.5 || (i as i64) < first || (i as i64) > last {
+                continue;
+            }
+            if (b - b0 - i * p).abs() <= 0.3 * p {
+                by_bar.entry(i as i64).or_default().push([a, b]);
+            }
         }
-        let r = b - b0 - i * p;
-        if r.abs() > 0.3 * p {
-            continue;
+        by_bar
+    };
+    let enough = |ab: &[[f64; 2]]| {
+        let (lo, hi) = ab.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), q| (lo.min(q[0]), hi.max(q[0])));
+        ab.len() >= 10 && hi - lo >= 0.25 * (hi_a - lo_a)
+    };
+    for _ in 0..3 {
+        let by_bar = assign(u, v, b0, p, first, last);
+        let seen: Vec<(i64, &Vec<[f64; 2]>)> =
+            by_bar.iter().filter(|(i, ab)| (first..=last).contains(*i) && enough(ab)).map(|(i, ab)| (*i, ab)).collect();
+        if seen.len() < ZEBRA_MIN_BARS {
+            return None;
         }
-        offsets.push(r);
-        let e = &mut ends[i as usize];
-        *e = (e.0.min(a), e.1.max(a));
+        // Pooled within-bar scatter, in the (u, v) frame.
+        let (mut saa, mut sab, mut sbb) = (0.0, 0.0, 0.0);
+        for (_, ab) in &seen {
+            let n = ab.len() as f64;
+            let m = ab.iter().fold([0.0; 2], |s, q| [s[0] + q[0] / n, s[1] + q[1] / n]);
+            for q in ab.iter() {
+                let (da, db) = (q[0] - m[0], q[1] - m[1]);
+                saa += da * da;
+                sab += da * db;
+                sbb += db * db;
+            }
+        }
+        let t = 0.5 * (2.0 * sab).atan2(saa - sbb);
+        let (nu, nv) = {
+            let w = [t.cos() * u[0] + t.sin() * v[0], t.cos() * u[1] + t.sin() * v[1]];
+            let w = aligned(u, unit(w));
+            (w, left(w))
+        };
+        // Bar centres across in the turned frame, and the lattice through them.
+        let centres: Vec<(f64, f64)> = seen
+            .iter()
+            .map(|(i, ab)| {
+                let across = sorted(
+                    ab.iter()
+                        .map(|q| {
+                            let x = [o[0] + q[0] * u[0] + q[1] * v[0], o[1] + q[0] * u[1] + q[1] * v[1]];
+                            dot(sub(x, o), nv)
+                        })
+                        .collect(),
+                );
+                (*i as f64, 0.5 * (quantile(&across, 0.05) + quantile(&across, 0.95)))
+            })
+            .collect();
+        let n = centres.len() as f64;
+        let (mi, mb) = centres.iter().fold((0.0, 0.0), |s, c| (s.0 + c.0 / n, s.1 + c.1 / n));
+        let sii: f64 = centres.iter().map(|c| (c.0 - mi).powi(2)).sum();
+        let sib: f64 = centres.iter().map(|c| (c.0 - mi) * (c.1 - mb)).sum();
+        let np = sib / sii;
+        if !(ZEBRA_PITCH_M.0..=ZEBRA_PITCH_M.1).contains(&np) {
+            return None;
+        }
+        (u, v, p, b0) = (nu, nv, np, mb - np * mi);
     }
-    if offsets.len() < 20 {
+    // Every point over the crossing, by bar: its offset from its bar's lattice centre.
+    let by_bar = assign(u, v, b0, p, first, last);
+    let mut offsets = Vec::new();
+    let mut ends = Vec::new();
+    for (&i, ab) in by_bar.range(first..=last) {
+        offsets.extend(ab.iter().map(|q| q[1] - b0 - i as f64 * p));
+        if enough(ab) {
+            ends.push(ab.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), q| (lo.min(q[0]), hi.max(q[0]))));
+        }
+    }
+    if offsets.len() < 20 || ends.is_empty() {
         return None;
     }
     let offsets = sorted(offsets);
@@ -297,11 +366,10 @@ fn fit_crossing(xy: &[[f64; 2]], bars: &[&Bar]) -> Option<(Vec<Strip>, Vec<usize
     let (rlo, rhi) = (quantile(&offsets, 0.05), quantile(&offsets, 0.95));
     let width = ((rhi - rlo) / 0.9).clamp(ZEBRA_MIN_BAR_M, 0.8 * p);
     let shift = 0.5 * (rlo + rhi);
-    let seen: Vec<&(f64, f64)> = ends.iter().filter(|e| e.0 <= e.1).collect();
-    let a0 = sorted(seen.iter().map(|e| e.0).collect());
-    let a1 = sorted(seen.iter().map(|e| e.1).collect());
+    let a0 = sorted(ends.iter().map(|e| e.0).collect());
+    let a1 = sorted(ends.iter().map(|e| e.1).collect());
     let (a0, a1) = (a0[a0.len() / 2], a1[a1.len() / 2]);
-    let template = (0..=last)
+    let template = (first..=last)
         .map(|i| {
             let b = b0 + i as f64 * p + shift;
             Strip { c: [o[0] + b * v[0], o[1] + b * v[1]], u, a0, a1, half_w: 0.5 * width }
