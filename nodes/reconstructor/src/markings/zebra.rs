@@ -18,8 +18,8 @@
 //!
 //! On the demo drive (the `markings` test) the three crossings the scan saw are fitted
 //! with bars 0.46–0.49 m wide, 3.94–3.97 m long and 1.049–1.056 m apart (truth: 0.45,
-//! 4.0 and 1.05 m); the zebra
-//! recall went 0.78 → 0.89 and the IoU of all markings 0.623 → 0.670.
+//! 4.0 and 1.05 m); the zebra recall went 0.78 → 0.89 and the IoU of all markings
+//! 0.623 → 0.670.
 
 use super::{quantile, sorted, Strip};
 
