@@ -43,6 +43,8 @@ ap = argparse.ArgumentParser()
 ap.add_argument("tjy")
 ap.add_argument("out")
 ap.add_argument("--repeat", type=int, default=3)
+ap.add_argument("--cases", default="world,3dmatch,small_gicp",
+                help="comma-separated subset of world, 3dmatch, small_gicp (default: all)")
 args = ap.parse_args()
 os.makedirs(args.out, exist_ok=True)
 root = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
@@ -141,67 +143,71 @@ def xyz_of(path):
 
 
 # ---- 1. the test world --------------------------------------------------------------
-truth_dir = os.path.join(root, "bags", "demo_truth")
-world = json.load(open(os.path.join(truth_dir, "world.json")))
-g = world["geo"]
-laser = os.path.join(args.out, "world_laser.ply")
-subprocess.run([args.tjy, "ingest", "--drive", os.path.join(root, "bags", "demo_drive"), "--truth", truth_dir,
-                "--map-origin", f"{g['latitude_deg']!r},{g['longitude_deg']!r},{g['altitude_m']!r}", "--out", laser],
-               check=True, stdout=subprocess.DEVNULL)
-uav = os.path.join(truth_dir, "uav_cloud.ply")
-gt = np.array(json.load(open(os.path.join(truth_dir, "uav_cloud_transform.json")))["t_map_uavmap"])
-src_xyz, tgt_xyz = xyz_of(uav), xyz_of(laser)
-centroid = src_xyz.mean(axis=0)
-emit(case="world", source_points=len(src_xyz), target_points=len(tgt_xyz))
-T, r = tjy_case("world", "tjy fuse (defaults)", uav, laser, gt, centroid, tag="world_tjy")
-o3d_case("world", o3d_cloud(src_xyz), o3d_cloud(tgt_xyz), gt, centroid, 0.5, 0.1, 1.0)
-start = np.array(r["coarse"]["transform_target_from_source"])
-init = ",".join(repr(float(v)) for v in start.reshape(-1))
-emit(case="world_fine", start=err(start, gt, centroid))
-times = []
-for _ in range(args.repeat):
-    a = time.perf_counter()
-    res = small_gicp.align(tgt_xyz, src_xyz, init_T_target_source=start, registration_type="GICP",
-                           downsampling_resolution=0.12, max_correspondence_distance=1.0, num_threads=2)
-    times.append(time.perf_counter() - a)
-emit(case="world_fine", method="python small_gicp GICP (0.12 m, k 10, 2 threads)", seconds_median=statistics.median(times),
-     iterations=res.iterations, **err(res.T_target_source, gt, centroid))
-for k in (20, 10):
-    cfg = os.path.join(args.out, f"fine_k{k}.json")
-    json.dump({"fine": {"neighbours": k}}, open(cfg, "w"))
-    tjy_case("world_fine", f"tjy fuse --no-coarse --fine-voxel 0.12 (k {k})", uav, laser, gt, centroid, "--config", cfg,
-             "--no-coarse", "--init", init, "--fine-voxel", "0.12", tag=f"world_fine_k{k}")
+if "world" in args.cases.split(","):
+    truth_dir = os.path.join(root, "bags", "demo_truth")
+    world = json.load(open(os.path.join(truth_dir, "world.json")))
+    g = world["geo"]
+    laser = os.path.join(args.out, "world_laser.ply")
+    subprocess.run([args.tjy, "ingest", "--drive", os.path.join(root, "bags", "demo_drive"), "--truth", truth_dir,
+                    "--map-origin", f"{g['latitude_deg']!r},{g['longitude_deg']!r},{g['altitude_m']!r}", "--out", laser],
+                   check=True, stdout=subprocess.DEVNULL)
+    uav = os.path.join(truth_dir, "uav_cloud.ply")
+    gt = np.array(json.load(open(os.path.join(truth_dir, "uav_cloud_transform.json")))["t_map_uavmap"])
+    src_xyz, tgt_xyz = xyz_of(uav), xyz_of(laser)
+    centroid = src_xyz.mean(axis=0)
+    emit(case="world", source_points=len(src_xyz), target_points=len(tgt_xyz))
+    T, r = tjy_case("world", "tjy fuse (defaults)", uav, laser, gt, centroid, tag="world_tjy")
+    o3d_case("world", o3d_cloud(src_xyz), o3d_cloud(tgt_xyz), gt, centroid, 0.5, 0.1, 1.0)
+    start = np.array(r["coarse"]["transform_target_from_source"])
+    init = ",".join(repr(float(v)) for v in start.reshape(-1))
+    emit(case="world_fine", start=err(start, gt, centroid))
+    times = []
+    for _ in range(args.repeat):
+        a = time.perf_counter()
+        res = small_gicp.align(tgt_xyz, src_xyz, init_T_target_source=start, registration_type="GICP",
+                               downsampling_resolution=0.12, max_correspondence_distance=1.0, num_threads=2)
+        times.append(time.perf_counter() - a)
+    emit(case="world_fine", method="python small_gicp GICP (0.12 m, k 10, 2 threads)", seconds_median=statistics.median(times),
+         iterations=res.iterations, **err(res.T_target_source, gt, centroid))
+    for k in (20, 10):
+        cfg = os.path.join(args.out, f"fine_k{k}.json")
+        json.dump({"fine": {"neighbours": k}}, open(cfg, "w"))
+        tjy_case("world_fine", f"tjy fuse --no-coarse --fine-voxel 0.12 (k {k})", uav, laser, gt, centroid, "--config", cfg,
+                 "--no-coarse", "--init", init, "--fine-voxel", "0.12", tag=f"world_fine_k{k}")
 
 # ---- 2. 3DMatch -----------------------------------------------------------------------
-pair = os.path.join(data, "registration", "3dmatch")
-src_xyz, tgt_xyz = np.load(os.path.join(pair, "src.npy")), np.load(os.path.join(pair, "ref.npy"))
-gt = np.load(os.path.join(pair, "gt.npy"))
-centroid = src_xyz.mean(axis=0)
-cfg = os.path.join(args.out, "3dmatch.json")
-json.dump({"method": "gicp",
-           "coarse": {"voxel_m": 0.05, "normal_sign": "towards_viewpoint", "max_tilt_deg": None},
-           "fine": {"voxel_m": 0.025, "max_correspondence_m": 0.1}}, open(cfg, "w"))
-tjy_case("3dmatch", "tjy fuse --any-rotation (real_pairs config)", os.path.join(pair, "src.npy"),
-         os.path.join(pair, "ref.npy"), gt, centroid, "--config", cfg, tag="3dmatch_tjy")
-s3, t3 = o3d_cloud(src_xyz), o3d_cloud(tgt_xyz)
-o3d_case("3dmatch", s3, t3, gt, centroid, 0.05, 0.025, 0.1)
-o3d_case("3dmatch", s3, t3, gt, centroid, 0.05, 0.025, 0.1, start=gt, label="open3d point-to-plane ICP started at gt.npy")
+if "3dmatch" in args.cases.split(","):
+    pair = os.path.join(data, "registration", "3dmatch")
+    src_xyz, tgt_xyz = np.load(os.path.join(pair, "src.npy")), np.load(os.path.join(pair, "ref.npy"))
+    gt = np.load(os.path.join(pair, "gt.npy"))
+    centroid = src_xyz.mean(axis=0)
+    cfg = os.path.join(args.out, "3dmatch.json")
+    json.dump({"method": "gicp",
+               "coarse": {"voxel_m": 0.05, "normal_sign": "towards_viewpoint", "max_tilt_deg": None},
+               "fine": {"voxel_m": 0.025, "max_correspondence_m": 0.1}}, open(cfg, "w"))
+    tjy_case("3dmatch", "tjy fuse --any-rotation (real_pairs config)", os.path.join(pair, "src.npy"),
+             os.path.join(pair, "ref.npy"), gt, centroid, "--config", cfg, tag="3dmatch_tjy")
+    s3, t3 = o3d_cloud(src_xyz), o3d_cloud(tgt_xyz)
+    o3d_case("3dmatch", s3, t3, gt, centroid, 0.05, 0.025, 0.1)
+    o3d_case("3dmatch", s3, t3, gt, centroid, 0.05, 0.025, 0.1, start=gt, label="open3d point-to-plane ICP started at gt.npy")
 
 # ---- 3. small_gicp ------------------------------------------------------------------
-pair = os.path.join(data, "registration", "small_gicp")
-gt = np.loadtxt(os.path.join(pair, "T_target_source.txt"))
-src_p, tgt_p = os.path.join(pair, "source.ply"), os.path.join(pair, "target.ply")
-src_xyz, tgt_xyz = xyz_of(src_p), xyz_of(tgt_p)
-centroid = src_xyz.mean(axis=0)
-times = []
-for _ in range(args.repeat):
-    a = time.perf_counter()
-    res = small_gicp.align(tgt_xyz, src_xyz, registration_type="GICP", downsampling_resolution=0.25, num_threads=2)
-    times.append(time.perf_counter() - a)
-emit(case="small_gicp", method="python small_gicp GICP (0.25 m, k 10, 2 threads)", seconds_median=statistics.median(times),
-     **err(res.T_target_source, gt, centroid))
-for k in (20, 10):
-    cfg = os.path.join(args.out, f"fine_k{k}.json")
-    for vox in ("0.1", "0.25"):
-        tjy_case("small_gicp", f"tjy fuse --no-coarse --fine-voxel {vox} (k {k})", src_p, tgt_p, gt, centroid,
-                 "--config", cfg, "--no-coarse", "--fine-voxel", vox, tag=f"small_gicp_{vox}_k{k}")
+if "small_gicp" in args.cases.split(","):
+    pair = os.path.join(data, "registration", "small_gicp")
+    gt = np.loadtxt(os.path.join(pair, "T_target_source.txt"))
+    src_p, tgt_p = os.path.join(pair, "source.ply"), os.path.join(pair, "target.ply")
+    src_xyz, tgt_xyz = xyz_of(src_p), xyz_of(tgt_p)
+    centroid = src_xyz.mean(axis=0)
+    times = []
+    for _ in range(args.repeat):
+        a = time.perf_counter()
+        res = small_gicp.align(tgt_xyz, src_xyz, registration_type="GICP", downsampling_resolution=0.25, num_threads=2)
+        times.append(time.perf_counter() - a)
+    emit(case="small_gicp", method="python small_gicp GICP (0.25 m, k 10, 2 threads)", seconds_median=statistics.median(times),
+         **err(res.T_target_source, gt, centroid))
+    for k in (20, 10):
+        cfg = os.path.join(args.out, f"fine_k{k}.json")
+        json.dump({"fine": {"neighbours": k}}, open(cfg, "w"))
+        for vox in ("0.1", "0.25"):
+            tjy_case("small_gicp", f"tjy fuse --no-coarse --fine-voxel {vox} (k {k})", src_p, tgt_p, gt, centroid,
+                     "--config", cfg, "--no-coarse", "--fine-voxel", vox, tag=f"small_gicp_{vox}_k{k}")
