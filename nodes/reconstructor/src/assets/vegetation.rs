@@ -292,12 +292,14 @@ fn split_crowns(pts: &[[f64; 3]], cluster: &[u32], cfg: &VegetationConfig) -> Ve
     // start costs (see `geodesic_owners`).
     let mut seeds: Vec<usize> = Vec::new();
     let mut sources: Vec<Vec<(u32, f64)>> = Vec::new();
-    for (t, members) in trunks(pts, cluster, lo, hi, cfg) {
+    // The cluster's voxels by position in `cluster`: sources, paths and pieces index these.
+    let local: Vec<[f64; 3]> = cluster.iter().map(|&v| pts[v as usize]).collect();
+    for (t, members) in trunks(&local, lo, hi, cfg) {
         let c = h.index([t[0], t[1], 0.0]);
         if !h.v[c].is_nan() && !seeds.contains(&c) {
             seeds.push(c);
-            let base = members.iter().map(|&v| pts[v as usize][2]).fold(f64::INFINITY, f64::min);
-            sources.push(members.iter().map(|&v| (v, pts[v as usize][2] - base)).collect());
+            let base = members.iter().map(|&i| local[i as usize][2]).fold(f64::INFINITY, f64::min);
+            sources.push(members.iter().map(|&i| (i, local[i as usize][2] - base)).collect());
         }
     }
     let n_trunks = seeds.len();
@@ -315,15 +317,13 @@ fn split_crowns(pts: &[[f64; 3]], cluster: &[u32], cfg: &VegetationConfig) -> Ve
         // A top without a trunk seen: its path starts at its highest voxel, costed as if
         // it had come up a trunk from the cluster's foot.
         let q = h.center(t);
-        let top = cluster
-            .iter()
-            .copied()
-            .filter(|&v| {
-                let p = pts[v as usize];
+        let top = (0..local.len() as u32)
+            .filter(|&i| {
+                let p = local[i as usize];
                 (p[0] - q[0]).hypot(p[1] - q[1]) <= 0.5 * cfg.seed_radius_m
             })
-            .max_by(|&a, &b| pts[a as usize][2].total_cmp(&pts[b as usize][2]).then(b.cmp(&a)));
-        sources.push(top.map(|v| vec![(v, pts[v as usize][2] - lo[2] - cfg.trunk_low_m)]).unwrap_or_default());
+            .max_by(|&a, &b| local[a as usize][2].total_cmp(&local[b as usize][2]).then(b.cmp(&a)));
+        sources.push(top.map(|i| vec![(i, local[i as usize][2] - lo[2] - cfg.trunk_low_m)]).unwrap_or_default());
     }
     if seeds.len() < 2 {
         return vec![cluster.to_vec()];
@@ -346,7 +346,7 @@ fn split_crowns(pts: &[[f64; 3]], cluster: &[u32], cfg: &VegetationConfig) -> Ve
         }
     }
     let geodesic = if cfg.geodesic_radius_m > 0.0 {
-        geodesic_owners(pts, cluster, &sources, cfg.geodesic_radius_m)
+        geodesic_owners(&local, &sources, cfg.geodesic_radius_m)
     } else {
         vec![u32::MAX; cluster.len()]
     };
@@ -372,17 +372,14 @@ fn split_crowns(pts: &[[f64; 3]], cluster: &[u32], cfg: &VegetationConfig) -> Ve
         .collect();
     if cfg.gaussian_iterations > 0 {
         // Trunk voxels stay with their trunk.
-        let slot: HashMap<u32, usize> = cluster.iter().enumerate().map(|(i, &v)| (v, i)).collect();
         let mut fixed = vec![false; cluster.len()];
         for (k, src) in sources.iter().enumerate().take(n_trunks) {
-            for &(v, _) in src {
-                if let Some(&i) = slot.get(&v) {
-                    fixed[i] = true;
-                    assign[i] = k as u32;
-                }
+            for &(i, _) in src {
+                fixed[i as usize] = true;
+                assign[i as usize] = k as u32;
             }
         }
-        refine_by_gaussians(pts, cluster, &mut assign, &fixed, seeds.len(), cfg.gaussian_iterations);
+        refine_by_gaussians(&local, &mut assign, &fixed, seeds.len(), cfg.gaussian_iterations);
     }
     let mut out = vec![Vec::new(); seeds.len()];
     for (&v, &o) in cluster.iter().zip(&assign) {
@@ -399,18 +396,11 @@ fn split_crowns(pts: &[[f64; 3]], cluster: &[u32], cfg: &VegetationConfig) -> Ve
 /// a small neighbour's trunk reached first lies well inside the tall crown's ellipsoid and
 /// far out in the small one's, so it goes back; a piece left with fewer than 4 voxels
 /// takes no more.
-fn refine_by_gaussians(
-    pts: &[[f64; 3]],
-    cluster: &[u32],
-    assign: &mut [u32],
-    fixed: &[bool],
-    pieces: usize,
-    iterations: usize,
-) {
+fn refine_by_gaussians(local: &[[f64; 3]], assign: &mut [u32], fixed: &[bool], pieces: usize, iterations: usize) {
     use nalgebra::{Matrix3, Vector3};
-    let n = cluster.len() as f64;
-    let origin = Vector3::from(pts[cluster[0] as usize]);
-    let x: Vec<Vector3<f64>> = cluster.iter().map(|&v| Vector3::from(pts[v as usize]) - origin).collect();
+    let n = local.len() as f64;
+    let origin = Vector3::from(local[0]);
+    let x: Vec<Vector3<f64>> = local.iter().map(|&p| Vector3::from(p) - origin).collect();
     for _ in 0..iterations {
         let mut count = vec![0usize; pieces];
         let mut sum = vec![Vector3::zeros(); pieces];
@@ -471,17 +461,15 @@ fn refine_by_gaussians(
 /// goes to the seed whose path reaches it shortest, started at `sources[k]`'s voxels with
 /// their costs. A small crown leaning on a tall one is reached from its own trunk before
 /// the tall tree's path has come up its trunk and across its crown. Per cluster voxel
-/// (in `cluster` order): the seed, or `u32::MAX` where no path reaches.
-fn geodesic_owners(pts: &[[f64; 3]], cluster: &[u32], sources: &[Vec<(u32, f64)>], radius_m: f64) -> Vec<u32> {
-    let local: Vec<[f64; 3]> = cluster.iter().map(|&v| pts[v as usize]).collect();
-    let slot: HashMap<u32, usize> = cluster.iter().enumerate().map(|(i, &v)| (v, i)).collect();
-    let tree = tjy_cloud::KdTree::from_f64(&local);
+/// (`local`'s order): the seed, or `u32::MAX` where no path reaches.
+fn geodesic_owners(local: &[[f64; 3]], sources: &[Vec<(u32, f64)>], radius_m: f64) -> Vec<u32> {
+    let tree = tjy_cloud::KdTree::from_f64(local);
     let mut cost = vec![f64::INFINITY; local.len()];
     let mut owner = vec![u32::MAX; local.len()];
     let mut queue = BinaryHeap::new();
     for (k, src) in sources.iter().enumerate() {
-        for &(v, c0) in src {
-            let Some(&i) = slot.get(&v) else { continue };
+        for &(i, c0) in src {
+            let i = i as usize;
             if c0 < cost[i] {
                 cost[i] = c0;
                 owner[i] = k as u32;
@@ -509,36 +497,28 @@ fn geodesic_owners(pts: &[[f64; 3]], cluster: &[u32], sources: &[Vec<(u32, f64)>
     owner
 }
 
-/// Trunk positions (xy) in one cluster: compact upright groups of points in the band
+/// Trunks in one cluster's voxels `local`: compact upright groups of points in the band
 /// `trunk_low_m..trunk_high_m` above the local ground (the lowest point within ±2 cells
-/// of 2 m), below every crown. A slice through a crown's underside is wider than
-/// `trunk_max_width_m` and is not a trunk.
-fn trunks(
-    pts: &[[f64; 3]],
-    cluster: &[u32],
-    lo: [f64; 3],
-    hi: [f64; 3],
-    cfg: &VegetationConfig,
-) -> Vec<([f64; 2], Vec<u32>)> {
+/// of 2 m), below every crown; each as its xy position and its voxels (indices into
+/// `local`). A slice through a crown's underside is wider than `trunk_max_width_m` and
+/// is not a trunk.
+fn trunks(local: &[[f64; 3]], lo: [f64; 3], hi: [f64; 3], cfg: &VegetationConfig) -> Vec<([f64; 2], Vec<u32>)> {
     let mut ground = Raster::covering([lo[0], lo[1]], [hi[0], hi[1]], 2.0, 0);
-    for &v in cluster {
-        let p = pts[v as usize];
+    for &p in local {
         let c = ground.index(p);
         if ground.v[c].is_nan() || -p[2] > ground.v[c] {
             ground.v[c] = -p[2];
         }
     }
     let ground = ground.max_filter(2);
-    let band_voxels: Vec<u32> = cluster
-        .iter()
-        .copied()
-        .filter(|&v| {
-            let p = pts[v as usize];
+    let band_voxels: Vec<u32> = (0..local.len() as u32)
+        .filter(|&i| {
+            let p = local[i as usize];
             let above = p[2] + ground.v[ground.index(p)];
             (cfg.trunk_low_m..=cfg.trunk_high_m).contains(&above)
         })
         .collect();
-    let band: Vec<[f64; 3]> = band_voxels.iter().map(|&v| pts[v as usize]).collect();
+    let band: Vec<[f64; 3]> = band_voxels.iter().map(|&i| local[i as usize]).collect();
     if band.is_empty() {
         return Vec::new();
     }

@@ -209,6 +209,17 @@ pub(super) fn fit_zebras(xy: &[[f64; 2]], strips: &mut Vec<Strip>) -> usize {
     fitted
 }
 
+/// The least-squares line `b = b₀ + i·p` through `(i, b)` pairs (at least two distinct
+/// `i`): `(b₀, p)`.
+fn lattice(pairs: &[(f64, f64)]) -> (f64, f64) {
+    let n = pairs.len() as f64;
+    let (mi, mb) = pairs.iter().fold((0.0, 0.0), |s, c| (s.0 + c.0 / n, s.1 + c.1 / n));
+    let sii: f64 = pairs.iter().map(|c| (c.0 - mi).powi(2)).sum();
+    let sib: f64 = pairs.iter().map(|c| (c.0 - mi) * (c.1 - mb)).sum();
+    let p = sib / sii;
+    (mb - p * mi, p)
+}
+
 /// The template strips of one crossing, or `None` when its bars do not sit on a lattice.
 fn fit_crossing(xy: &[[f64; 2]], bars: &[&Bar]) -> Option<(Vec<Strip>, Vec<usize>)> {
     let u0 = bars[0].u;
@@ -255,12 +266,7 @@ fn fit_crossing(xy: &[[f64; 2]], bars: &[&Bar]) -> Option<(Vec<Strip>, Vec<usize
     let first = ((across[inliers[0]] - r) / p0).round();
     let index: Vec<f64> = inliers.iter().map(|&k| ((across[k] - r) / p0).round() - first).collect();
     let at: Vec<f64> = inliers.iter().map(|&k| across[k]).collect();
-    let n = at.len() as f64;
-    let (mi, mb) = (index.iter().sum::<f64>() / n, at.iter().sum::<f64>() / n);
-    let sii: f64 = index.iter().map(|i| (i - mi).powi(2)).sum();
-    let sib: f64 = index.iter().zip(&at).map(|(i, b)| (i - mi) * (b - mb)).sum();
-    let p = sib / sii;
-    let b0 = mb - p * mi;
+    let (b0, p) = lattice(&index.iter().copied().zip(at.iter().copied()).collect::<Vec<_>>());
     if !(ZEBRA_PITCH_M.0..=ZEBRA_PITCH_M.1).contains(&p) {
         return None;
     }
@@ -338,15 +344,11 @@ fn fit_crossing(xy: &[[f64; 2]], bars: &[&Bar]) -> Option<(Vec<Strip>, Vec<usize
                 (*i as f64, 0.5 * (quantile(&across, 0.05) + quantile(&across, 0.95)))
             })
             .collect();
-        let n = centres.len() as f64;
-        let (mi, mb) = centres.iter().fold((0.0, 0.0), |s, c| (s.0 + c.0 / n, s.1 + c.1 / n));
-        let sii: f64 = centres.iter().map(|c| (c.0 - mi).powi(2)).sum();
-        let sib: f64 = centres.iter().map(|c| (c.0 - mi) * (c.1 - mb)).sum();
-        let np = sib / sii;
+        let (nb0, np) = lattice(&centres);
         if !(ZEBRA_PITCH_M.0..=ZEBRA_PITCH_M.1).contains(&np) {
             return None;
         }
-        (u, v, p, b0) = (nu, nv, np, mb - np * mi);
+        (u, v, p, b0) = (nu, nv, np, nb0);
     }
     // Every point over the crossing, by bar: its offset from its bar's lattice centre.
     let by_bar = assign(u, v, b0, p, first, last);
