@@ -222,16 +222,23 @@ pub fn region_growing(
 
 /// Union-find with path halving and union by smaller root index, so each component's root
 /// is its smallest member (handy, and independent of the order of unions).
-struct UnionFind {
+#[derive(Debug, Clone)]
+pub struct UnionFind {
     parent: Vec<u32>,
 }
 
 impl UnionFind {
-    fn new(n: usize) -> Self {
+    /// `n` singletons.
+    ///
+    /// # Panics
+    /// If `n` exceeds `u32::MAX`.
+    pub fn new(n: usize) -> Self {
+        assert!(u32::try_from(n).is_ok(), "UnionFind: {n} elements exceed u32 indices");
         UnionFind { parent: (0..n as u32).collect() }
     }
 
-    fn find(&mut self, mut x: u32) -> u32 {
+    /// The root (smallest member) of `x`'s component.
+    pub fn find(&mut self, mut x: u32) -> u32 {
         while self.parent[x as usize] != x {
             let p = self.parent[x as usize];
             self.parent[x as usize] = self.parent[p as usize];
@@ -240,12 +247,29 @@ impl UnionFind {
         x
     }
 
-    fn union(&mut self, a: u32, b: u32) {
+    /// Joins the components of `a` and `b`.
+    pub fn union(&mut self, a: u32, b: u32) {
         let (ra, rb) = (self.find(a), self.find(b));
         if ra != rb {
             let (lo, hi) = if ra < rb { (ra, rb) } else { (rb, ra) };
             self.parent[hi as usize] = lo;
         }
+    }
+
+    /// Every component, its members ascending, in order of their smallest member.
+    pub fn components(&mut self) -> Vec<Vec<usize>> {
+        let n = self.parent.len();
+        let mut slot = vec![usize::MAX; n];
+        let mut out: Vec<Vec<usize>> = Vec::new();
+        for i in 0..n {
+            let r = self.find(i as u32) as usize;
+            if slot[r] == usize::MAX {
+                slot[r] = out.len();
+                out.push(Vec::new());
+            }
+            out[slot[r]].push(i);
+        }
+        out
     }
 }
 
@@ -260,6 +284,7 @@ mod tests {
         uf.union(3, 4);
         uf.union(4, 1);
         assert_eq!((0..6).map(|i| uf.find(i)).collect::<Vec<_>>(), vec![0, 1, 2, 1, 1, 1]);
+        assert_eq!(uf.components(), vec![vec![0], vec![1, 3, 4, 5], vec![2]]);
     }
 
     #[test]

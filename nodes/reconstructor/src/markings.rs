@@ -517,19 +517,12 @@ fn along_axis(pts: &[[f64; 2]], c: [f64; 2], u: [f64; 2], cfg: &MarkingConfig, o
 /// Pieces of points linked within `link` (a hash grid of `link` cells and union-find),
 /// in a deterministic order (by their first point).
 fn link_pieces(pts: &[[f64; 2]], link: f64) -> Vec<Vec<usize>> {
-    fn root(parent: &mut [usize], mut i: usize) -> usize {
-        while parent[i] != i {
-            parent[i] = parent[parent[i]];
-            i = parent[i];
-        }
-        i
-    }
     let key = |p: &[f64; 2]| ((p[0] / link).floor() as i64, (p[1] / link).floor() as i64);
     let mut grid: HashMap<(i64, i64), Vec<usize>> = HashMap::new();
     for (i, p) in pts.iter().enumerate() {
         grid.entry(key(p)).or_default().push(i);
     }
-    let mut parent: Vec<usize> = (0..pts.len()).collect();
+    let mut uf = tjy_cloud::cluster::UnionFind::new(pts.len());
     let l2 = link * link;
     for (i, p) in pts.iter().enumerate() {
         let (kx, ky) = key(p);
@@ -539,26 +532,13 @@ fn link_pieces(pts: &[[f64; 2]], link: f64) -> Vec<Vec<usize>> {
                 for &j in cell.iter().filter(|&&j| j > i) {
                     let q = pts[j];
                     if (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) <= l2 {
-                        let (a, b) = (root(&mut parent, i), root(&mut parent, j));
-                        if a != b {
-                            parent[a.max(b)] = a.min(b);
-                        }
+                        uf.union(i as u32, j as u32);
                     }
                 }
             }
         }
     }
-    let mut pieces: Vec<Vec<usize>> = Vec::new();
-    let mut index: HashMap<usize, usize> = HashMap::new();
-    for i in 0..pts.len() {
-        let r = root(&mut parent, i);
-        let k = *index.entry(r).or_insert_with(|| {
-            pieces.push(Vec::new());
-            pieces.len() - 1
-        });
-        pieces[k].push(i);
-    }
-    pieces
+    uf.components()
 }
 
 /// The template path, on finite points.

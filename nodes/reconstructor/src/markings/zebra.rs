@@ -21,6 +21,8 @@
 //! 4.0 and 1.05 m); the zebra recall went 0.78 → 0.89 and the IoU of all markings
 //! 0.623 → 0.670.
 
+use tjy_cloud::cluster::UnionFind;
+
 use super::{quantile, sorted, Strip};
 
 /// Narrowest strip taken for a zebra bar (m); painted lines are 10–20 cm.
@@ -76,38 +78,17 @@ fn unit(v: [f64; 2]) -> [f64; 2] {
     }
 }
 
-/// Connected groups of `0..n` under `linked` (union-find), each sorted, in order of their
-/// first member.
+/// Connected groups of `0..n` under `linked`, each sorted, in order of their first member.
 fn groups(n: usize, linked: impl Fn(usize, usize) -> bool) -> Vec<Vec<usize>> {
-    fn root(parent: &mut [usize], mut i: usize) -> usize {
-        while parent[i] != i {
-            parent[i] = parent[parent[i]];
-            i = parent[i];
-        }
-        i
-    }
-    let mut parent: Vec<usize> = (0..n).collect();
+    let mut uf = UnionFind::new(n);
     for i in 0..n {
         for j in i + 1..n {
             if linked(i, j) {
-                let (a, b) = (root(&mut parent, i), root(&mut parent, j));
-                if a != b {
-                    parent[a.max(b)] = a.min(b);
-                }
+                uf.union(i as u32, j as u32);
             }
         }
     }
-    let mut out: Vec<Vec<usize>> = Vec::new();
-    let mut slot = vec![usize::MAX; n];
-    for i in 0..n {
-        let r = root(&mut parent, i);
-        if slot[r] == usize::MAX {
-            slot[r] = out.len();
-            out.push(Vec::new());
-        }
-        out[slot[r]].push(i);
-    }
-    out
+    uf.components()
 }
 
 /// The middle of a strip's rectangle.
@@ -200,11 +181,8 @@ pub(super) fn fit_zebras(xy: &[[f64; 2]], strips: &mut Vec<Strip>) -> usize {
         added.extend(template);
         fitted += 1;
     }
-    let mut k = 0;
-    strips.retain(|_| {
-        k += 1;
-        !drop[k - 1]
-    });
+    let mut dropped = drop.iter();
+    strips.retain(|_| !dropped.next().is_some_and(|&d| d));
     strips.extend(added);
     fitted
 }
