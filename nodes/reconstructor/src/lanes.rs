@@ -103,6 +103,12 @@ pub struct LaneConfig {
     pub double_line_sep_m: f64,
     /// The carriageway edge lies this far (m) outside an edge line.
     pub edge_line_inset_m: f64,
+    /// The painted width of a marking line (m): what the layout fit (`layout_fit`) knows
+    /// of where in the paint a scan ray's hit lies.
+    pub line_width_m: f64,
+    /// Place the lines of a segment jointly as a symmetric bidirectional layout (see
+    /// `fit_layout`) rather than each where its points' median lies.
+    pub layout_fit: bool,
     /// Lane widths accepted between consecutive boundaries (m).
     pub min_lane_m: f64,
     pub max_lane_m: f64,
@@ -133,6 +139,8 @@ impl Default for LaneConfig {
             double_line_max_m: 0.45,
             double_line_sep_m: 0.3,
             edge_line_inset_m: 0.25,
+            line_width_m: 0.15,
+            layout_fit: true,
             min_lane_m: 2.5,
             max_lane_m: 5.0,
             max_width_swing_m: 0.6,
@@ -157,6 +165,7 @@ impl LaneConfig {
             ("lanes.sample_m", self.sample_m),
             ("lanes.max_lane_m", self.max_lane_m),
             ("lanes.max_width_swing_m", self.max_width_swing_m),
+            ("lanes.line_width_m", self.line_width_m),
         ];
         for (name, v) in pos {
             if !(v.is_finite() && v > 0.0) {
@@ -923,6 +932,184 @@ fn complete_double(lines: &mut [Line], cfg: &LaneConfig) {
     }
 }
 
+/// The shifts `[lo, hi]` (m) of the painted line along `part` that keep every one of its
+/// marking points `(s, d, w)` on the paint (`hw` each side of the line): a line hit by
+/// one ray track is pinned only to within its width, one hit by two tracks much closer.
+/// Robust extremes (2nd and 98th percentiles of the points within `hw` + 4 cm of the
+/// line); where they spread wider than the paint, their midpoint. `None` below 20 points.
+/// Points spread up to this much wider than the paint (m) still pin its middle (the
+/// scanner's range noise widens every track); wider, they are not one line's.
+const NOISE_EXCESS_M: f64 = 0.03;
+
+fn shift_interval(part: &Spline, marks: &[(f64, f64, f64)], span: (f64, f64), hw: f64) -> Option<(f64, f64)> {
+    let tol = hw + 0.04;
+    let mut r: Vec<f64> = marks
+        .iter()
+        .filter(|m| m.0 >= span.0 - 0.5 && m.0 <= span.1 + 0.5)
+        .map(|m| m.1 - part.eval(m.0))
+        .filter(|r| r.abs() <= tol)
+        .collect();
+    if r.len() < 20 {
+        return None;
+    }
+    r.sort_by(f64::total_cmp);
+    let at = |q: f64| r[((r.len() - 1) as f64 * q).round() as usize];
+    let (lo, hi) = (at(0.02), at(0.98));
+    let (mid, excess) = (0.5 * (lo + hi), hi - lo - 2.0 * hw);
+    Some(if excess <= 0.0 {
+        (hi - hw, lo + hw)
+    } else if excess <= NOISE_EXCESS_M {
+        (mid - 0.005, mid + 0.005)
+    } else {
+        (mid, mid)
+    })
+}
+
+/// Intersection of two intervals (`None` when empty).
+fn meet(a: (f64, f64), b: (f64, f64)) -> Option<(f64, f64)> {
+    let m = (a.0.max(b.0), a.1.min(b.1));
+    (m.0 <= m.1 + 1e-12).then_some(m)
+}
+
+/// The middle of an interval, 0 where it is unbounded.
+fn middle(i: (f64, f64)) -> f64 {
+    if i.0.is_finite() && i.1.is_finite() {
+        0.5 * (i.0 + i.1)
+    } else {
+        0.0
+    }
+}
+
+/// A convex polygon clipped to the half-plane `n · x ≤ c` (Sutherland–Hodgman).
+fn clip(poly: &[[f64; 2]], n: [f64; 2], c: f64) -> Vec<[f64; 2]> {
+    let f = |p: [f64; 2]| n[0] * p[0] + n[1] * p[1] - c;
+    let mut out = Vec::with_capacity(poly.len() + 1);
+    for (i, &p) in poly.iter().enumerate() {
+        let q = poly[(i + 1) % poly.len()];
+        let (fp, fq) = (f(p), f(q));
+        if fp <= 0.0 {
+            out.push(p);
+        }
+        if (fp < 0.0 && fq > 0.0) || (fp > 0.0 && fq < 0.0) {
+            let t = fp / (fp - fq);
+            out.push([p[0] + t * (q[0] - p[0]), p[1] + t * (q[1] - p[1])]);
+        }
+    }
+    out
+}
+
+/// The centroid of a convex polygon (its vertices' mean where it has no area).
+fn centroid(poly: &[[f64; 2]]) -> [f64; 2] {
+    let (mut a, mut cx, mut cy) = (0.0, 0.0, 0.0);
+    let o = poly[0];
+    for w in poly.windows(2).skip(1).chain(std::iter::once(&[poly[poly.len() - 1], poly[0]][..])) {
+        let (p, q) = ([w[0][0] - o[0], w[0][1] - o[1]], [w[1][0] - o[0], w[1][1] - o[1]]);
+        let cr = p[0] * q[1] - q[0] * p[1];
+        a += cr;
+        cx += (p[0] + q[0]) * cr;
+        cy += (p[1] + q[1]) * cr;
+    }
+    if a.abs() < 1e-12 {
+        let n = poly.len() as f64;
+        return [poly.iter().map(|p| p[0]).sum::<f64>() / n, poly.iter().map(|p| p[1]).sum::<f64>() / n];
+    }
+    [o[0] + cx / (3.0 * a), o[1] + cy / (3.0 * a)]
+}
+
+/// The segment's lines placed jointly as the bidirectional layout (the 2-lane and 4-lane
+/// templates): from the centre line `C` (the double line, else the one solid line between
+/// two edge lines) the `k`-th line out on either side lies `k·L` away, `L` the lane width,
+/// and an edge line `edge_line_inset_m` less (the same rule [`inferred_edge`] places an
+/// unseen edge line by). A line hit by a single ray track is known only to within its
+/// painted width ([`shift_interval`]): every profile's ray hits the same place of a line
+/// the vehicle drives along, so its points' median is off by up to half a line width for
+/// its whole length. Each line's points bound `C ± (k·L − inset)` to an interval; their
+/// intersection is a convex polygon in `(C, L)`, and its centroid places every line of the
+/// segment, the unseen ones (inferred edge lines, the completed half of a double line)
+/// included. Where the bounds do not meet (a layout with unequal lanes) or there is no
+/// centre line, each line keeps the middle of its own bounds.
+fn fit_layout(lines: &mut [Line], marks: &[(f64, f64, f64)], cfg: &LaneConfig) {
+    const INF: (f64, f64) = (f64::NEG_INFINITY, f64::INFINITY);
+    let hw = 0.5 * cfg.line_width_m;
+    // Each line's bounds on its shift; `None` where its points say nothing (none seen, or
+    // spread wider than the paint), with the shift it takes alone.
+    let own: Vec<(Option<(f64, f64)>, f64, bool)> = lines
+        .iter()
+        .map(|l| {
+            let iv: Vec<(f64, f64)> =
+                l.parts.iter().filter_map(|p| shift_interval(p, marks, (l.s_lo, l.s_hi), hw)).collect();
+            if iv.is_empty() {
+                return (None, 0.0, false);
+            }
+            match iv.iter().try_fold(INF, |a, &i| meet(a, i)) {
+                Some(m) if m.1 > m.0 => (Some(m), middle(m), true),
+                Some(m) => (None, middle(m), true),
+                None => (None, iv.iter().map(|&i| middle(i)).sum::<f64>() / iv.len() as f64, true),
+            }
+        })
+        .collect();
+    let mut shift: Vec<f64> = own.iter().map(|o| o.1).collect();
+    let n = lines.len();
+    let centre = {
+        let doubles: Vec<usize> = (0..n).filter(|&i| lines[i].kind == "double").collect();
+        match doubles.as_slice() {
+            [c] => Some(*c),
+            [] if n == 3 && lines[0].kind == "edge" && lines[1].kind == "solid" && lines[2].kind == "edge" => Some(1),
+            _ => None,
+        }
+    };
+    if let Some(c) = centre {
+        // Line i at C + side·(k·L − inset·[edge]); bounds lo ≤ that − p_i ≤ hi.
+        let place = |i: usize| -> (f64, f64) {
+            let side = if i < c { -1.0 } else { 1.0 };
+            let k = i.abs_diff(c) as f64;
+            let inset = if lines[i].kind == "edge" { cfg.edge_line_inset_m } else { 0.0 };
+            (side * k, -side * inset)
+        };
+        let pc = lines[c].offset;
+        let mut poly = vec![
+            [pc - 1.0, cfg.min_lane_m],
+            [pc + 1.0, cfg.min_lane_m],
+            [pc + 1.0, cfg.max_lane_m],
+            [pc - 1.0, cfg.max_lane_m],
+        ];
+        for (i, (b, _, _)) in own.iter().enumerate() {
+            let Some((lo, hi)) = *b else { continue };
+            let (a, e) = place(i);
+            let p = lines[i].offset;
+            // C + a·L + e ≤ p + hi  and  −(C + a·L + e) ≤ −(p + lo).
+            poly = clip(&poly, [1.0, a], p + hi - e);
+            poly = clip(&poly, [-1.0, -a], -(p + lo - e));
+            if poly.is_empty() {
+                break;
+            }
+        }
+        let seen = own.iter().filter(|o| o.0.is_some()).count();
+        if !poly.is_empty() && seen >= 2 {
+            let [cc, lw] = centroid(&poly);
+            for (i, s) in shift.iter_mut().enumerate() {
+                let (a, e) = place(i);
+                // A line its points place only roughly (spread wider than the paint)
+                // moves to the layout where that pins it to within half a line width;
+                // an unseen line always (the layout placed it in the first place).
+                let (lo, hi) = poly.iter().fold((f64::MAX, f64::MIN), |(lo, hi), v| {
+                    let x = v[0] + a * v[1];
+                    (lo.min(x), hi.max(x))
+                });
+                if own[i].0.is_some() || !own[i].2 || hi - lo <= hw {
+                    *s = cc + a * lw + e - lines[i].offset;
+                }
+            }
+        }
+    }
+    for (l, d) in lines.iter_mut().zip(shift) {
+        if d != 0.0 {
+            l.parts = l.parts.iter().map(|p| p.shifted(d)).collect();
+            l.offset += d;
+        }
+    }
+}
+
 /// A lane boundary: a line shifted by `shift`, or a footprint edge.
 enum Boundary<'a> {
     Line { line: &'a Line, shift: f64 },
@@ -1490,6 +1677,9 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
                 edge_last = true;
             }
         }
+        if cfg.layout_fit {
+            fit_layout(&mut lines, &marks, cfg);
+        }
         let n_lines = lines.len();
         let mut bounds: Vec<Boundary<'_>> = Vec::new();
         let inner: Vec<&Line> = lines.iter().filter(|l| l.kind != "edge").collect();
@@ -1654,4 +1844,84 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
         .sum();
     out.lanes = all_lanes;
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A straight line at offset `d` over `[0, 40]` m, and its marking points: one profile
+    /// every 15 cm, each hitting the paint at the given ray tracks (offsets within the
+    /// paint), with ±5 mm of noise (seeded).
+    fn line(kind: &'static str, d: f64, tracks: &[f64], rng: &mut u64) -> (Line, Vec<(f64, f64, f64)>) {
+        let mut pts = Vec::new();
+        let mut noise = || {
+            *rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((*rng >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 0.01
+        };
+        for k in 0..267 {
+            let s = k as f64 * 0.15;
+            for t in tracks {
+                pts.push((s, d + t + noise(), 1.0));
+            }
+        }
+        // The fit follows the points' median, as `fit_line` does.
+        let mut v: Vec<(f64, f64)> = pts.iter().map(|p| (p.1, 1.0)).collect();
+        let at = if pts.is_empty() { d } else { median(&mut v) };
+        let sp = Spline::fit(&[(0.0, at, 1.0), (20.0, at, 1.0), (40.0, at, 1.0)], 0.0, 40.0, 5.0, 1.0).expect("spline");
+        (Line { parts: vec![sp], offset: at, s_lo: 0.0, s_hi: 40.0, coverage: 1.0, kind }, pts)
+    }
+
+    #[test]
+    fn layout_fit_places_single_track_lines_from_their_neighbours() {
+        // A 4-lane road: centre 0.10, lanes 3.6 m, edge lines 0.25 m inside the edges.
+        let (c, lw, inset) = (0.10, 3.6, 0.25);
+        let truth = [c - 2.0 * lw + inset, c - lw, c, c + lw, c + 2.0 * lw - inset];
+        let mut rng = 7u64;
+        let specs: [(&str, &[f64]); 5] = [
+            ("edge", &[-0.05, 0.05]),        // two tracks: pinned to ±2.5 cm
+            ("dashed", &[0.055]),            // one track near the paint's edge
+            ("double", &[-0.06]),            // one track on one half...
+            ("dashed", &[-0.06, 0.0, 0.06]), // three tracks
+            ("edge", &[]),                   // never hit
+        ];
+        let mut lines = Vec::new();
+        let mut marks = Vec::new();
+        for (k, (kind, tracks)) in specs.iter().enumerate() {
+            let (l, p) = line(kind, truth[k], tracks, &mut rng);
+            lines.push(l);
+            marks.extend(p);
+        }
+        let before: Vec<f64> = lines.iter().zip(truth).map(|(l, t)| (l.offset - t).abs()).collect();
+        // The unseen edge line where `inferred_edge` would put it (from the unshifted lines).
+        lines[4].offset = lines[3].offset + (lines[3].offset - lines[2].offset) - inset;
+        lines[4].parts = vec![lines[3].parts[0].shifted(lines[4].offset - lines[3].offset)];
+        fit_layout(&mut lines, &marks, &LaneConfig::default());
+        let after: Vec<f64> = lines.iter().zip(truth).map(|(l, t)| (l.offset - t).abs()).collect();
+        eprintln!("layout fit: line errors before {before:.3?}, after {after:.3?}");
+        for (k, e) in after.iter().enumerate() {
+            assert!(*e <= 0.02, "line {k} {e:.3} m off after the layout fit");
+            assert!((lines[k].parts[0].eval(10.0) - truth[k]).abs() <= 0.02, "line {k}'s spline moved with it");
+        }
+        assert!(before[1] > 0.05 && before[2] > 0.05, "the single-track lines start off: {before:.3?}");
+
+        // Lines that do not fit the layout (outer lanes 60 cm wider) are not pulled off
+        // their own points: every line still covers all its points.
+        let mut rng = 7u64;
+        let mut lines = Vec::new();
+        let mut per_line = Vec::new();
+        let wide = [truth[0] - 0.6, truth[1], truth[2], truth[3], truth[4] + 0.6];
+        for (k, (kind, tracks)) in specs.iter().enumerate() {
+            let tracks: &[f64] = if k == 4 { &[-0.05, 0.05] } else { tracks };
+            let (l, p) = line(kind, wide[k], tracks, &mut rng);
+            lines.push(l);
+            per_line.push(p);
+        }
+        let marks: Vec<(f64, f64, f64)> = per_line.iter().flatten().copied().collect();
+        fit_layout(&mut lines, &marks, &LaneConfig::default());
+        for (k, (l, pts)) in lines.iter().zip(&per_line).enumerate() {
+            let worst = pts.iter().map(|p| (p.1 - l.offset).abs()).fold(0.0, f64::max);
+            assert!(worst <= 0.075 + 0.006, "line {k} at {:.3} leaves a point {worst:.3} m off", l.offset);
+        }
+    }
 }

@@ -102,18 +102,21 @@ fn marking_meshes_overlap_the_true_polygons() {
     }
     // The solid lines the lane fit follows (what `tjy reconstruct` sweeps).
     let road = common::of_class(&d.estimated, &[1]);
-    let lane_graph = lanes(&road, &marks, Some(&surface.grid), &LaneConfig::default()).expect("lanes");
-    let solid = lane_graph.solid_lines();
+    let solid = lanes(&road, &marks, Some(&surface.grid), &LaneConfig::default()).expect("lanes").solid_lines();
+    let alone = LaneConfig { layout_fit: false, ..LaneConfig::default() };
+    let solid_alone = lanes(&road, &marks, Some(&surface.grid), &alone).expect("lanes").solid_lines();
     let mut iou_of = Vec::new();
     let runs = [
         ("template + swept lines", MarkingMethod::Template, true),
         ("template, points only", MarkingMethod::Template, false),
         ("template + swept lines, no zebra template", MarkingMethod::Template, true),
         ("raster", MarkingMethod::Raster, false),
+        ("template + swept lines, each line placed alone", MarkingMethod::Template, true),
     ];
     for (k, (name, method, sweep_lines)) in runs.into_iter().enumerate() {
         let mc = MarkingConfig { method, sweep_lines, zebra_template: k != 2, ..MarkingConfig::default() };
-        let m = markings_with_lines(&marks, Some(&surface.grid), &solid, &mc).expect("markings");
+        let lines = if k == 4 { &solid_alone } else { &solid };
+        let m = markings_with_lines(&marks, Some(&surface.grid), lines, &mc).expect("markings");
         let pred: HashSet<(i64, i64)> = mesh_cells(&m.mesh).into_iter().filter(|k| near.contains(k)).collect();
         let inter = pred.intersection(&truth).count() as f64;
         let iou = inter / pred.union(&truth).count() as f64;
@@ -169,13 +172,18 @@ fn marking_meshes_overlap_the_true_polygons() {
     // length where it was hit, the swept lines bridge the solid lines the lane fit follows,
     // both halves of the double centre line where the rays hit one, and the far edge lines
     // the layout places, and the zebra template gives each crossing its lattice of equal
-    // bars (IoU ~0.67; without the template ~0.62; points only ~0.60, raster ~0.48); what
-    // is left is the lines the fit does not find (the side roads' edge lines), the dashes
-    // never hit, and the widths of single-ray lines (15 cm assumed). The test holds what
-    // is reached.
+    // bars. A line hit by a single ray track is placed by the road's layout (the lane fit's
+    // `layout_fit`: its neighbours hit by two or three tracks pin where in its paint the
+    // one track lies). IoU ~0.72; each line placed alone ~0.67, without the zebra template
+    // ~0.67, points only ~0.60, raster ~0.48. What is left is the lines the fit does not
+    // find (the side roads' edge lines), the dashes never hit, the far crossing's bars seen
+    // one ray at a time, and one-cell errors of 15 cm lines on the 5 cm raster. The test
+    // holds what is reached.
     let (iou, precision) = iou_of[0];
-    assert!(iou >= 0.65, "template + swept lines IoU {iou:.3}");
-    assert!(precision >= 0.80, "template + swept lines precision {precision:.3}");
+    assert!(iou >= 0.70, "template + swept lines IoU {iou:.3}");
+    assert!(precision >= 0.84, "template + swept lines precision {precision:.3}");
+    let (placed_alone, _) = iou_of[4];
+    assert!(placed_alone + 0.03 < iou, "the layout fit pays: {placed_alone:.3} without, {iou:.3} with");
     let (iou, precision) = iou_of[1];
     assert!(iou >= 0.57, "template IoU {iou:.3}");
     assert!(precision >= 0.80, "template precision {precision:.3}");
