@@ -272,10 +272,24 @@ impl Lanes {
     /// double (two for a double line): what [`crate::markings::markings_with_lines`]
     /// sweeps. Dashed lines are left to their points.
     pub fn solid_lines(&self) -> Vec<Vec<[f64; 3]>> {
+        self.lines_where(|kind| kind != "dashed")
+    }
+
+    /// The centre polylines of the dashed lines.
+    pub fn dashed_lines(&self) -> Vec<Vec<[f64; 3]>> {
+        self.lines_where(|kind| kind == "dashed")
+    }
+
+    /// Every line the fit followed, as [`crate::markings::markings_with_lines`] takes them.
+    pub fn guides(&self) -> crate::markings::LineGuides {
+        crate::markings::LineGuides { solid: self.solid_lines(), dashed: self.dashed_lines() }
+    }
+
+    fn lines_where(&self, keep: impl Fn(&str) -> bool) -> Vec<Vec<[f64; 3]>> {
         self.segments
             .iter()
             .flat_map(|sg| sg.lines.iter())
-            .filter(|l| l.kind != "dashed")
+            .filter(|l| keep(&l.kind))
             .flat_map(|l| l.parts.iter().cloned())
             .collect()
     }

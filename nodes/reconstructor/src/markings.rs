@@ -22,7 +22,10 @@
 //! of its points, as strips of `drape_m`, and the point strips lying on a swept line
 //! (centre within 10 cm of its edge, axis within 20° of it, no wider than two lines) are
 //! dropped for it. Dashed lines and stop lines keep their point strips: their pieces are
-//! where the paint is.
+//! where the paint is. A dash's strip lying on a dashed line of the lane fit (the same
+//! test) is centred on it at the painted width: a dash hit by one ray track has its
+//! points anywhere across the paint, the line placed with its neighbours
+//! (`lanes.layout_fit`) knows where the paint is.
 //!
 //! **Zebra crossings** (template path, `zebra_template`): rows of at least three wide
 //! parallel strips side by side are fitted with the crossing template as a whole (bars
@@ -149,6 +152,8 @@ pub struct MarkingStats {
     pub strips: usize,
     /// Template path: strips swept along the lane fit's lines.
     pub swept_strips: usize,
+    /// Point strips centred on a dashed line of the lane fit.
+    pub snapped_dashes: usize,
     /// Template path: zebra crossings fitted with the template.
     pub zebras: usize,
     pub dropped_specks: usize,
@@ -171,26 +176,39 @@ pub struct Markings {
 /// # Errors
 /// [`ReconError::Param`] for a cell that is not positive and finite.
 pub fn markings(points: &[[f64; 3]], surface: Option<&HeightGrid>, cfg: &MarkingConfig) -> Result<Markings> {
-    markings_with_lines(points, surface, &[], cfg)
+    markings_with_lines(points, surface, &LineGuides::default(), cfg)
 }
 
-/// [`markings`], with the centre polylines of the solid lines found by the lane fit to
-/// sweep painted lines along (template path with `sweep_lines`; see the module docs).
+/// The painted lines the lane fit followed ([`crate::lanes::Lanes::guides`]), each as
+/// the centre polyline of one painted line.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LineGuides {
+    /// Solid, edge and double lines (two polylines for a double line): swept as painted
+    /// lines where the rays missed them.
+    pub solid: Vec<Vec<[f64; 3]>>,
+    /// Dashed lines: their dashes stay where their points are, centred on the line.
+    pub dashed: Vec<Vec<[f64; 3]>>,
+}
+
+/// [`markings`], with the lines found by the lane fit (template path with
+/// `sweep_lines`; see the module docs): painted lines swept along the solid ones, and
+/// the dashes of the dashed ones centred on them.
 ///
 /// # Errors
 /// As [`markings`].
 pub fn markings_with_lines(
     points: &[[f64; 3]],
     surface: Option<&HeightGrid>,
-    lines: &[Vec<[f64; 3]>],
+    guides: &LineGuides,
     cfg: &MarkingConfig,
 ) -> Result<Markings> {
     cfg.check()?;
     let finite: Vec<[f64; 3]> = points.iter().filter(|p| p.iter().all(|v| v.is_finite())).copied().collect();
     let heights = Heights::new(&finite, surface, cfg.cell_m, cfg.lift_m);
-    let lines: &[Vec<[f64; 3]>] = if cfg.sweep_lines { lines } else { &[] };
+    let none = LineGuides::default();
+    let guides = if cfg.sweep_lines { guides } else { &none };
     match cfg.method {
-        MarkingMethod::Template => Ok(template(&finite, lines, &heights, cfg)),
+        MarkingMethod::Template => Ok(template(&finite, guides, &heights, cfg)),
         MarkingMethod::Raster => raster(&finite, &heights, cfg),
     }
 }
@@ -215,21 +233,23 @@ fn swept_strips(line: &[[f64; 3]], half_w: f64) -> Vec<Strip> {
         .collect()
 }
 
-/// Whether the point strip `p` lies on one of the swept strips: its centre within 10 cm
-/// of a swept strip's edge, its axis within 20° of it, and no wider than two lines.
-fn on_swept(p: &Strip, swept: &[Strip], min_width: f64) -> bool {
+/// The swept strip the point strip `p` lies on, with `p`'s centre's offset across it:
+/// its centre within 10 cm of the swept strip's edge, its axis within 20° of it, and no
+/// wider than two lines.
+fn on_swept(p: &Strip, swept: &[Strip], min_width: f64) -> Option<(usize, f64)> {
     if p.half_w > min_width + 1e-9 {
-        return false;
+        return None;
     }
     let cos_max = 20f64.to_radians().cos();
-    swept.iter().any(|s| {
+    swept.iter().enumerate().find_map(|(i, s)| {
         let d = [p.c[0] - s.c[0], p.c[1] - s.c[1]];
         let a = d[0] * s.u[0] + d[1] * s.u[1];
         let b = -d[0] * s.u[1] + d[1] * s.u[0];
-        a >= s.a0 - 0.1
+        (a >= s.a0 - 0.1
             && a <= s.a1 + 0.1
             && b.abs() <= s.half_w + 0.1
-            && (p.u[0] * s.u[0] + p.u[1] * s.u[1]).abs() >= cos_max
+            && (p.u[0] * s.u[0] + p.u[1] * s.u[1]).abs() >= cos_max)
+            .then_some((i, b))
     })
 }
 
@@ -542,7 +562,7 @@ fn link_pieces(pts: &[[f64; 2]], link: f64) -> Vec<Vec<usize>> {
 }
 
 /// The template path, on finite points.
-fn template(finite: &[[f64; 3]], lines: &[Vec<[f64; 3]>], heights: &Heights, cfg: &MarkingConfig) -> Markings {
+fn template(finite: &[[f64; 3]], guides: &LineGuides, heights: &Heights, cfg: &MarkingConfig) -> Markings {
     let mut stats = MarkingStats { points: finite.len(), ..MarkingStats::default() };
     let xy: Vec<[f64; 2]> = finite.iter().map(|p| [p[0], p[1]]).collect();
     let mut strips = Vec::new();
@@ -557,9 +577,22 @@ fn template(finite: &[[f64; 3]], lines: &[Vec<[f64; 3]>], heights: &Heights, cfg
     if cfg.zebra_template {
         stats.zebras = zebra::fit_zebras(&xy, &mut strips);
     }
-    if !lines.is_empty() {
-        let swept: Vec<Strip> = lines.iter().flat_map(|l| swept_strips(l, 0.5 * cfg.min_width_m)).collect();
-        strips.retain(|p| !on_swept(p, &swept, cfg.min_width_m));
+    // A dash's points say where along the line it lies; across, the fitted line (placed
+    // with its neighbours, see `lanes::fit_layout`) knows better than a single ray track,
+    // and the painted width is the template's.
+    let hw = 0.5 * cfg.min_width_m;
+    let dashed: Vec<Strip> = guides.dashed.iter().flat_map(|l| swept_strips(l, hw)).collect();
+    for p in &mut strips {
+        if let Some((i, b)) = on_swept(p, &dashed, cfg.min_width_m) {
+            let v = dashed[i].v();
+            p.c = [p.c[0] - b * v[0], p.c[1] - b * v[1]];
+            p.half_w = hw;
+            stats.snapped_dashes += 1;
+        }
+    }
+    if !guides.solid.is_empty() {
+        let swept: Vec<Strip> = guides.solid.iter().flat_map(|l| swept_strips(l, hw)).collect();
+        strips.retain(|p| on_swept(p, &swept, cfg.min_width_m).is_none());
         stats.swept_strips = swept.len();
         strips.extend(swept);
     }

@@ -186,12 +186,12 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
     tick("lanes_s", t);
 
     let t = Instant::now();
-    // The solid lines the lane fit followed, swept where the rays missed them.
-    let solid = lane_graph.solid_lines();
+    // The lines the lane fit followed: solid ones swept where the rays missed them,
+    // dashes centred on the dashed ones.
     let marks = markings_with_lines(
         &by_class[label::ROAD_MARKING as usize],
         road.as_ref().map(|s| &s.grid),
-        &solid,
+        &lane_graph.guides(),
         &cfg.markings,
     )?;
     tick("markings_s", t);

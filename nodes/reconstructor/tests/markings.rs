@@ -8,7 +8,7 @@ mod common;
 use std::collections::HashSet;
 
 use tjy_reconstructor::lanes::{lanes, LaneConfig};
-use tjy_reconstructor::markings::{markings_with_lines, MarkingConfig, MarkingMethod};
+use tjy_reconstructor::markings::{markings_with_lines, LineGuides, MarkingConfig, MarkingMethod};
 use tjy_reconstructor::mesh::Mesh;
 use tjy_reconstructor::surface::{reconstruct_surface, SurfaceConfig};
 
@@ -102,9 +102,10 @@ fn marking_meshes_overlap_the_true_polygons() {
     }
     // The solid lines the lane fit follows (what `tjy reconstruct` sweeps).
     let road = common::of_class(&d.estimated, &[1]);
-    let solid = lanes(&road, &marks, Some(&surface.grid), &LaneConfig::default()).expect("lanes").solid_lines();
+    let guides = lanes(&road, &marks, Some(&surface.grid), &LaneConfig::default()).expect("lanes").guides();
     let alone = LaneConfig { layout_fit: false, ..LaneConfig::default() };
-    let solid_alone = lanes(&road, &marks, Some(&surface.grid), &alone).expect("lanes").solid_lines();
+    let guides_alone = lanes(&road, &marks, Some(&surface.grid), &alone).expect("lanes").guides();
+    let solid_only = LineGuides { dashed: Vec::new(), ..guides.clone() };
     let mut iou_of = Vec::new();
     let runs = [
         ("template + swept lines", MarkingMethod::Template, true),
@@ -112,10 +113,15 @@ fn marking_meshes_overlap_the_true_polygons() {
         ("template + swept lines, no zebra template", MarkingMethod::Template, true),
         ("raster", MarkingMethod::Raster, false),
         ("template + swept lines, each line placed alone", MarkingMethod::Template, true),
+        ("template + swept lines, dashes where their points are", MarkingMethod::Template, true),
     ];
     for (k, (name, method, sweep_lines)) in runs.into_iter().enumerate() {
         let mc = MarkingConfig { method, sweep_lines, zebra_template: k != 2, ..MarkingConfig::default() };
-        let lines = if k == 4 { &solid_alone } else { &solid };
+        let lines = match k {
+            4 => &guides_alone,
+            5 => &solid_only,
+            _ => &guides,
+        };
         let m = markings_with_lines(&marks, Some(&surface.grid), lines, &mc).expect("markings");
         let pred: HashSet<(i64, i64)> = mesh_cells(&m.mesh).into_iter().filter(|k| near.contains(k)).collect();
         let inter = pred.intersection(&truth).count() as f64;
@@ -123,11 +129,12 @@ fn marking_meshes_overlap_the_true_polygons() {
         let precision = inter / pred.len() as f64;
         let recall = inter / truth.len() as f64;
         eprintln!(
-            "markings ({name}): {} points -> {} pieces, {} strips ({} swept, {} zebras), {} triangles; IoU {iou:.3} (precision {precision:.3}, recall {recall:.3}) over {:.1} m² of true marking in the scanned road",
+            "markings ({name}): {} points -> {} pieces, {} strips ({} swept, {} dashes centred, {} zebras), {} triangles; IoU {iou:.3} (precision {precision:.3}, recall {recall:.3}) over {:.1} m² of true marking in the scanned road",
             marks.len(),
             m.stats.pieces,
             m.stats.strips,
             m.stats.swept_strips,
+            m.stats.snapped_dashes,
             m.stats.zebras,
             m.mesh.triangles.len(),
             truth.len() as f64 * RES * RES
@@ -174,16 +181,19 @@ fn marking_meshes_overlap_the_true_polygons() {
     // the layout places, and the zebra template gives each crossing its lattice of equal
     // bars. A line hit by a single ray track is placed by the road's layout (the lane fit's
     // `layout_fit`: its neighbours hit by two or three tracks pin where in its paint the
-    // one track lies). IoU ~0.72; each line placed alone ~0.67, without the zebra template
-    // ~0.67, points only ~0.60, raster ~0.48. What is left is the lines the fit does not
+    // one track lies), and the dashes are centred on their fitted lines. IoU ~0.73; dashes
+    // where their points are ~0.72, each line placed alone ~0.67, without the zebra
+    // template ~0.68, points only ~0.60, raster ~0.48. What is left is the lines the fit does not
     // find (the side roads' edge lines), the dashes never hit, the far crossing's bars seen
     // one ray at a time, and one-cell errors of 15 cm lines on the 5 cm raster. The test
     // holds what is reached.
     let (iou, precision) = iou_of[0];
-    assert!(iou >= 0.70, "template + swept lines IoU {iou:.3}");
-    assert!(precision >= 0.84, "template + swept lines precision {precision:.3}");
+    assert!(iou >= 0.71, "template + swept lines IoU {iou:.3}");
+    assert!(precision >= 0.85, "template + swept lines precision {precision:.3}");
     let (placed_alone, _) = iou_of[4];
     assert!(placed_alone + 0.03 < iou, "the layout fit pays: {placed_alone:.3} without, {iou:.3} with");
+    let (dashes_alone, _) = iou_of[5];
+    assert!(dashes_alone + 0.005 < iou, "centring the dashes pays: {dashes_alone:.3} without, {iou:.3} with");
     let (iou, precision) = iou_of[1];
     assert!(iou >= 0.57, "template IoU {iou:.3}");
     assert!(precision >= 0.80, "template precision {precision:.3}");
