@@ -1040,7 +1040,7 @@ fn centroid(poly: &[[f64; 2]]) -> [f64; 2] {
 /// its whole length. Each line's points bound `C ± (k·L − inset)` to an interval; their
 /// intersection is a convex polygon in `(C, L)`, and its centroid places every line of the
 /// segment, the unseen ones (inferred edge lines, the completed half of a double line)
-/// included. Where the bounds do not meet (a layout with unequal lanes) or there is no
+/// included, and the edge lines run along the centre line's span. Where the bounds do not meet (a layout with unequal lanes) or there is no
 /// centre line, each line keeps the middle of its own bounds.
 fn fit_layout(lines: &mut [Line], marks: &[(f64, f64, f64)], cfg: &LaneConfig) {
     const INF: (f64, f64) = (f64::NEG_INFINITY, f64::INFINITY);
@@ -1120,6 +1120,16 @@ fn fit_layout(lines: &mut [Line], marks: &[(f64, f64, f64)], cfg: &LaneConfig) {
         if d != 0.0 {
             l.parts = l.parts.iter().map(|p| p.shifted(d)).collect();
             l.offset += d;
+        }
+    }
+    // An edge line is painted along the whole carriageway: where the rays reached it only
+    // on part of the segment (a far edge seen at the end of the drive), it runs as far as
+    // the centre line does.
+    if let Some(c) = centre {
+        let (lo, hi) = (lines[c].s_lo, lines[c].s_hi);
+        for l in lines.iter_mut().filter(|l| l.kind == "edge") {
+            l.s_lo = l.s_lo.min(lo);
+            l.s_hi = l.s_hi.max(hi);
         }
     }
 }

@@ -233,24 +233,36 @@ fn swept_strips(line: &[[f64; 3]], half_w: f64) -> Vec<Strip> {
         .collect()
 }
 
-/// The swept strip the point strip `p` lies on, with `p`'s centre's offset across it:
-/// its centre within 10 cm of the swept strip's edge, its axis within 20° of it, and no
-/// wider than two lines.
+/// The swept strip the point strip `p` lies on, with `p`'s centre's offset across it.
+/// A strip one line wide lies on it when its centre is within 10 cm of the swept strip's
+/// edge and its axis within 20° of it. A wider one (up to two lines: the two halves of a
+/// double line and the gap between, hit by several ray tracks) when its two long edges
+/// each lie within 5 cm of a swept strip so aligned.
 fn on_swept(p: &Strip, swept: &[Strip], min_width: f64) -> Option<(usize, f64)> {
-    if p.half_w > min_width + 1e-9 {
+    let cos_max = 20f64.to_radians().cos();
+    let near = |q: [f64; 2], margin: f64| {
+        swept.iter().enumerate().find_map(|(i, s)| {
+            let d = [q[0] - s.c[0], q[1] - s.c[1]];
+            let a = d[0] * s.u[0] + d[1] * s.u[1];
+            let b = -d[0] * s.u[1] + d[1] * s.u[0];
+            (a >= s.a0 - margin
+                && a <= s.a1 + margin
+                && b.abs() <= s.half_w + margin
+                && (p.u[0] * s.u[0] + p.u[1] * s.u[1]).abs() >= cos_max)
+                .then_some((i, b))
+        })
+    };
+    if p.half_w <= min_width + 1e-9 {
+        return near(p.c, 0.1);
+    }
+    if p.half_w > 2.0 * min_width + 1e-9 {
         return None;
     }
-    let cos_max = 20f64.to_radians().cos();
-    swept.iter().enumerate().find_map(|(i, s)| {
-        let d = [p.c[0] - s.c[0], p.c[1] - s.c[1]];
-        let a = d[0] * s.u[0] + d[1] * s.u[1];
-        let b = -d[0] * s.u[1] + d[1] * s.u[0];
-        (a >= s.a0 - 0.1
-            && a <= s.a1 + 0.1
-            && b.abs() <= s.half_w + 0.1
-            && (p.u[0] * s.u[0] + p.u[1] * s.u[1]).abs() >= cos_max)
-            .then_some((i, b))
-    })
+    let (i, _) = near(p.point(0.5 * (p.a0 + p.a1), p.half_w), 0.05)?;
+    near(p.point(0.5 * (p.a0 + p.a1), -p.half_w), 0.05)?;
+    let s = &swept[i];
+    let d = [p.c[0] - s.c[0], p.c[1] - s.c[1]];
+    Some((i, -d[0] * s.u[1] + d[1] * s.u[0]))
 }
 
 /// The paint's height at `(x, y)`: the road surface when it covers it, else the mean

@@ -181,7 +181,8 @@ fn marking_meshes_overlap_the_true_polygons() {
     // the layout places, and the zebra template gives each crossing its lattice of equal
     // bars. A line hit by a single ray track is placed by the road's layout (the lane fit's
     // `layout_fit`: its neighbours hit by two or three tracks pin where in its paint the
-    // one track lies), and the dashes are centred on their fitted lines. IoU ~0.73; dashes
+    // one track lies), edge lines run as far as the centre line, and the dashes are centred
+    // on their fitted lines. IoU ~0.75; dashes
     // where their points are ~0.72, each line placed alone ~0.67, without the zebra
     // template ~0.68, points only ~0.60, raster ~0.48. What is left is the lines the fit does not
     // find (the side roads' edge lines), the dashes never hit, the far crossing's bars seen
