@@ -106,6 +106,9 @@ pub struct LaneConfig {
     /// The painted width of a marking line (m): what the layout fit (`layout_fit`) knows
     /// of where in the paint a scan ray's hit lies.
     pub line_width_m: f64,
+    /// Leave the marking points of zebra crossings (found as [`crate::markings`]'s
+    /// template path finds them, with its default parameters) out of the marking lines.
+    pub exclude_zebras: bool,
     /// Place the lines of a segment jointly as a symmetric bidirectional layout (see
     /// `fit_layout`) rather than each where its points' median lies.
     pub layout_fit: bool,
@@ -140,6 +143,7 @@ impl Default for LaneConfig {
             double_line_sep_m: 0.3,
             edge_line_inset_m: 0.25,
             line_width_m: 0.15,
+            exclude_zebras: true,
             layout_fit: true,
             min_lane_m: 2.5,
             max_lane_m: 5.0,
@@ -1331,7 +1335,15 @@ fn track_guide(r0: Reference, marks0: &[[f64; 6]], cfg: &LaneConfig, order: usiz
 pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGrid>, cfg: &LaneConfig) -> Result<Lanes> {
     cfg.validate()?;
     let road_cells = aggregate(road.iter().chain(marking), 0.1);
-    let mark_cells = aggregate(marking.iter(), 0.05);
+    // A zebra crossing's bars run along the road it crosses: left out of the lines.
+    let bars = if cfg.exclude_zebras { crate::markings::zebra_bars(marking, &Default::default()) } else { Vec::new() };
+    let grown: Vec<crate::markings::Strip> = bars
+        .iter()
+        .map(|b| crate::markings::Strip { a0: b.a0 - 0.05, a1: b.a1 + 0.05, half_w: b.half_w + 0.05, ..*b })
+        .collect();
+    let line_marks: Vec<[f64; 3]> =
+        marking.iter().filter(|p| !grown.iter().any(|b| b.contains(p[0], p[1]))).copied().collect();
+    let mark_cells = aggregate(line_marks.iter(), 0.05);
     let mut out = Lanes::default();
     out.stats.road_points = road.len() + marking.len();
     out.stats.marking_points = marking.len();

@@ -573,12 +573,10 @@ fn link_pieces(pts: &[[f64; 2]], link: f64) -> Vec<Vec<usize>> {
     uf.components()
 }
 
-/// The template path, on finite points.
-fn template(finite: &[[f64; 3]], guides: &LineGuides, heights: &Heights, cfg: &MarkingConfig) -> Markings {
-    let mut stats = MarkingStats { points: finite.len(), ..MarkingStats::default() };
-    let xy: Vec<[f64; 2]> = finite.iter().map(|p| [p[0], p[1]]).collect();
+/// The strips of the marking points' pieces (see the module docs).
+fn point_strips(xy: &[[f64; 2]], cfg: &MarkingConfig, stats: &mut MarkingStats) -> Vec<Strip> {
     let mut strips = Vec::new();
-    for piece in link_pieces(&xy, cfg.link_m) {
+    for piece in link_pieces(xy, cfg.link_m) {
         if piece.len() < cfg.min_points {
             stats.dropped_specks += 1;
             continue;
@@ -586,8 +584,25 @@ fn template(finite: &[[f64; 3]], guides: &LineGuides, heights: &Heights, cfg: &M
         stats.pieces += 1;
         split_piece(piece.iter().map(|&i| xy[i]).collect(), [1.0, 0.0], 0, cfg, &mut strips);
     }
+    strips
+}
+
+/// The bars of the zebra crossings among the marking points, as the template path fits
+/// them with `cfg` (non-finite points skipped): what the lane fit leaves out of its lines,
+/// since a crossing's bars run along the road it crosses.
+pub fn zebra_bars(points: &[[f64; 3]], cfg: &MarkingConfig) -> Vec<Strip> {
+    let xy: Vec<[f64; 2]> = points.iter().filter(|p| p.iter().all(|v| v.is_finite())).map(|p| [p[0], p[1]]).collect();
+    let mut strips = point_strips(&xy, cfg, &mut MarkingStats::default());
+    zebra::fit_zebras(&xy, &mut strips).into_iter().flatten().collect()
+}
+
+/// The template path, on finite points.
+fn template(finite: &[[f64; 3]], guides: &LineGuides, heights: &Heights, cfg: &MarkingConfig) -> Markings {
+    let mut stats = MarkingStats { points: finite.len(), ..MarkingStats::default() };
+    let xy: Vec<[f64; 2]> = finite.iter().map(|p| [p[0], p[1]]).collect();
+    let mut strips = point_strips(&xy, cfg, &mut stats);
     if cfg.zebra_template {
-        stats.zebras = zebra::fit_zebras(&xy, &mut strips);
+        stats.zebras = zebra::fit_zebras(&xy, &mut strips).len();
     }
     // A dash's points say where along the line it lies; across, the fitted line (placed
     // with its neighbours, see `lanes::fit_layout`) knows better than a single ray track,

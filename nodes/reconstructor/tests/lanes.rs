@@ -88,18 +88,24 @@ fn demo_drive_centerlines_match_the_true_lanes() {
     let h2 = h2 / n.max(1) as f64;
     eprintln!("estimated vs true trajectory: horizontal point RMS {:.4} m over {n} rays", h2.sqrt());
     let s = drive_lanes(&d, &d.estimated, "estimated trajectory");
-    // Issue 8 asks for 5 cm RMS (reached: 4.4 cm on both trajectories). What it took,
+    // Issue 8 asks for 5 cm RMS (reached: 1.7 cm on the estimated trajectory, 4.3 cm on
+    // the true one, whose rays place the side road's lines a little differently; all 6
+    // true lanes found, coverage 0.80 on both). What it took,
     // beyond the lines' own fits: the scan pattern (each ray of a line scanner traces one
     // line along the road, 10-15 cm from the next at the road's middle) hits one half of
     // the centre's double line and misses the other for 50 m, so the 4-lane layout
     // completes the double line from its seen half; a far side without a seen edge line
     // takes its outer lane's width from the lane beside it; a lane whose width swings
-    // (a line fitted across a junction's corner) is dropped.
-    assert!(s.rms_m <= 0.05, "RMS {:.4}", s.rms_m);
-    assert!(s.coverage >= 0.6, "coverage {:.3}", s.coverage);
+    // (a line fitted across a junction's corner) is dropped; the lines of a segment are
+    // placed jointly as the layout (a line hit by one ray track is pinned by its
+    // neighbours, `layout_fit`); a zebra crossing's bars, which run along the road it
+    // crosses, are left out of the lines (before that the side road's lines were bars).
+    assert!(s.rms_m <= 0.03, "RMS {:.4}", s.rms_m);
+    assert!(s.coverage >= 0.75, "coverage {:.3}", s.coverage);
+    assert_eq!(s.true_lanes_found, s.true_lanes, "every true lane found");
     assert_eq!(s.unmatched, 0);
     assert!(
-        t.rms_m <= 0.05 && t.coverage >= 0.6 && t.unmatched == 0,
+        t.rms_m <= 0.05 && t.coverage >= 0.75 && t.unmatched == 0,
         "true trajectory: RMS {:.4}, coverage {:.3}, {} unmatched",
         t.rms_m,
         t.coverage,

@@ -145,9 +145,9 @@ fn bars(strips: &[Strip], wide: &[usize]) -> Vec<Bar> {
 }
 
 /// Replaces the strips of every zebra crossing among `strips` by its fitted template (see
-/// the module docs); `xy` are the marking points the strips came from. Returns how many
-/// crossings were fitted.
-pub(super) fn fit_zebras(xy: &[[f64; 2]], strips: &mut Vec<Strip>) -> usize {
+/// the module docs); `xy` are the marking points the strips came from. Returns each
+/// fitted crossing's bars.
+pub(super) fn fit_zebras(xy: &[[f64; 2]], strips: &mut Vec<Strip>) -> Vec<Vec<Strip>> {
     let wide: Vec<usize> = (0..strips.len()).filter(|&i| 2.0 * strips[i].half_w >= ZEBRA_MIN_BAR_M).collect();
     let bars = bars(strips, &wide);
     let neighbours = |i: usize, j: usize| {
@@ -163,8 +163,7 @@ pub(super) fn fit_zebras(xy: &[[f64; 2]], strips: &mut Vec<Strip>) -> usize {
         (ZEBRA_PITCH_M.0..=4.0 * ZEBRA_PITCH_M.1).contains(&d) && overlap >= 0.5 * shorter
     };
     let mut drop = vec![false; strips.len()];
-    let mut added = Vec::new();
-    let mut fitted = 0;
+    let mut fitted = Vec::new();
     for crossing in groups(bars.len(), neighbours) {
         if crossing.len() < ZEBRA_MIN_BARS {
             continue;
@@ -178,12 +177,11 @@ pub(super) fn fit_zebras(xy: &[[f64; 2]], strips: &mut Vec<Strip>) -> usize {
                 drop[s] = true;
             }
         }
-        added.extend(template);
-        fitted += 1;
+        fitted.push(template);
     }
     let mut dropped = drop.iter();
     strips.retain(|_| !dropped.next().is_some_and(|&d| d));
-    strips.extend(added);
+    strips.extend(fitted.iter().flatten().copied());
     fitted
 }
 
