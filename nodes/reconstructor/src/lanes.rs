@@ -31,7 +31,9 @@
 //! gaps of a dashed line (the penalty bridges empty knots with a straight line), and
 //! straight where the data are.
 //!
-//! **Marking lines and lanes.** The marking points are aligned to the strongest marking line
+//! **Marking lines and lanes.** The marking points of zebra crossings (found as
+//! [`crate::markings`] finds them) are left out: a crossing's bars run along the road it
+//! crosses and would be taken for its lines. The others are aligned to the strongest marking line
 //! (so every line parallel to it is one sharp peak), and the peaks of their offset
 //! histogram are the candidate lines; each is fitted as its own offset spline from per-cell
 //! medians, kept when it spans at least `min_line_m` (zebra bars, 4 m, do not), and two
@@ -41,7 +43,10 @@
 //! near the footprint edge on each side is an edge line, and the carriageway edge lies
 //! `edge_line_inset_m` outside it (the design standard); without one, the layout's equal
 //! lane widths place it (`inferred_edge`: the outer lane as wide as the one beside it,
-//! when the footprint edge agrees), else the footprint edge is used. Lane boundaries are
+//! when the footprint edge agrees), else the footprint edge is used. The lines of a
+//! segment with a centre line are then placed jointly as the bidirectional layout
+//! (`fit_layout`, `layout_fit`): a line hit by a single ray track is known only to within
+//! its painted width, and its neighbours hit by two or three tracks pin where. Lane boundaries are
 //! the interior lines plus the two carriageway edges; a lane lies midway between
 //! consecutive boundaries `min_lane_m`–`max_lane_m` apart whose width swings by no more
 //! than `max_width_swing_m` along it. The centre line (a double line, else the interior solid line nearest the middle) separates the
