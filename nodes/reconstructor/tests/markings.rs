@@ -183,14 +183,15 @@ fn marking_meshes_overlap_the_true_polygons() {
     // `layout_fit`: its neighbours hit by two or three tracks pin where in its paint the
     // one track lies), edge lines run as far as the centre line, the dashes are centred on
     // their fitted lines, and the lane fit leaves the crossings' bars out (they run along
-    // the road they cross and had been taken for the side road's lines). IoU ~0.76;
-    // dashes where their points are ~0.75, each line placed alone ~0.69, without the zebra
-    // template ~0.72, points only ~0.60, raster ~0.48. What is left: the far crossing's
-    // bars seen one ray at a time, the lines the fit does not reach (the centre line into
-    // the junction, the far side road), and one-cell errors of 15 cm lines on the 5 cm
-    // raster. The test holds what is reached.
+    // the road they cross and had been taken for the side road's lines); the far crossing
+    // is found from the rows of short runs its ray tracks leave across its bars. IoU ~0.78;
+    // dashes where their points are ~0.77, each line placed alone ~0.70, without the zebra
+    // template ~0.72, points only ~0.61, raster ~0.48. What is left: the far side road's
+    // lines (no line found), the centre line into the junction, the crossings' bar edges
+    // and one-cell errors of 15 cm lines on the 5 cm raster. The test holds what is
+    // reached.
     let (iou, precision) = iou_of[0];
-    assert!(iou >= 0.74, "template + swept lines IoU {iou:.3}");
+    assert!(iou >= 0.76, "template + swept lines IoU {iou:.3}");
     assert!(precision >= 0.87, "template + swept lines precision {precision:.3}");
     let (placed_alone, _) = iou_of[4];
     assert!(placed_alone + 0.03 < iou, "the layout fit pays: {placed_alone:.3} without, {iou:.3} with");

@@ -16,10 +16,16 @@
 //!   length, so a bar seen only in part gets the whole; no `pad_m`: with 40 and more
 //!   profiles over each bar the extremes are the ends, within a few centimetres).
 //!
+//! A crossing the scan saw only from afar has no strip as wide as a bar: each ray track
+//! crosses its bars as a row of short runs, one bar wide and a pitch apart. Two or more
+//! such rows on one lattice are fitted as a crossing too (`track_crossings`), its bars
+//! spanning the rows and at least `ZEBRA_MIN_LEN_M` long.
+//!
 //! On the demo drive (the `markings` test) the three crossings the scan saw are fitted
 //! with bars 0.46–0.49 m wide, 3.94–3.97 m long and 1.049–1.056 m apart (truth: 0.45,
 //! 4.0 and 1.05 m); the zebra recall went 0.78 → 0.89 and the IoU of all markings
-//! 0.623 → 0.670.
+//! 0.623 → 0.670. The far crossing north of the junction, seen by three tracks, is found
+//! from two of its rows (zebra recall 0.89 → 0.94, IoU 0.764 → 0.776).
 
 use tjy_cloud::cluster::UnionFind;
 
@@ -179,10 +185,162 @@ pub(super) fn fit_zebras(xy: &[[f64; 2]], strips: &mut Vec<Strip>) -> Vec<Vec<St
         }
         fitted.push(template);
     }
+    // Crossings seen from afar: each ray track crosses the bars as a row of short runs.
+    let left: Vec<usize> = (0..strips.len()).filter(|&i| !drop[i]).collect();
+    for (members, template) in track_crossings(strips, &left) {
+        for k in members {
+            drop[k] = true;
+        }
+        fitted.push(template);
+    }
     let mut dropped = drop.iter();
     strips.retain(|_| !dropped.next().is_some_and(|&d| d));
     strips.extend(fitted.iter().flatten().copied());
     fitted
+}
+
+/// A run of one ray track across one bar: a strip this long (m, with its end pads)...
+const RUN_M: (f64, f64) = (0.2, 0.7);
+/// ...on a row whose runs lie within this (m) of one line.
+const RUN_ROW_TOL_M: f64 = 0.25;
+/// A run off its row's lattice by more than this (m) is not on it.
+const RUN_LATTICE_TOL_M: f64 = 0.12;
+/// Rows of one crossing have pitches this close (m).
+const RUN_PITCH_TOL_M: f64 = 0.05;
+/// Bars are at least this long (m): one lane, the narrowest crossing.
+const ZEBRA_MIN_LEN_M: f64 = 3.0;
+/// A crossing seen from afar: its bars run this far (m) beyond the outermost rows.
+const ZEBRA_ROW_PAD_M: f64 = 0.25;
+
+/// Crossings the scan saw only from afar, where each bar is hit by one or two ray tracks
+/// and none gives a strip as wide as a bar: a track crosses the bars as a row of short
+/// runs (`RUN_M` long, the bar's width) on one line, spaced by the bars' pitch. Rows of
+/// at least `ZEBRA_MIN_BARS` runs on one lattice, and at least two such rows parallel,
+/// within two bar lengths of each other, overlapping along (by half the shorter) and on
+/// one common lattice (pitches within `RUN_PITCH_TOL_M`), are a crossing: bars
+/// across the rows at the lattice (least squares over every run; missed ones in between
+/// filled in), as wide as the runs' median length, spanning the rows plus
+/// `ZEBRA_ROW_PAD_M` and at least `ZEBRA_MIN_LEN_M`. `among` indexes the strips not yet
+/// taken; returns each crossing's runs (indices into `strips`) and its bars.
+fn track_crossings(strips: &[Strip], among: &[usize]) -> Vec<(Vec<usize>, Vec<Strip>)> {
+    let runs: Vec<usize> = among
+        .iter()
+        .copied()
+        .filter(|&i| {
+            let s = &strips[i];
+            (RUN_M.0..=RUN_M.1).contains(&(s.a1 - s.a0)) && 2.0 * s.half_w < ZEBRA_MIN_BAR_M
+        })
+        .collect();
+    let linked = |i: usize, j: usize| {
+        let (a, b) = (&strips[runs[i]], &strips[runs[j]]);
+        let d = sub(mid(b), mid(a));
+        // A run's own axis is a few points' worth: the pair's mean axis.
+        let bu = aligned(a.u, b.u);
+        let u = unit([a.u[0] + bu[0], a.u[1] + bu[1]]);
+        parallel(a.u, b.u)
+            && dot(d, left(u)).abs() <= RUN_ROW_TOL_M
+            && (ZEBRA_PITCH_M.0..=4.0 * ZEBRA_PITCH_M.1).contains(&dot(d, u).abs())
+    };
+    // Each row: its runs (indices into `strips`), its axis and its lattice along it.
+    struct Row {
+        runs: Vec<usize>,
+        o: [f64; 2],
+        u: [f64; 2],
+        b0: f64,
+        p: f64,
+    }
+    let row_of = |members: Vec<usize>| -> Option<Row> {
+        // One sense for every row's axis, so rows' lattices compare.
+        let u = aligned([1.0, 1e-9], strips[members[0]].u);
+        let o = mid(&strips[members[0]]);
+        let mut t: Vec<(f64, usize)> = members.iter().map(|&k| (dot(sub(mid(&strips[k]), o), u), k)).collect();
+        t.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let spacings = sorted(
+            t.windows(2).map(|w| w[1].0 - w[0].0).filter(|d| (ZEBRA_PITCH_M.0..=ZEBRA_PITCH_M.1).contains(d)).collect(),
+        );
+        let p0 = *spacings.get(spacings.len() / 2)?;
+        let pairs: Vec<(f64, f64)> = t.iter().map(|&(x, _)| (((x - t[0].0) / p0).round(), x)).collect();
+        if pairs.iter().map(|q| q.0 as i64).collect::<std::collections::BTreeSet<_>>().len() < ZEBRA_MIN_BARS {
+            return None;
+        }
+        let (b0, p) = lattice(&pairs);
+        let on = pairs.iter().all(|&(i, x)| (x - b0 - i * p).abs() <= RUN_LATTICE_TOL_M);
+        (on && (ZEBRA_PITCH_M.0..=ZEBRA_PITCH_M.1).contains(&p)).then(|| Row {
+            runs: t.iter().map(|q| q.1).collect(),
+            o,
+            u,
+            b0,
+            p,
+        })
+    };
+    let rows: Vec<Row> = groups(runs.len(), linked)
+        .into_iter()
+        .filter(|g| g.len() >= ZEBRA_MIN_BARS)
+        .filter_map(|g| row_of(g.into_iter().map(|k| runs[k]).collect()))
+        .collect();
+    // Rows of one crossing: parallel, near across, overlapping along, on one lattice.
+    let same = |i: usize, j: usize| {
+        let (a, b) = (&rows[i], &rows[j]);
+        if !parallel(a.u, b.u) {
+            return false;
+        }
+        let d = sub(b.o, a.o);
+        let across = dot(d, left(a.u)).abs();
+        let (along, p) = (dot(d, a.u), 0.5 * (a.p + b.p));
+        let phase = (along + b.b0 - a.b0) / p;
+        // Overlapping along: the spans of their runs on a's axis.
+        let span = |r: &Row| {
+            r.runs.iter().fold((f64::MAX, f64::MIN), |(lo, hi), &k| {
+                let t = dot(sub(mid(&strips[k]), a.o), a.u);
+                (lo.min(t), hi.max(t))
+            })
+        };
+        let ((alo, ahi), (blo, bhi)) = (span(a), span(b));
+        let overlap = ahi.min(bhi) - alo.max(blo);
+        across <= 2.0 * ZEBRA_MIN_LEN_M
+            && (a.p - b.p).abs() <= RUN_PITCH_TOL_M
+            && overlap >= 0.5 * (ahi - alo).min(bhi - blo)
+            && (phase - phase.round()).abs() * p <= RUN_LATTICE_TOL_M
+    };
+    let mut out = Vec::new();
+    for group in groups(rows.len(), same) {
+        if group.len() < 2 {
+            continue;
+        }
+        let (o, u) = (rows[group[0]].o, rows[group[0]].u);
+        let v = left(u);
+        let (b0, p) = (rows[group[0]].b0, rows[group[0]].p);
+        let members: Vec<usize> = group.iter().flat_map(|&r| rows[r].runs.iter().copied()).collect();
+        let at: Vec<([f64; 2], f64)> = members
+            .iter()
+            .map(|&k| {
+                let s = &strips[k];
+                let d = sub(mid(s), o);
+                ([dot(d, u), dot(d, v)], s.a1 - s.a0)
+            })
+            .collect();
+        let pairs: Vec<(f64, f64)> = at.iter().map(|(x, _)| (((x[0] - b0) / p).round(), x[0])).collect();
+        let (b0, p) = lattice(&pairs);
+        if !(ZEBRA_PITCH_M.0..=ZEBRA_PITCH_M.1).contains(&p) {
+            continue;
+        }
+        let (lo_i, hi_i) = pairs.iter().fold((f64::MAX, f64::MIN), |(lo, hi), q| (lo.min(q.0), hi.max(q.0)));
+        let width = sorted(at.iter().map(|x| x.1).collect());
+        let width = quantile(&width, 0.5).clamp(ZEBRA_MIN_BAR_M, 0.8 * p);
+        let (mut a0, mut a1) = at.iter().fold((f64::MAX, f64::MIN), |(lo, hi), x| (lo.min(x.0[1]), hi.max(x.0[1])));
+        a0 -= ZEBRA_ROW_PAD_M;
+        a1 += ZEBRA_ROW_PAD_M;
+        let grow = (ZEBRA_MIN_LEN_M - (a1 - a0)).max(0.0) / 2.0;
+        let (a0, a1) = (a0 - grow, a1 + grow);
+        let bars = (lo_i as i64..=hi_i as i64)
+            .map(|i| {
+                let b = b0 + i as f64 * p;
+                Strip { c: [o[0] + b * u[0], o[1] + b * u[1]], u: v, a0, a1, half_w: 0.5 * width }
+            })
+            .collect();
+        out.push((members, bars));
+    }
+    out
 }
 
 /// The least-squares line `b = b₀ + i·p` through `(i, b)` pairs (at least two distinct
@@ -412,6 +570,68 @@ mod tests {
         let plain_inter = plain_cells.iter().filter(|k| truth((k.0 as f64 + 0.5) * c, (k.1 as f64 + 0.5) * c)).count();
         println!("crossing: template IoU {iou:.3} ({inter} cells of the truth), without it {plain_inter} cells");
         assert!(plain_inter < inter, "{plain_inter} vs {inter}");
+    }
+
+    /// Three ray tracks along x (slightly slanted) crossing seven 0.45 m bars that run
+    /// along y (1.05 m apart, 4 m long), a point every 0.15 m: three points per bar and
+    /// track, no strip as wide as a bar.
+    fn far_crossing(runs_at: impl Fn(usize, f64) -> bool) -> Vec<[f64; 3]> {
+        let mut pts = Vec::new();
+        for (k, y0) in [0.7, 2.0, 3.3].into_iter().enumerate() {
+            let mut x = -0.3 + 0.05 * k as f64;
+            while x < 7.0 {
+                let i = ((x + 0.225) / 1.05).floor();
+                if (0.0..=6.0).contains(&i) && (x - i * 1.05).abs() <= 0.225 && runs_at(k, x) {
+                    pts.push([x, y0 + 0.02 * x, 0.0]);
+                }
+                x += 0.15;
+            }
+        }
+        pts
+    }
+
+    #[test]
+    fn a_crossing_seen_from_afar_is_found_from_its_track_rows() {
+        // The middle track misses bar 3.
+        let pts = far_crossing(|k, x| !(k == 1 && (x - 3.15).abs() < 0.3));
+        let cfg = MarkingConfig::default();
+        let m = markings(&pts, None, &cfg).expect("markings");
+        assert_eq!(m.stats.zebras, 1, "{:?}", m.stats);
+        let c = cfg.cell_m;
+        let truth = |x: f64, y: f64| {
+            let i = ((x + 0.225) / 1.05).floor();
+            (0.0..=6.0).contains(&i) && (x - i * 1.05).abs() <= 0.225 && (0.0..=4.0).contains(&y)
+        };
+        let iou = |cells: &[(i64, i64)]| {
+            let got: std::collections::HashSet<(i64, i64)> = cells.iter().copied().collect();
+            let (mut inter, mut union) = (0, 0);
+            for iy in -20..100 {
+                for ix in -20..160 {
+                    let (x, y) = ((ix as f64 + 0.5) * c, (iy as f64 + 0.5) * c);
+                    let (t, p) = (truth(x, y), got.contains(&(ix, iy)));
+                    inter += usize::from(t && p);
+                    union += usize::from(t || p);
+                }
+            }
+            inter as f64 / union as f64
+        };
+        let plain = markings(&pts, None, &MarkingConfig { zebra_template: false, ..cfg }).expect("markings");
+        let (with, without) = (iou(&m.cells), iou(&plain.cells));
+        println!("crossing from afar: template IoU {with:.3}, runs alone {without:.3}");
+        // Bars of at least 3 m across the rows' 2.7 m of the true 4 m.
+        assert!(with >= 0.65 && with > without + 0.4, "IoU {with:.3} (runs alone {without:.3})");
+
+        // Runs not on one lattice (spacings 0.75, 1.25, 0.75 m) are no crossing.
+        let mut pts = Vec::new();
+        for y in [0.7, 2.0] {
+            for x0 in [0.0, 0.75, 2.0, 2.75] {
+                for k in 0..3 {
+                    pts.push([x0 + 0.15 * f64::from(k), y, 0.0]);
+                }
+            }
+        }
+        let m = markings(&pts, None, &MarkingConfig::default()).expect("markings");
+        assert_eq!(m.stats.zebras, 0, "{:?}", m.stats);
     }
 
     #[test]
