@@ -540,6 +540,28 @@ mod tests {
         pts
     }
 
+    /// IoU of `cells` (of size `c`) against the cells whose centre `truth` holds, over
+    /// `ix` × `iy` (half-open), and the cells of both.
+    fn cell_iou(
+        cells: &[(i64, i64)],
+        c: f64,
+        truth: impl Fn(f64, f64) -> bool,
+        ix: (i64, i64),
+        iy: (i64, i64),
+    ) -> (f64, usize) {
+        let got: std::collections::HashSet<(i64, i64)> = cells.iter().copied().collect();
+        let (mut inter, mut union) = (0, 0);
+        for j in iy.0..iy.1 {
+            for i in ix.0..ix.1 {
+                let (x, y) = ((i as f64 + 0.5) * c, (j as f64 + 0.5) * c);
+                let (t, p) = (truth(x, y), got.contains(&(i, j)));
+                inter += usize::from(t && p);
+                union += usize::from(t || p);
+            }
+        }
+        (inter as f64 / union as f64, inter)
+    }
+
     #[test]
     fn a_sparsely_hit_crossing_becomes_its_template() {
         let pts = crossing();
@@ -552,17 +574,7 @@ mod tests {
             let i = ((y + 0.225) / 1.05).floor();
             (0.0..=6.0).contains(&i) && (y - i * 1.05).abs() <= 0.225 && (0.0..=4.0).contains(&x)
         };
-        let got: std::collections::HashSet<(i64, i64)> = m.cells.iter().copied().collect();
-        let (mut inter, mut union) = (0, 0);
-        for iy in -10..80 {
-            for ix in -10..50 {
-                let (x, y) = ((ix as f64 + 0.5) * c, (iy as f64 + 0.5) * c);
-                let (t, p) = (truth(x, y), got.contains(&(ix, iy)));
-                inter += usize::from(t && p);
-                union += usize::from(t || p);
-            }
-        }
-        let iou = inter as f64 / union as f64;
+        let (iou, inter) = cell_iou(&m.cells, c, truth, (-10, 50), (-10, 80));
         assert!(iou >= 0.85, "IoU {iou:.3}");
         // Without the template the missed bar stays missing and the widths are the tracks'.
         let plain = markings(&pts, None, &MarkingConfig { zebra_template: false, ..cfg }).expect("markings");
@@ -602,19 +614,7 @@ mod tests {
             let i = ((x + 0.225) / 1.05).floor();
             (0.0..=6.0).contains(&i) && (x - i * 1.05).abs() <= 0.225 && (0.0..=4.0).contains(&y)
         };
-        let iou = |cells: &[(i64, i64)]| {
-            let got: std::collections::HashSet<(i64, i64)> = cells.iter().copied().collect();
-            let (mut inter, mut union) = (0, 0);
-            for iy in -20..100 {
-                for ix in -20..160 {
-                    let (x, y) = ((ix as f64 + 0.5) * c, (iy as f64 + 0.5) * c);
-                    let (t, p) = (truth(x, y), got.contains(&(ix, iy)));
-                    inter += usize::from(t && p);
-                    union += usize::from(t || p);
-                }
-            }
-            inter as f64 / union as f64
-        };
+        let iou = |cells: &[(i64, i64)]| cell_iou(cells, c, truth, (-20, 160), (-20, 100)).0;
         let plain = markings(&pts, None, &MarkingConfig { zebra_template: false, ..cfg }).expect("markings");
         let (with, without) = (iou(&m.cells), iou(&plain.cells));
         println!("crossing from afar: template IoU {with:.3}, runs alone {without:.3}");
