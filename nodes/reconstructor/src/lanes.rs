@@ -955,15 +955,17 @@ fn complete_double(lines: &mut [Line], cfg: &LaneConfig) {
     }
 }
 
-/// The shifts `[lo, hi]` (m) of the painted line along `part` that keep every one of its
-/// marking points `(s, d, w)` on the paint (`hw` each side of the line): a line hit by
-/// one ray track is pinned only to within its width, one hit by two tracks much closer.
-/// Robust extremes (2nd and 98th percentiles of the points within `hw` + 4 cm of the
-/// line); where they spread wider than the paint, their midpoint. `None` below 20 points.
 /// Points spread up to this much wider than the paint (m) still pin its middle (the
 /// scanner's range noise widens every track); wider, they are not one line's.
 const NOISE_EXCESS_M: f64 = 0.03;
 
+/// The shifts `[lo, hi]` (m) of the painted line along `part` that keep every one of its
+/// marking points `(s, d, w)` on the paint (`hw` each side of the line): a line hit by
+/// one ray track is pinned only to within its width, one hit by two tracks much closer.
+/// Robust extremes (2nd and 98th percentiles of the points within `hw` + 4 cm of the
+/// line); where they spread wider than the paint by up to `NOISE_EXCESS_M`, a 1 cm
+/// interval about their midpoint, wider still their midpoint alone (no bound). `None`
+/// below 20 points.
 fn shift_interval(part: &Spline, marks: &[(f64, f64, f64)], span: (f64, f64), hw: f64) -> Option<(f64, f64)> {
     let tol = hw + 0.04;
     let mut r: Vec<f64> = marks
@@ -1049,8 +1051,9 @@ fn centroid(poly: &[[f64; 2]]) -> [f64; 2] {
 /// its whole length. Each line's points bound `C ± (k·L − inset)` to an interval; their
 /// intersection is a convex polygon in `(C, L)`, and its centroid places every line of the
 /// segment, the unseen ones (inferred edge lines, the completed half of a double line)
-/// included, and the edge lines run along the centre line's span. Where the bounds do not meet (a layout with unequal lanes) or there is no
-/// centre line, each line keeps the middle of its own bounds.
+/// included, and the edge lines run along the centre line's span. Where the bounds do
+/// not meet (a layout with unequal lanes) or there is no centre line, each line keeps the
+/// middle of its own bounds.
 fn fit_layout(lines: &mut [Line], marks: &[(f64, f64, f64)], cfg: &LaneConfig) {
     const INF: (f64, f64) = (f64::NEG_INFINITY, f64::INFINITY);
     let hw = 0.5 * cfg.line_width_m;

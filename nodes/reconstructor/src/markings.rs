@@ -242,9 +242,7 @@ fn on_swept(p: &Strip, swept: &[Strip], min_width: f64) -> Option<(usize, f64)> 
     let cos_max = 20f64.to_radians().cos();
     let near = |q: [f64; 2], margin: f64| {
         swept.iter().enumerate().find_map(|(i, s)| {
-            let d = [q[0] - s.c[0], q[1] - s.c[1]];
-            let a = d[0] * s.u[0] + d[1] * s.u[1];
-            let b = -d[0] * s.u[1] + d[1] * s.u[0];
+            let (a, b) = s.local(q[0], q[1]);
             (a >= s.a0 - margin
                 && a <= s.a1 + margin
                 && b.abs() <= s.half_w + margin
@@ -260,9 +258,7 @@ fn on_swept(p: &Strip, swept: &[Strip], min_width: f64) -> Option<(usize, f64)> 
     }
     let (i, _) = near(p.point(0.5 * (p.a0 + p.a1), p.half_w), 0.05)?;
     near(p.point(0.5 * (p.a0 + p.a1), -p.half_w), 0.05)?;
-    let s = &swept[i];
-    let d = [p.c[0] - s.c[0], p.c[1] - s.c[1]];
-    Some((i, -d[0] * s.u[1] + d[1] * s.u[0]))
+    Some((i, swept[i].local(p.c[0], p.c[1]).1))
 }
 
 /// The paint's height at `(x, y)`: the road surface when it covers it, else the mean
@@ -320,12 +316,16 @@ impl Strip {
         [self.c[0] + a * self.u[0] + b * v[0], self.c[1] + a * self.u[1] + b * v[1]]
     }
 
+    /// `(x, y)` in the strip's frame: `(a, b)` along `u` and `v` from `c`.
+    fn local(&self, x: f64, y: f64) -> (f64, f64) {
+        let d = [x - self.c[0], y - self.c[1]];
+        let v = self.v();
+        (d[0] * self.u[0] + d[1] * self.u[1], d[0] * v[0] + d[1] * v[1])
+    }
+
     /// Whether `(x, y)` lies on the strip.
     pub fn contains(&self, x: f64, y: f64) -> bool {
-        let d = [x - self.c[0], y - self.c[1]];
-        let a = d[0] * self.u[0] + d[1] * self.u[1];
-        let v = self.v();
-        let b = d[0] * v[0] + d[1] * v[1];
+        let (a, b) = self.local(x, y);
         a >= self.a0 && a <= self.a1 && b.abs() <= self.half_w
     }
 }
