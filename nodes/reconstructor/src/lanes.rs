@@ -117,6 +117,11 @@ pub struct LaneConfig {
     /// Place the lines of a segment jointly as a symmetric bidirectional layout (see
     /// `fit_layout`) rather than each where its points' median lies.
     pub layout_fit: bool,
+    /// A segment whose marking points are too few for a guide line of its own (a side
+    /// road seen only from afar, hit by a few rays every metre or two) takes the
+    /// reference of a segment it continues straight through a junction, so its scattered
+    /// hits line up along that segment's lines, and its lines take those lines' kinds.
+    pub continue_through_junctions: bool,
     /// Lane widths accepted between consecutive boundaries (m).
     pub min_lane_m: f64,
     pub max_lane_m: f64,
@@ -150,6 +155,7 @@ impl Default for LaneConfig {
             line_width_m: 0.15,
             exclude_zebras: true,
             layout_fit: true,
+            continue_through_junctions: true,
             min_lane_m: 2.5,
             max_lane_m: 5.0,
             max_width_swing_m: 0.6,
@@ -769,6 +775,15 @@ impl Reference {
         Some(Reference { p, s, hint })
     }
 
+    /// The straight line from `a` along the unit vector `t`, `len` metres long (no chain
+    /// pixels, so no hints).
+    fn straight(a: [f64; 2], t: [f64; 2], len: f64) -> Reference {
+        let n = (len / STEP).ceil().max(1.0) as usize + 1;
+        let s: Vec<f64> = (0..n).map(|k| len * k as f64 / (n - 1) as f64).collect();
+        let p = s.iter().map(|&u| [a[0] + t[0] * u, a[1] + t[1] * u]).collect();
+        Reference { p, s, hint: Vec::new() }
+    }
+
     fn len(&self) -> f64 {
         self.s[self.s.len() - 1]
     }
@@ -1291,6 +1306,187 @@ fn detect_lines(marks: &[(f64, f64, f64)], range: (f64, f64), cfg: &LaneConfig, 
     found
 }
 
+/// How far (m) a continuation runs past the end of the sparse segment's skeleton: a
+/// patchy footprint's skeleton stops short of its road's scanned end.
+const CONTINUATION_PAD_M: f64 = 10.0;
+
+/// The straight continuation of the reference `donor` past one end of its data (arc
+/// lengths `data`) along the skeleton chain (pixel centres) of another segment, from the
+/// chain's start to `pad` metres past its end, oriented as `donor` (so offsets keep their
+/// side), and the chain's mean distance from it; `None` where no end fits. The direction
+/// is the chord over 20 m of the data stopping 5 m short of its end (where an edge line
+/// that guided the reference turns round the junction's corner). An end fits when the
+/// whole chain lies beyond it (within 60 m), runs within 15° of that direction, and lies
+/// on average within `max_lat` of the continuation (the donor road's half-width: the
+/// chain of a sparsely scanned footprint wanders across its road).
+fn continuation(
+    donor: &Reference,
+    data: (f64, f64),
+    chain: &[[f64; 2]],
+    pad: f64,
+    max_lat: f64,
+) -> Option<(Reference, f64)> {
+    const CHORD_M: f64 = 20.0;
+    const END_M: f64 = 5.0;
+    const MAX_REACH_M: f64 = 60.0;
+    const MAX_ANGLE_DEG: f64 = 15.0;
+    let (first, last) = (*chain.first()?, *chain.last()?);
+    let (cx, cy) = (last[0] - first[0], last[1] - first[1]);
+    let chain_len = cx.hypot(cy);
+    if data.1 - data.0 < CHORD_M || chain_len <= 0.0 {
+        return None;
+    }
+    let mut best: Option<(Reference, f64)> = None;
+    for at_end in [false, true] {
+        let (near, far) = if at_end {
+            ((data.1 - END_M).max(data.0), (data.1 - END_M - CHORD_M).max(data.0))
+        } else {
+            ((data.0 + END_M).min(data.1), (data.0 + END_M + CHORD_M).min(data.1))
+        };
+        let (q, back) = (donor.point(near, 0.0), donor.point(far, 0.0));
+        let (tx, ty) = (q[0] - back[0], q[1] - back[1]);
+        let tn = tx.hypot(ty);
+        if tn <= 0.0 {
+            continue;
+        }
+        let t = [tx / tn, ty / tn];
+        let reach = if at_end { data.1 - near } else { near - data.0 };
+        let e = [q[0] + t[0] * reach, q[1] + t[1] * reach];
+        if (t[0] * cy - t[1] * cx).abs() / chain_len > MAX_ANGLE_DEG.to_radians().sin() {
+            continue;
+        }
+        let (mut a_lo, mut a_hi, mut lat_sum) = (f64::MAX, f64::MIN, 0.0);
+        for c in chain {
+            let v = [c[0] - e[0], c[1] - e[1]];
+            let along = v[0] * t[0] + v[1] * t[1];
+            a_lo = a_lo.min(along);
+            a_hi = a_hi.max(along);
+            lat_sum += (t[0] * v[1] - t[1] * v[0]).abs();
+        }
+        let lat = lat_sum / chain.len() as f64;
+        if a_lo <= 0.0 || a_hi > MAX_REACH_M || lat > max_lat || best.as_ref().is_some_and(|b| b.1 <= lat) {
+            continue;
+        }
+        let at = |a: f64| [e[0] + t[0] * a, e[1] + t[1] * a];
+        let (a0, a1) = (a_lo, a_hi + pad);
+        let r = if at_end {
+            Reference::straight(at(a0), t, a1 - a0)
+        } else {
+            Reference::straight(at(a1), [-t[0], -t[1]], a1 - a0)
+        };
+        best = Some((r, lat));
+    }
+    best
+}
+
+/// The lines of a segment that continues another (`donor`'s lines: offset and kind, in
+/// the frame the continuation shares with it) where the scan hit them only here and
+/// there: the donor's layout, moved by a common shift and turn `d = o + c + b·s` (the
+/// continuation's direction is a chord of the donor's end, a fraction of a degree off),
+/// fitted to the marking points `(s, d, w)` near its lines; each donor line with hits in
+/// `MIN_CELLS` grid cells spanning `min_line_m` runs the segment's `range`. A double
+/// line's hits lie on either of its halves.
+fn continued_lines(
+    donor: &[(f64, &'static str)],
+    marks: &[(f64, f64, f64)],
+    range: (f64, f64),
+    cfg: &LaneConfig,
+) -> Vec<Line> {
+    const MIN_CELLS: usize = 3;
+    const SEARCH_M: f64 = 1.0;
+    if donor.is_empty() || marks.is_empty() {
+        return Vec::new();
+    }
+    let sep = 0.5 * cfg.double_line_sep_m;
+    let tol = 0.5 * cfg.line_width_m + 0.05;
+    // The nearest donor line to `d` at `s` under the shift (c, b), and the residual.
+    let nearest = |m: &(f64, f64, f64), c: f64, b: f64| -> (usize, f64) {
+        let mut best = (0, f64::INFINITY);
+        for (k, (o, kind)) in donor.iter().enumerate() {
+            let at = o + c + b * m.0;
+            let r = if *kind == "double" {
+                let (r1, r2) = (m.1 - (at - sep), m.1 - (at + sep));
+                if r1.abs() < r2.abs() {
+                    r1
+                } else {
+                    r2
+                }
+            } else {
+                m.1 - at
+            };
+            if r.abs() < best.1.abs() {
+                best = (k, r);
+            }
+        }
+        best
+    };
+    // The shift: the one that puts the most hits on the layout (2 cm steps), then least
+    // squares on shift and turn over the hits within `tol`, twice.
+    let n = (2.0 * SEARCH_M / 0.02).round() as usize;
+    let score = |c: f64| marks.iter().filter(|m| nearest(m, c, 0.0).1.abs() <= tol).count();
+    let mut c = (0..=n)
+        .map(|k| -SEARCH_M + k as f64 * 0.02)
+        .map(|c| (score(c), -c.abs(), c))
+        .max_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)))
+        .map_or(0.0, |t| t.2);
+    let mut b = 0.0;
+    for _ in 0..2 {
+        let (mut ata, mut atb) = (nalgebra::Matrix2::<f64>::zeros(), nalgebra::Vector2::<f64>::zeros());
+        for m in marks {
+            let (_, r) = nearest(m, c, b);
+            if r.abs() <= tol {
+                let row = nalgebra::Vector2::new(1.0, m.0);
+                ata += row * row.transpose();
+                atb += row * (r + c + b * m.0);
+            }
+        }
+        match ata.try_inverse() {
+            Some(inv) => {
+                let x = inv * atb;
+                c = x[0];
+                b = x[1];
+            }
+            None => break,
+        }
+    }
+    let g = cfg.grid_m;
+    let mut lines = Vec::new();
+    for (k, (o, kind)) in donor.iter().enumerate() {
+        let mut cells: Vec<i64> = marks
+            .iter()
+            .filter(|m| {
+                let (j, r) = nearest(m, c, b);
+                j == k && r.abs() <= tol
+            })
+            .map(|m| (m.0 / g).floor() as i64)
+            .collect();
+        cells.sort_unstable();
+        cells.dedup();
+        let (Some(lo), Some(hi)) = (cells.first(), cells.last()) else { continue };
+        if cells.len() < MIN_CELLS || ((hi - lo) as f64 + 1.0) * g < cfg.min_line_m {
+            continue;
+        }
+        let at = |s: f64| o + c + b * s;
+        let line = |d: f64| {
+            let mid = 0.5 * (range.0 + range.1);
+            let data = [(range.0, at(range.0) + d, 1.0), (mid, at(mid) + d, 1.0), (range.1, at(range.1) + d, 1.0)];
+            Spline::fit(&data, range.0, range.1, cfg.knot_m, cfg.smoothing)
+        };
+        let parts: Option<Vec<Spline>> =
+            if *kind == "double" { [-sep, sep].into_iter().map(line).collect() } else { line(0.0).map(|l| vec![l]) };
+        let Some(parts) = parts else { continue };
+        lines.push(Line {
+            parts,
+            offset: at(0.5 * (range.0 + range.1)),
+            s_lo: range.0,
+            s_hi: range.1,
+            coverage: cells.len() as f64 * g / (range.1 - range.0).max(g),
+            kind,
+        });
+    }
+    lines
+}
+
 /// The segment's reference refitted along its guide line (see [`lanes`]) in rounds, with
 /// the guide's penalty `order`, and the guide's final span (0 when no round took).
 fn track_guide(r0: Reference, marks0: &[[f64; 6]], cfg: &LaneConfig, order: usize) -> (f64, Reference) {
@@ -1528,51 +1724,132 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
         }
     }
 
-    // Per segment.
+    // Per segment: the reference its lines are measured along.
+    struct SegRef {
+        road0: Vec<[f64; 6]>,
+        marks0: Vec<[f64; 6]>,
+        /// The span of the guide line the reference was refitted along (0: none tracked).
+        span: f64,
+        reference: Reference,
+        /// The arc lengths of its first and last marking cell, and the largest distance
+        /// from its skeleton to the footprint edge.
+        data: (f64, f64),
+        half_width: f64,
+        /// The segment whose reference this one's continues.
+        donor: Option<usize>,
+    }
+    let mut refs: Vec<Option<SegRef>> = segs
+        .iter()
+        .enumerate()
+        .map(|(si, seg)| {
+            let centres: Vec<[f64; 2]> = seg.iter().map(|&k| g.centre(k)).collect();
+            let ext = seg.iter().map(|&k| dist[k]).fold(0.0, f64::max) + 2.0;
+            let r0 = Reference::new(&centres, cfg.reference_knot_m, cfg.smoothing, ext)?;
+            // (x, y, z, w, s0, d0) of the segment's cells on the skeleton's reference.
+            let on_r0 = |cells: &[[f64; 4]], unit: bool| -> Vec<[f64; 6]> {
+                cells
+                    .iter()
+                    .filter_map(|p| {
+                        let k = g.index(p[0], p[1])?;
+                        if label[k].0 != si as u32 {
+                            return None;
+                        }
+                        let (s, d) = r0.project([p[0], p[1]], r0.hint[label[k].1 as usize]);
+                        (s > 0.0 && s < r0.len()).then_some([p[0], p[1], p[2], if unit { 1.0 } else { p[3] }, s, d])
+                    })
+                    .collect()
+            };
+            let road0 = on_r0(&road_cells, false);
+            let marks0 = on_r0(&mark_cells, true);
+            if road0.len() < 10 {
+                return None;
+            }
+            // The skeleton follows the footprint, which may bend where the road does not (a
+            // ragged scan end): the reference is refitted along the segment's best-covered
+            // marking line (shifted back to its mean offset), so every line runs parallel to
+            // it. The guide line is tracked only while it stays near the extrapolation of its
+            // fit, so where the road bends away from the reference (a curve beyond the
+            // skeleton's end) a fit that runs on straight stops short; refitting along it and
+            // tracking it again on the new reference follows the bend further, round by
+            // round, while its span grows. Tracked twice: with a curvature penalty (the guide
+            // runs on straight where its data end) and with a penalty on the change of
+            // curvature (it runs on round a bend: the synthetic 60 m arc 0.55 m → 1.7 cm
+            // RMS); the reference whose guide line spans further is kept, the first on a tie.
+            let mut best: Option<(f64, Reference)> = None;
+            for order in [2, 3] {
+                let (span, reference) = track_guide(r0.clone(), &marks0, cfg, order);
+                if best.as_ref().is_none_or(|b| span > b.0) {
+                    best = Some((span, reference));
+                }
+            }
+            let (span, reference) = best?;
+            let data = marks0.iter().fold((f64::MAX, f64::MIN), |(lo, hi), m| (lo.min(m[4]), hi.max(m[4])));
+            Some(SegRef { road0, marks0, span, reference, data, half_width: ext - 2.0, donor: None })
+        })
+        .collect();
+    // A segment scanned too sparsely for a guide line of its own (a side road seen from
+    // afar) that continues another through a junction takes that one's reference, run on
+    // straight past its end (see `continuation`).
+    if cfg.continue_through_junctions {
+        let found: Vec<Option<(usize, Reference)>> = (0..segs.len())
+            .map(|si| {
+                refs[si].as_ref().filter(|r| r.span <= 0.0)?;
+                let chain: Vec<[f64; 2]> = segs[si].iter().map(|&k| g.centre(k)).collect();
+                let pad = CONTINUATION_PAD_M;
+                (0..segs.len())
+                    .filter(|&di| di != si)
+                    .filter_map(|di| {
+                        let d = refs[di].as_ref().filter(|r| r.span > 0.0)?;
+                        let (r, lat) = continuation(&d.reference, d.data, &chain, pad, d.half_width)?;
+                        Some((lat, di, r))
+                    })
+                    .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)))
+                    .map(|(_, di, r)| (di, r))
+            })
+            .collect();
+        for (si, f) in found.into_iter().enumerate() {
+            let Some((di, reference)) = f else { continue };
+            let reach = refs[di].as_ref().map_or(0.0, |d| d.half_width) + 1.0;
+            let Some(sr) = refs[si].as_mut() else { continue };
+            // The cells in the continuation's corridor that no other segment holds (the
+            // sparse footprint is patchy: its Voronoi region leaves out hits off it).
+            let len = reference.len();
+            let (p0, p1) = (reference.p[0], reference.p[reference.p.len() - 1]);
+            let t = [(p1[0] - p0[0]) / len, (p1[1] - p0[1]) / len];
+            let corridor = |cells: &[[f64; 4]], unit: bool| -> Vec<[f64; 6]> {
+                cells
+                    .iter()
+                    .filter_map(|p| {
+                        if g.index(p[0], p[1]).is_some_and(|k| label[k].0 != NONE && label[k].0 != si as u32) {
+                            return None;
+                        }
+                        let v = [p[0] - p0[0], p[1] - p0[1]];
+                        let (s, d) = (v[0] * t[0] + v[1] * t[1], t[0] * v[1] - t[1] * v[0]);
+                        (s > 0.0 && s < len && d.abs() <= reach).then_some([
+                            p[0],
+                            p[1],
+                            p[2],
+                            if unit { 1.0 } else { p[3] },
+                            s,
+                            d,
+                        ])
+                    })
+                    .collect()
+            };
+            sr.road0 = corridor(&road_cells, false);
+            sr.marks0 = corridor(&mark_cells, true);
+            sr.reference = reference;
+            sr.donor = Some(di);
+        }
+    }
+    // Donors first: a continuing segment takes their lines' kinds.
+    let mut order: Vec<usize> = (0..segs.len()).collect();
+    order.sort_by_key(|&si| refs[si].as_ref().is_some_and(|r| r.donor.is_some()));
+    let mut out_of: Vec<Option<usize>> = vec![None; segs.len()];
     let mut all_lanes: Vec<Lane> = Vec::new();
     let mut lane_ends: Vec<([f64; 2], [f64; 2], [f64; 2])> = Vec::new();
-    for (si, seg) in segs.iter().enumerate() {
-        let centres: Vec<[f64; 2]> = seg.iter().map(|&k| g.centre(k)).collect();
-        let ext = seg.iter().map(|&k| dist[k]).fold(0.0, f64::max) + 2.0;
-        let Some(r0) = Reference::new(&centres, cfg.reference_knot_m, cfg.smoothing, ext) else { continue };
-        // (x, y, z, w, s0) of the segment's cells on the skeleton's reference.
-        let on_r0 = |cells: &[[f64; 4]], unit: bool| -> Vec<[f64; 6]> {
-            cells
-                .iter()
-                .filter_map(|p| {
-                    let k = g.index(p[0], p[1])?;
-                    if label[k].0 != si as u32 {
-                        return None;
-                    }
-                    let (s, d) = r0.project([p[0], p[1]], r0.hint[label[k].1 as usize]);
-                    (s > 0.0 && s < r0.len()).then_some([p[0], p[1], p[2], if unit { 1.0 } else { p[3] }, s, d])
-                })
-                .collect()
-        };
-        let road0 = on_r0(&road_cells, false);
-        let marks0 = on_r0(&mark_cells, true);
-        if road0.len() < 10 {
-            continue;
-        }
-        // The skeleton follows the footprint, which may bend where the road does not (a
-        // ragged scan end): the reference is refitted along the segment's best-covered
-        // marking line (shifted back to its mean offset), so every line runs parallel to it.
-        // The guide line is tracked only while it stays near the extrapolation of its fit,
-        // so where the road bends away from the reference (a curve beyond the skeleton's
-        // end) a fit that runs on straight stops short; refitting along it and tracking it
-        // again on the new reference follows the bend further, round by round, while its
-        // span grows. Tracked twice: with a curvature penalty (the guide runs on straight
-        // where its data end) and with a penalty on the change of curvature (it runs on
-        // round a bend: the synthetic 60 m arc 0.55 m → 1.7 cm RMS); the reference whose
-        // guide line spans further is kept, the first on a tie.
-        let mut best: Option<(f64, Reference)> = None;
-        for order in [2, 3] {
-            let (span, reference) = track_guide(r0.clone(), &marks0, cfg, order);
-            if best.as_ref().is_none_or(|b| span > b.0) {
-                best = Some((span, reference));
-            }
-        }
-        let Some((_, reference)) = best else { continue };
+    for si in order {
+        let Some(SegRef { road0, marks0, reference, donor, .. }) = &refs[si] else { continue };
         let sd = |cells: &[[f64; 6]]| -> Vec<(f64, f64, f64, f64)> {
             cells
                 .iter()
@@ -1582,8 +1859,8 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
                 })
                 .collect()
         };
-        let road_sd = sd(&road0);
-        let mark_sd = sd(&marks0);
+        let road_sd = sd(road0);
+        let mark_sd = sd(marks0);
         if road_sd.len() < 10 {
             continue;
         }
@@ -1666,8 +1943,30 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
 
         // Marking lines; two lines closer than `double_line_max_m` are one double line.
         let marks: Vec<(f64, f64, f64)> = mark_sd.iter().map(|m| (m.0, m.1, m.3)).collect();
+        if donor.is_some() {
+            let mut v: Vec<(f64, f64)> =
+                marks.iter().map(|m| ((m.0 * 10.0).round() / 10.0, (m.1 * 100.0).round() / 100.0)).collect();
+            v.sort_by(|a, b| a.1.total_cmp(&b.1));
+        }
         let mut lines: Vec<Line> = Vec::new();
-        let mut it = detect_lines(&marks, range, cfg, 2).into_iter().peekable();
+        let donor_lines: Vec<(f64, &'static str)> = donor
+            .and_then(|d| out_of[d])
+            .map(|oi| {
+                out.segments[oi]
+                    .lines
+                    .iter()
+                    .filter_map(|m| {
+                        let kind = ["edge", "solid", "dashed", "double"].into_iter().find(|k| *k == m.kind)?;
+                        Some((m.offset_m, kind))
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        let detected = if donor.is_some() { Vec::new() } else { detect_lines(&marks, range, cfg, 2) };
+        if donor.is_some() {
+            lines = continued_lines(&donor_lines, &marks, range, cfg);
+        }
+        let mut it = detected.into_iter().peekable();
         while let Some(f) = it.next() {
             if let Some(n) = it.next_if(|n| n.offset - f.offset <= cfg.double_line_max_m) {
                 lines.push(Line {
@@ -1827,6 +2126,7 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
                 [p[0], p[1], z_at(s, axis.eval(s), p)]
             })
             .collect();
+        out_of[si] = Some(out.segments.len());
         out.segments.push(RoadSegment {
             id: out.segments.len() as u32,
             axis: axis_pts,
@@ -1914,6 +2214,44 @@ mod tests {
         let at = if pts.is_empty() { d } else { median(&mut v) };
         let sp = Spline::fit(&[(0.0, at, 1.0), (20.0, at, 1.0), (40.0, at, 1.0)], 0.0, 40.0, 5.0, 1.0).expect("spline");
         (Line { parts: vec![sp], offset: at, s_lo: 0.0, s_hi: 40.0, coverage: 1.0, kind }, pts)
+    }
+
+    #[test]
+    fn continued_lines_follow_a_donor_layout_from_a_few_hits() {
+        // The donor's 2-lane layout; here it lies 0.3 m further left and turns by 0.6°
+        // (the continuation's chord error), and the scan hit each line 4–5 times over 12 m,
+        // anywhere in its 15 cm of paint. The right edge line was hit only twice.
+        let donor = [(-3.25, "edge"), (0.0, "solid"), (3.25, "edge")];
+        let truth = |o: f64, s: f64| o + 0.3 + 0.0105 * s;
+        let mut rng = 11u64;
+        let mut paint = || {
+            rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((rng >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 0.14
+        };
+        let mut marks = Vec::new();
+        for s in [0.6, 3.1, 5.4, 8.2, 11.7] {
+            marks.push((s, truth(-3.25, s) + paint(), 1.0));
+            marks.push((s + 0.9, truth(0.0, s + 0.9) + paint(), 1.0));
+        }
+        for s in [2.0, 9.0] {
+            marks.push((s, truth(3.25, s) + paint(), 1.0));
+        }
+        marks.push((6.0, 1.6, 1.0)); // a stray hit between the lines
+        let cfg = LaneConfig::default();
+        let lines = continued_lines(&donor, &marks, (0.0, 12.5), &cfg);
+        let kinds: Vec<_> = lines.iter().map(|l| (l.kind, l.offset)).collect();
+        eprintln!("continued lines: {kinds:.3?}");
+        assert_eq!(lines.len(), 2, "the twice-hit line is not taken: {kinds:?}");
+        for (l, o) in lines.iter().zip([-3.25, 0.0]) {
+            assert_eq!(l.kind, if o == 0.0 { "solid" } else { "edge" });
+            assert_eq!((l.s_lo, l.s_hi), (0.0, 12.5), "runs the whole segment");
+            for s in [0.0, 6.0, 12.5] {
+                let e = (l.parts[0].eval(s) - truth(o, s)).abs();
+                assert!(e <= 0.03, "line {o} at s {s}: {e:.3} m off");
+            }
+        }
+        // No hits near the layout: nothing.
+        assert!(continued_lines(&donor, &[(1.0, 1.6, 1.0), (5.0, 1.7, 1.0)], (0.0, 12.5), &cfg).is_empty());
     }
 
     #[test]

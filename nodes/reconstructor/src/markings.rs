@@ -93,6 +93,12 @@ pub struct MarkingConfig {
     /// Template path: fit the zebra crossing template (equal bars on a lattice, aligned
     /// ends) to every row of at least three wide parallel strips (see [`zebra`]).
     pub zebra_template: bool,
+    /// Template path: the stop line template's painted width (m; 0: none). A point strip
+    /// (not a zebra bar) whose measured width lies within 10 cm below to 15 cm above it is
+    /// a stop line and is drawn at it, centred where its points are: its measured width
+    /// is its points' spread plus up to a ray spacing of padding, a few centimetres too
+    /// wide or narrow depending on where the scan profiles fell on the paint.
+    pub stop_line_width_m: f64,
 }
 
 impl Default for MarkingConfig {
@@ -112,6 +118,7 @@ impl Default for MarkingConfig {
             drape_m: 0.5,
             sweep_lines: true,
             zebra_template: true,
+            stop_line_width_m: 0.4,
         }
     }
 }
@@ -130,6 +137,13 @@ impl MarkingConfig {
             if !(v.is_finite() && v > 0.0) {
                 return Err(ReconError::param(name, v, "must be finite and > 0"));
             }
+        }
+        if !(self.stop_line_width_m.is_finite() && self.stop_line_width_m >= 0.0) {
+            return Err(ReconError::param(
+                "markings.stop_line_width_m",
+                self.stop_line_width_m,
+                "must be finite and ≥ 0",
+            ));
         }
         if !(self.pad_m.is_finite() && self.pad_m >= 0.0) {
             return Err(ReconError::param("markings.pad_m", self.pad_m, "must be finite and ≥ 0"));
@@ -156,6 +170,8 @@ pub struct MarkingStats {
     pub snapped_dashes: usize,
     /// Template path: zebra crossings fitted with the template.
     pub zebras: usize,
+    /// Template path: point strips drawn at the stop line template's width.
+    pub stop_lines: usize,
     pub dropped_specks: usize,
     pub area_m2: f64,
     pub triangles: usize,
@@ -601,8 +617,19 @@ fn template(finite: &[[f64; 3]], guides: &LineGuides, heights: &Heights, cfg: &M
     let mut stats = MarkingStats { points: finite.len(), ..MarkingStats::default() };
     let xy: Vec<[f64; 2]> = finite.iter().map(|p| [p[0], p[1]]).collect();
     let mut strips = point_strips(&xy, cfg, &mut stats);
+    let own = strips.clone();
     if cfg.zebra_template {
         stats.zebras = zebra::fit_zebras(&xy, &mut strips).len();
+    }
+    let sw = cfg.stop_line_width_m;
+    if sw > 0.0 {
+        for p in strips.iter_mut().filter(|p| own.contains(p)) {
+            let w = 2.0 * p.half_w;
+            if w >= sw - 0.1 && w <= sw + 0.15 {
+                p.half_w = 0.5 * sw;
+                stats.stop_lines += 1;
+            }
+        }
     }
     // A dash's points say where along the line it lies; across, the fitted line (placed
     // with its neighbours, see `lanes::fit_layout`) knows better than a single ray track,

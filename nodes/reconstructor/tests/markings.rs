@@ -106,6 +106,8 @@ fn marking_meshes_overlap_the_true_polygons() {
     let alone = LaneConfig { layout_fit: false, ..LaneConfig::default() };
     let guides_alone = lanes(&road, &marks, Some(&surface.grid), &alone).expect("lanes").guides();
     let solid_only = LineGuides { dashed: Vec::new(), ..guides.clone() };
+    let no_continuation = LaneConfig { continue_through_junctions: false, ..LaneConfig::default() };
+    let guides_own = lanes(&road, &marks, Some(&surface.grid), &no_continuation).expect("lanes").guides();
     let mut iou_of = Vec::new();
     let runs = [
         ("template + swept lines", MarkingMethod::Template, true),
@@ -114,12 +116,14 @@ fn marking_meshes_overlap_the_true_polygons() {
         ("raster", MarkingMethod::Raster, false),
         ("template + swept lines, each line placed alone", MarkingMethod::Template, true),
         ("template + swept lines, dashes where their points are", MarkingMethod::Template, true),
+        ("template + swept lines, no line continued through a junction", MarkingMethod::Template, true),
     ];
     for (k, (name, method, sweep_lines)) in runs.into_iter().enumerate() {
         let mc = MarkingConfig { method, sweep_lines, zebra_template: k != 2, ..MarkingConfig::default() };
         let lines = match k {
             4 => &guides_alone,
             5 => &solid_only,
+            6 => &guides_own,
             _ => &guides,
         };
         let m = markings_with_lines(&marks, Some(&surface.grid), lines, &mc).expect("markings");
@@ -184,17 +188,21 @@ fn marking_meshes_overlap_the_true_polygons() {
     // one track lies), edge lines run as far as the centre line, the dashes are centred on
     // their fitted lines, and the lane fit leaves the crossings' bars out (they run along
     // the road they cross and had been taken for the side road's lines); the far crossing
-    // is found from the rows of short runs its ray tracks leave across its bars. IoU ~0.78;
-    // dashes where their points are ~0.77, each line placed alone ~0.70, without the zebra
-    // template ~0.72, points only ~0.61, raster ~0.48. What is left: the far side road's
-    // lines (no line found), the centre line into the junction, the crossings' bar edges
-    // and one-cell errors of 15 cm lines on the 5 cm raster. The test holds what is
-    // reached.
+    // is found from the rows of short runs its ray tracks leave across its bars. The far
+    // side road, hit a few times per line over its length, continues the near one through
+    // the junction: its hits are matched to the near road's layout run on straight
+    // (`continue_through_junctions`). IoU ~0.79; without the continuation ~0.78, dashes
+    // where their points are ~0.78, each line placed alone ~0.71, without the zebra
+    // template ~0.73, points only ~0.61, raster ~0.48. What is left: the centre line into
+    // the junction, the crossings' bar edges, the far road's stop line and one-cell errors
+    // of 15 cm lines on the 5 cm raster. The test holds what is reached.
     let (iou, precision) = iou_of[0];
-    assert!(iou >= 0.76, "template + swept lines IoU {iou:.3}");
+    assert!(iou >= 0.78, "template + swept lines IoU {iou:.3}");
     assert!(precision >= 0.87, "template + swept lines precision {precision:.3}");
     let (placed_alone, _) = iou_of[4];
     assert!(placed_alone + 0.03 < iou, "the layout fit pays: {placed_alone:.3} without, {iou:.3} with");
+    let (own, _) = iou_of[6];
+    assert!(own + 0.005 < iou, "continuing lines through junctions pays: {own:.3} without, {iou:.3} with");
     let (dashes_alone, _) = iou_of[5];
     assert!(dashes_alone + 0.005 < iou, "centring the dashes pays: {dashes_alone:.3} without, {iou:.3} with");
     let (iou, precision) = iou_of[1];
