@@ -1743,8 +1743,8 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
         .enumerate()
         .map(|(si, seg)| {
             let centres: Vec<[f64; 2]> = seg.iter().map(|&k| g.centre(k)).collect();
-            let ext = seg.iter().map(|&k| dist[k]).fold(0.0, f64::max) + 2.0;
-            let r0 = Reference::new(&centres, cfg.reference_knot_m, cfg.smoothing, ext)?;
+            let half_width = seg.iter().map(|&k| dist[k]).fold(0.0, f64::max);
+            let r0 = Reference::new(&centres, cfg.reference_knot_m, cfg.smoothing, half_width + 2.0)?;
             // (x, y, z, w, s0, d0) of the segment's cells on the skeleton's reference.
             let on_r0 = |cells: &[[f64; 4]], unit: bool| -> Vec<[f64; 6]> {
                 cells
@@ -1784,7 +1784,7 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
             }
             let (span, reference) = best?;
             let data = marks0.iter().fold((f64::MAX, f64::MIN), |(lo, hi), m| (lo.min(m[4]), hi.max(m[4])));
-            Some(SegRef { road0, marks0, span, reference, data, half_width: ext - 2.0, donor: None })
+            Some(SegRef { road0, marks0, span, reference, data, half_width, donor: None })
         })
         .collect();
     // A segment scanned too sparsely for a guide line of its own (a side road seen from
@@ -1795,12 +1795,11 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
             .map(|si| {
                 refs[si].as_ref().filter(|r| r.span <= 0.0)?;
                 let chain: Vec<[f64; 2]> = segs[si].iter().map(|&k| g.centre(k)).collect();
-                let pad = CONTINUATION_PAD_M;
                 (0..segs.len())
                     .filter(|&di| di != si)
                     .filter_map(|di| {
                         let d = refs[di].as_ref().filter(|r| r.span > 0.0)?;
-                        let (r, lat) = continuation(&d.reference, d.data, &chain, pad, d.half_width)?;
+                        let (r, lat) = continuation(&d.reference, d.data, &chain, CONTINUATION_PAD_M, d.half_width)?;
                         Some((lat, di, r))
                     })
                     .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)))
@@ -1962,10 +1961,13 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
                     .collect()
             })
             .unwrap_or_default();
-        let detected = if donor.is_some() { Vec::new() } else { detect_lines(&marks, range, cfg, 2) };
-        if donor.is_some() {
-            lines = continued_lines(&donor_lines, &marks, range, cfg);
-        }
+        let detected = match donor {
+            Some(_) => {
+                lines = continued_lines(&donor_lines, &marks, range, cfg);
+                Vec::new()
+            }
+            None => detect_lines(&marks, range, cfg, 2),
+        };
         let mut it = detected.into_iter().peekable();
         while let Some(f) = it.next() {
             if let Some(n) = it.next_if(|n| n.offset - f.offset <= cfg.double_line_max_m) {
