@@ -191,13 +191,15 @@ fn marking_meshes_overlap_the_true_polygons() {
     // is found from the rows of short runs its ray tracks leave across its bars. The far
     // side road, hit a few times per line over its length, continues the near one through
     // the junction: its hits are matched to the near road's layout run on straight
-    // (`continue_through_junctions`). IoU ~0.79; without the continuation ~0.78, dashes
-    // where their points are ~0.78, each line placed alone ~0.71, without the zebra
-    // template ~0.73, points only ~0.61, raster ~0.48. What is left: the centre line into
-    // the junction, the crossings' bar edges, the far road's stop line and one-cell errors
-    // of 15 cm lines on the 5 cm raster. The test holds what is reached.
+    // (`continue_through_junctions`). Stop lines and zebra bars take the template's
+    // standard widths, and a crossing's outer bars far across the road, hit by one ray
+    // track each, join its lattice. IoU 0.803; without the continuation 0.790, dashes
+    // where their points are 0.793, each line placed alone 0.727, without the zebra
+    // template 0.727, points only 0.622, raster 0.482. What is left: the centre line into
+    // the junction, the far stop lines, the far road's crossing and one-cell errors of
+    // 15 cm lines on the 5 cm raster.
     let (iou, precision) = iou_of[0];
-    assert!(iou >= 0.78, "template + swept lines IoU {iou:.3}");
+    assert!(iou >= 0.8, "template + swept lines IoU {iou:.3}");
     assert!(precision >= 0.87, "template + swept lines precision {precision:.3}");
     let (placed_alone, _) = iou_of[4];
     assert!(placed_alone + 0.03 < iou, "the layout fit pays: {placed_alone:.3} without, {iou:.3} with");

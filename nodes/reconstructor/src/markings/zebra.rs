@@ -8,13 +8,18 @@
 //! overlapping along, `ZEBRA_PITCH_M` apart) into crossings of at least three; and each
 //! crossing gets one template fitted to all its points:
 //! - the bar centres on a lattice `b₀ + i·p` (least squares over the bars seen; a bar
-//!   index the scan missed in between is filled in, none is added beyond the outer bars);
-//! - the bar width from every point's offset to its lattice centre (the 0.5th–99.5th
-//!   percentile over all bars together: a few centimetres of sampling where each bar alone
-//!   has a track gap);
+//!   index the scan missed in between is filled in; beyond the outer bars, see below);
+//! - the bar width from every point's offset to its lattice centre (the 5th–95th
+//!   percentiles over all bars together, as for a uniform spread: a few centimetres of
+//!   sampling where each bar alone has a track gap), then the standard width nearest it
+//!   (`ZEBRA_BAR_WIDTHS_M`, GB 5768.3's 40 and 45 cm);
 //! - common ends, the median of the bars' extreme points (a crossing's bars are all one
 //!   length, so a bar seen only in part gets the whole; no `pad_m`: with 40 and more
 //!   profiles over each bar the extremes are the ends, within a few centimetres).
+//!
+//! The bars beyond the outer ones, far across the road, are often hit by one ray track
+//! each, along their length: a narrow strip a pitch further out, parallel and covering a
+//! third of the bars' length, joins the lattice (`extend_outward`).
 //!
 //! A crossing the scan saw only from afar has no strip as wide as a bar: each ray track
 //! crosses its bars as a row of short runs, one bar wide and a pitch apart. Two or more
@@ -22,15 +27,18 @@
 //! spanning the rows and at least `ZEBRA_MIN_LEN_M` long.
 //!
 //! On the demo drive (the `markings` test) the three crossings the scan saw are fitted
-//! with bars 0.46–0.49 m wide, 3.94–3.97 m long and 1.049–1.056 m apart (truth: 0.45,
+//! with bars measured 0.46–0.51 m wide (drawn at 0.45), 3.94–3.97 m long and 1.049–1.056 m apart (truth: 0.45,
 //! 4.0 and 1.05 m); the zebra recall went 0.78 → 0.89 and the IoU of all markings
 //! 0.623 → 0.670. The far crossing north of the junction, seen by three tracks, is found
-//! from two of its rows (zebra recall 0.89 → 0.94, IoU 0.764 → 0.776).
+//! from two of its rows (zebra recall 0.89 → 0.94, IoU 0.764 → 0.776). The standard
+//! width took IoU 0.790 → 0.794, the outer bars 0.794 → 0.803 (zebra recall 0.95).
 
 use tjy_cloud::cluster::UnionFind;
 
 use super::{quantile, sorted, Strip};
 
+/// The template's bar widths (m), after GB 5768.3 (the paper's roads): 40 or 45 cm.
+const ZEBRA_BAR_WIDTHS_M: [f64; 2] = [0.40, 0.45];
 /// Narrowest strip taken for a zebra bar (m); painted lines are 10–20 cm.
 pub(super) const ZEBRA_MIN_BAR_M: f64 = 0.28;
 /// Centre spacing of neighbouring bars (m): standards put bars of 40–45 cm 60–80 cm apart.
@@ -183,6 +191,8 @@ pub(super) fn fit_zebras(xy: &[[f64; 2]], strips: &mut Vec<Strip>) -> Vec<Vec<St
                 drop[s] = true;
             }
         }
+        let mut template = template;
+        extend_outward(&mut template, strips, &mut drop);
         fitted.push(template);
     }
     // Crossings seen from afar: each ray track crosses the bars as a row of short runs.
@@ -211,6 +221,56 @@ const RUN_PITCH_TOL_M: f64 = 0.05;
 const ZEBRA_MIN_LEN_M: f64 = 3.0;
 /// A crossing seen from afar: its bars run this far (m) beyond the outermost rows.
 const ZEBRA_ROW_PAD_M: f64 = 0.25;
+
+/// The crossing `template` (bars on a lattice, at least two) grown outward by the bars
+/// beyond its outer ones that the scan saw from afar, one ray track along each: a bar
+/// position a pitch further out holding point strips (not yet `drop`ped) parallel to the
+/// bars, centred within half a bar width of it, and covering together at least
+/// `OUTER_COVER` of the bars' length within their ends, becomes a bar of the template,
+/// and its strips are dropped. At most `OUTER_MAX` bars are added on each side.
+fn extend_outward(template: &mut Vec<Strip>, strips: &[Strip], drop: &mut [bool]) {
+    const OUTER_COVER: f64 = 0.3;
+    const OUTER_MAX: usize = 3;
+    let (Some(&first), Some(&last)) = (template.first(), template.last()) else { return };
+    if template.len() < 2 {
+        return;
+    }
+    let (u, v) = (first.u, left(first.u));
+    let pitch = dot(sub(last.c, first.c), v) / (template.len() - 1) as f64;
+    let len = first.a1 - first.a0;
+    for (edge, step) in [(last, pitch), (first, -pitch)] {
+        let mut bar = edge;
+        for _ in 0..OUTER_MAX {
+            let c = [bar.c[0] + step * v[0], bar.c[1] + step * v[1]];
+            let on: Vec<usize> = (0..strips.len())
+                .filter(|&i| {
+                    let s = &strips[i];
+                    !drop[i] && parallel(s.u, u) && dot(sub(mid(s), c), v).abs() <= edge.half_w
+                })
+                .collect();
+            let cover: f64 = on
+                .iter()
+                .map(|&i| {
+                    let s = &strips[i];
+                    let (p, q) = (dot(sub(s.point(s.a0, 0.0), c), u), dot(sub(s.point(s.a1, 0.0), c), u));
+                    (edge.a1.min(p.max(q)) - edge.a0.max(p.min(q))).max(0.0)
+                })
+                .sum();
+            if cover < OUTER_COVER * len {
+                break;
+            }
+            for i in on {
+                drop[i] = true;
+            }
+            bar = Strip { c, ..bar };
+            if step > 0.0 {
+                template.push(bar);
+            } else {
+                template.insert(0, bar);
+            }
+        }
+    }
+}
 
 /// Crossings the scan saw only from afar, where each bar is hit by one or two ray tracks
 /// and none gives a strip as wide as a bar: a track crosses the bars as a row of short
@@ -499,9 +559,16 @@ fn fit_crossing(xy: &[[f64; 2]], bars: &[&Bar]) -> Option<(Vec<Strip>, Vec<usize
     }
     let offsets = sorted(offsets);
     // The offsets fill the bar evenly: its width from the 5th–95th percentiles (robust to
-    // a tenth of stray points), as for a uniform spread.
+    // a tenth of stray points), as for a uniform spread, is a few centimetres off (the
+    // ray tracks sample it, 3–4 per bar): the template's bar width is the standard one
+    // nearest it.
     let (rlo, rhi) = (quantile(&offsets, 0.05), quantile(&offsets, 0.95));
-    let width = ((rhi - rlo) / 0.9).clamp(ZEBRA_MIN_BAR_M, 0.8 * p);
+    let measured = ((rhi - rlo) / 0.9).clamp(ZEBRA_MIN_BAR_M, 0.8 * p);
+    let width = ZEBRA_BAR_WIDTHS_M
+        .iter()
+        .copied()
+        .min_by(|a, b| (a - measured).abs().total_cmp(&(b - measured).abs()))
+        .unwrap_or(measured);
     let shift = 0.5 * (rlo + rhi);
     let a0 = sorted(ends.iter().map(|e| e.0).collect());
     let a1 = sorted(ends.iter().map(|e| e.1).collect());
@@ -582,6 +649,42 @@ mod tests {
         let plain_inter = plain_cells.iter().filter(|k| truth((k.0 as f64 + 0.5) * c, (k.1 as f64 + 0.5) * c)).count();
         println!("crossing: template IoU {iou:.3} ({inter} cells of the truth), without it {plain_inter} cells");
         assert!(plain_inter < inter, "{plain_inter} vs {inter}");
+    }
+
+    #[test]
+    fn outer_bars_seen_by_one_track_join_the_crossing() {
+        // Bars 0–4 as in `crossing` (3–4 tracks each); bars 5 and 6, far across the road,
+        // hit by one track each 10 cm off their centre lines, and a 0.8 m piece of line a
+        // pitch beyond bar 6 (too short to be a bar).
+        let mut pts: Vec<[f64; 3]> = crossing().into_iter().filter(|p| p[1] < 4.5).collect();
+        for (y, x1) in [(5.25 - 0.1, 4.0), (6.3 - 0.1, 4.0), (7.35, 0.8)] {
+            let mut x = 0.0;
+            while x <= x1 {
+                pts.push([x, y, 0.0]);
+                x += 0.05;
+            }
+        }
+        let cfg = MarkingConfig::default();
+        let m = markings(&pts, None, &cfg).expect("markings");
+        assert_eq!(m.stats.zebras, 1, "{:?}", m.stats);
+        let c = cfg.cell_m;
+        let bar = |lo: f64, hi: f64| {
+            move |x: f64, y: f64| {
+                let i = ((y + 0.225) / 1.05).floor();
+                (lo..=hi).contains(&i) && (y - i * 1.05).abs() <= 0.225 && (0.0..=4.0).contains(&x)
+            }
+        };
+        let (outer, _) = cell_iou(&m.cells, c, bar(5.0, 6.0), (-10, 50), (50, 69));
+        let (all, _) = cell_iou(&m.cells, c, bar(0.0, 6.0), (-10, 50), (-10, 69));
+        println!("outer bars: IoU {outer:.3}, all seven {all:.3}");
+        // Measured 0.80 and 0.91: the bars are full template bars, the width the tracks'
+        // sampling gives (the standard 0.40 m nearest) a cell row short of the true 0.45.
+        // A one-track strip alone covers a third of its bar.
+        assert!(outer >= 0.75, "the one-track bars are template bars: IoU {outer:.3}");
+        assert!(all >= 0.85, "IoU {all:.3}");
+        // The short piece beyond stays a line: no eighth bar.
+        let eighth = m.cells.iter().filter(|k| k.1 as f64 * c > 7.2 && k.0 as f64 * c > 1.0).count();
+        assert_eq!(eighth, 0, "no bar grown from the 0.8 m piece");
     }
 
     /// Three ray tracks along x (slightly slanted) crossing seven 0.45 m bars that run
