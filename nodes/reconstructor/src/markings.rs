@@ -93,6 +93,11 @@ pub struct MarkingConfig {
     /// Template path: fit the zebra crossing template (equal bars on a lattice, aligned
     /// ends) to every row of at least three wide parallel strips (see [`zebra`]).
     pub zebra_template: bool,
+    /// Template path: the zebra template's standard bar widths (m): a crossing's bars
+    /// are drawn at the one nearest their measured width (a few centimetres off: 3–4 ray
+    /// tracks sample each bar). The default is GB 5768.3's (the paper's roads): 40 and
+    /// 45 cm. Empty: the measured width.
+    pub zebra_bar_widths_m: Vec<f64>,
     /// Template path: the stop line template's painted width (m; 0: none). A point strip
     /// (not a zebra bar) whose measured width lies within 10 cm below to 15 cm above it is
     /// a stop line and is drawn at it, centred where its points are: its measured width
@@ -118,6 +123,7 @@ impl Default for MarkingConfig {
             drape_m: 0.5,
             sweep_lines: true,
             zebra_template: true,
+            zebra_bar_widths_m: vec![0.40, 0.45],
             stop_line_width_m: 0.4,
         }
     }
@@ -137,6 +143,9 @@ impl MarkingConfig {
             if !(v.is_finite() && v > 0.0) {
                 return Err(ReconError::param(name, v, "must be finite and > 0"));
             }
+        }
+        if let Some(&w) = self.zebra_bar_widths_m.iter().find(|w| !(w.is_finite() && **w > 0.0)) {
+            return Err(ReconError::param("markings.zebra_bar_widths_m", w, "every width must be finite and > 0"));
         }
         if !(self.stop_line_width_m.is_finite() && self.stop_line_width_m >= 0.0) {
             return Err(ReconError::param(
@@ -609,7 +618,7 @@ fn point_strips(xy: &[[f64; 2]], cfg: &MarkingConfig, stats: &mut MarkingStats) 
 pub fn zebra_bars(points: &[[f64; 3]], cfg: &MarkingConfig) -> Vec<Strip> {
     let xy: Vec<[f64; 2]> = points.iter().filter(|p| p.iter().all(|v| v.is_finite())).map(|p| [p[0], p[1]]).collect();
     let mut strips = point_strips(&xy, cfg, &mut MarkingStats::default());
-    zebra::fit_zebras(&xy, &mut strips).into_iter().flatten().collect()
+    zebra::fit_zebras(&xy, &mut strips, &cfg.zebra_bar_widths_m).into_iter().flatten().collect()
 }
 
 /// The template path, on finite points.
@@ -619,7 +628,7 @@ fn template(finite: &[[f64; 3]], guides: &LineGuides, heights: &Heights, cfg: &M
     let mut strips = point_strips(&xy, cfg, &mut stats);
     let own = strips.clone();
     if cfg.zebra_template {
-        stats.zebras = zebra::fit_zebras(&xy, &mut strips).len();
+        stats.zebras = zebra::fit_zebras(&xy, &mut strips, &cfg.zebra_bar_widths_m).len();
     }
     let sw = cfg.stop_line_width_m;
     if sw > 0.0 {
@@ -922,6 +931,11 @@ mod tests {
             (MarkingConfig { segment_m: f64::NAN, ..MarkingConfig::default() }, "markings.segment_m"),
             (MarkingConfig { max_width_m: 0.1, ..MarkingConfig::default() }, "markings.max_width_m"),
             (MarkingConfig { pad_m: -1.0, ..MarkingConfig::default() }, "markings.pad_m"),
+            (
+                MarkingConfig { zebra_bar_widths_m: vec![0.45, -0.4], ..MarkingConfig::default() },
+                "markings.zebra_bar_widths_m",
+            ),
+            (MarkingConfig { stop_line_width_m: f64::NAN, ..MarkingConfig::default() }, "markings.stop_line_width_m"),
         ] {
             let e = markings(&pts, None, &cfg).unwrap_err().to_string();
             assert!(e.contains(name), "{e}");

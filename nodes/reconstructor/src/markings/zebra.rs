@@ -12,7 +12,7 @@
 //! - the bar width from every point's offset to its lattice centre (the 5th–95th
 //!   percentiles over all bars together, as for a uniform spread: a few centimetres of
 //!   sampling where each bar alone has a track gap), then the standard width nearest it
-//!   (`ZEBRA_BAR_WIDTHS_M`, GB 5768.3's 40 and 45 cm);
+//!   (`zebra_bar_widths_m`, by default GB 5768.3's 40 and 45 cm);
 //! - common ends, the median of the bars' extreme points (a crossing's bars are all one
 //!   length, so a bar seen only in part gets the whole; no `pad_m`: with 40 and more
 //!   profiles over each bar the extremes are the ends, within a few centimetres).
@@ -37,8 +37,6 @@ use tjy_cloud::cluster::UnionFind;
 
 use super::{quantile, sorted, Strip};
 
-/// The template's bar widths (m), after GB 5768.3 (the paper's roads): 40 or 45 cm.
-const ZEBRA_BAR_WIDTHS_M: [f64; 2] = [0.40, 0.45];
 /// Narrowest strip taken for a zebra bar (m); painted lines are 10–20 cm.
 pub(super) const ZEBRA_MIN_BAR_M: f64 = 0.28;
 /// Centre spacing of neighbouring bars (m): standards put bars of 40–45 cm 60–80 cm apart.
@@ -161,7 +159,7 @@ fn bars(strips: &[Strip], wide: &[usize]) -> Vec<Bar> {
 /// Replaces the strips of every zebra crossing among `strips` by its fitted template (see
 /// the module docs); `xy` are the marking points the strips came from. Returns each
 /// fitted crossing's bars.
-pub(super) fn fit_zebras(xy: &[[f64; 2]], strips: &mut Vec<Strip>) -> Vec<Vec<Strip>> {
+pub(super) fn fit_zebras(xy: &[[f64; 2]], strips: &mut Vec<Strip>, widths: &[f64]) -> Vec<Vec<Strip>> {
     let wide: Vec<usize> = (0..strips.len()).filter(|&i| 2.0 * strips[i].half_w >= ZEBRA_MIN_BAR_M).collect();
     let bars = bars(strips, &wide);
     let neighbours = |i: usize, j: usize| {
@@ -183,7 +181,7 @@ pub(super) fn fit_zebras(xy: &[[f64; 2]], strips: &mut Vec<Strip>) -> Vec<Vec<St
             continue;
         }
         let members: Vec<&Bar> = crossing.iter().map(|&k| &bars[k]).collect();
-        let Some((template, used)) = fit_crossing(xy, &members) else {
+        let Some((template, used)) = fit_crossing(xy, &members, widths) else {
             continue;
         };
         for &k in &used {
@@ -415,7 +413,7 @@ fn lattice(pairs: &[(f64, f64)]) -> (f64, f64) {
 }
 
 /// The template strips of one crossing, or `None` when its bars do not sit on a lattice.
-fn fit_crossing(xy: &[[f64; 2]], bars: &[&Bar]) -> Option<(Vec<Strip>, Vec<usize>)> {
+fn fit_crossing(xy: &[[f64; 2]], bars: &[&Bar], widths: &[f64]) -> Option<(Vec<Strip>, Vec<usize>)> {
     let u0 = bars[0].u;
     let u = unit(bars.iter().fold([0.0; 2], |s, b| {
         let w = b.a1 - b.a0;
@@ -561,14 +559,11 @@ fn fit_crossing(xy: &[[f64; 2]], bars: &[&Bar]) -> Option<(Vec<Strip>, Vec<usize
     // The offsets fill the bar evenly: its width from the 5th–95th percentiles (robust to
     // a tenth of stray points), as for a uniform spread, is a few centimetres off (the
     // ray tracks sample it, 3–4 per bar): the template's bar width is the standard one
-    // nearest it.
+    // nearest it (`MarkingConfig::zebra_bar_widths_m`).
     let (rlo, rhi) = (quantile(&offsets, 0.05), quantile(&offsets, 0.95));
     let measured = ((rhi - rlo) / 0.9).clamp(ZEBRA_MIN_BAR_M, 0.8 * p);
-    let width = ZEBRA_BAR_WIDTHS_M
-        .iter()
-        .copied()
-        .min_by(|a, b| (a - measured).abs().total_cmp(&(b - measured).abs()))
-        .unwrap_or(measured);
+    let width =
+        widths.iter().copied().min_by(|a, b| (a - measured).abs().total_cmp(&(b - measured).abs())).unwrap_or(measured);
     let shift = 0.5 * (rlo + rhi);
     let a0 = sorted(ends.iter().map(|e| e.0).collect());
     let a1 = sorted(ends.iter().map(|e| e.1).collect());
