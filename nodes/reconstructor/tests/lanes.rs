@@ -88,9 +88,9 @@ fn demo_drive_centerlines_match_the_true_lanes() {
     let h2 = h2 / n.max(1) as f64;
     eprintln!("estimated vs true trajectory: horizontal point RMS {:.4} m over {n} rays", h2.sqrt());
     let s = drive_lanes(&d, &d.estimated, "estimated trajectory");
-    // Issue 8 asks for 5 cm RMS (reached: 1.7 cm on the estimated trajectory, 4.3 cm on
+    // Issue 8 asks for 5 cm RMS (reached: 1.7 cm on the estimated trajectory, 4.2 cm on
     // the true one, whose rays place the side road's lines a little differently; all 6
-    // true lanes found, coverage 0.80 on both). What it took,
+    // true lanes found, coverage 0.82 on both, 12 lanes matched). What it took,
     // beyond the lines' own fits: the scan pattern (each ray of a line scanner traces one
     // line along the road, 10-15 cm from the next at the road's middle) hits one half of
     // the centre's double line and misses the other for 50 m, so the 4-lane layout
@@ -99,9 +99,11 @@ fn demo_drive_centerlines_match_the_true_lanes() {
     // (a line fitted across a junction's corner) is dropped; the lines of a segment are
     // placed jointly as the layout (a line hit by one ray track is pinned by its
     // neighbours, `layout_fit`); a zebra crossing's bars, which run along the road it
-    // crosses, are left out of the lines (before that the side road's lines were bars).
+    // crosses, are left out of the lines (before that the side road's lines were bars);
+    // the far side road, hit a few times per line, continues the near one through the
+    // junction (`continue_through_junctions`: its two lanes, coverage 0.80 → 0.82).
     assert!(s.rms_m <= 0.03, "RMS {:.4}", s.rms_m);
-    assert!(s.coverage >= 0.75, "coverage {:.3}", s.coverage);
+    assert!(s.coverage >= 0.8, "coverage {:.3}", s.coverage);
     assert_eq!(s.true_lanes_found, s.true_lanes, "every true lane found");
     assert_eq!(s.unmatched, 0);
     assert!(
