@@ -1942,31 +1942,24 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
 
         // Marking lines; two lines closer than `double_line_max_m` are one double line.
         let marks: Vec<(f64, f64, f64)> = mark_sd.iter().map(|m| (m.0, m.1, m.3)).collect();
-        if donor.is_some() {
-            let mut v: Vec<(f64, f64)> =
-                marks.iter().map(|m| ((m.0 * 10.0).round() / 10.0, (m.1 * 100.0).round() / 100.0)).collect();
-            v.sort_by(|a, b| a.1.total_cmp(&b.1));
-        }
-        let mut lines: Vec<Line> = Vec::new();
-        let donor_lines: Vec<(f64, &'static str)> = donor
-            .and_then(|d| out_of[d])
-            .map(|oi| {
-                out.segments[oi]
-                    .lines
-                    .iter()
-                    .filter_map(|m| {
-                        let kind = ["edge", "solid", "dashed", "double"].into_iter().find(|k| *k == m.kind)?;
-                        Some((m.offset_m, kind))
+        // A continuing segment's lines are its donor's, matched to its few hits.
+        let (mut lines, detected) = match donor {
+            Some(d) => {
+                let donor_lines: Vec<(f64, &'static str)> = out_of[*d]
+                    .map(|oi| {
+                        out.segments[oi]
+                            .lines
+                            .iter()
+                            .filter_map(|m| {
+                                let kind = ["edge", "solid", "dashed", "double"].into_iter().find(|k| *k == m.kind)?;
+                                Some((m.offset_m, kind))
+                            })
+                            .collect()
                     })
-                    .collect()
-            })
-            .unwrap_or_default();
-        let detected = match donor {
-            Some(_) => {
-                lines = continued_lines(&donor_lines, &marks, range, cfg);
-                Vec::new()
+                    .unwrap_or_default();
+                (continued_lines(&donor_lines, &marks, range, cfg), Vec::new())
             }
-            None => detect_lines(&marks, range, cfg, 2),
+            None => (Vec::new(), detect_lines(&marks, range, cfg, 2)),
         };
         let mut it = detected.into_iter().peekable();
         while let Some(f) = it.next() {

@@ -626,13 +626,17 @@ fn template(finite: &[[f64; 3]], guides: &LineGuides, heights: &Heights, cfg: &M
     let mut stats = MarkingStats { points: finite.len(), ..MarkingStats::default() };
     let xy: Vec<[f64; 2]> = finite.iter().map(|p| [p[0], p[1]]).collect();
     let mut strips = point_strips(&xy, cfg, &mut stats);
-    let own = strips.clone();
+    let mut bars = 0;
     if cfg.zebra_template {
-        stats.zebras = zebra::fit_zebras(&xy, &mut strips, &cfg.zebra_bar_widths_m).len();
+        let zebras = zebra::fit_zebras(&xy, &mut strips, &cfg.zebra_bar_widths_m);
+        stats.zebras = zebras.len();
+        bars = zebras.iter().map(Vec::len).sum();
     }
+    // The point strips (the zebra bars follow them) as wide as a stop line are one.
     let sw = cfg.stop_line_width_m;
     if sw > 0.0 {
-        for p in strips.iter_mut().filter(|p| own.contains(p)) {
+        let own = strips.len() - bars;
+        for p in &mut strips[..own] {
             let w = 2.0 * p.half_w;
             if w >= sw - 0.1 && w <= sw + 0.15 {
                 p.half_w = 0.5 * sw;

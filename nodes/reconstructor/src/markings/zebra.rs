@@ -157,8 +157,8 @@ fn bars(strips: &[Strip], wide: &[usize]) -> Vec<Bar> {
 }
 
 /// Replaces the strips of every zebra crossing among `strips` by its fitted template (see
-/// the module docs); `xy` are the marking points the strips came from. Returns each
-/// fitted crossing's bars.
+/// the module docs); `xy` are the marking points the strips came from. The bars follow
+/// the strips kept, at the end of `strips`. Returns each fitted crossing's bars.
 pub(super) fn fit_zebras(xy: &[[f64; 2]], strips: &mut Vec<Strip>, widths: &[f64]) -> Vec<Vec<Strip>> {
     let wide: Vec<usize> = (0..strips.len()).filter(|&i| 2.0 * strips[i].half_w >= ZEBRA_MIN_BAR_M).collect();
     let bars = bars(strips, &wide);
@@ -181,7 +181,7 @@ pub(super) fn fit_zebras(xy: &[[f64; 2]], strips: &mut Vec<Strip>, widths: &[f64
             continue;
         }
         let members: Vec<&Bar> = crossing.iter().map(|&k| &bars[k]).collect();
-        let Some((template, used)) = fit_crossing(xy, &members, widths) else {
+        let Some((mut template, used)) = fit_crossing(xy, &members, widths) else {
             continue;
         };
         for &k in &used {
@@ -189,7 +189,6 @@ pub(super) fn fit_zebras(xy: &[[f64; 2]], strips: &mut Vec<Strip>, widths: &[f64
                 drop[s] = true;
             }
         }
-        let mut template = template;
         extend_outward(&mut template, strips, &mut drop);
         fitted.push(template);
     }
