@@ -47,13 +47,13 @@ ship() { # run dir → models/NAME
 if [ "$what" = laser ] || [ "$what" = all ]; then
     /usr/bin/time -v "$TJY" segment train --variant laser \
         --data "$WORK"/w1{1,2,3}/laser.ply --val "$WORK/w14/laser.ply" --out "$WORK/laser" \
-        --points 4096 --batch 4 --epochs 10 --steps 50 --val-crops 8 --seed 1 2> "$WORK/laser.time"
+        --points 4096 --batch 4 --epochs 20 --steps 50 --val-crops 16 --seed 1 2> "$WORK/laser.time"
     ship "$WORK/laser" laser
 fi
 if [ "$what" = image ] || [ "$what" = all ]; then
     /usr/bin/time -v "$TJY" segment train --variant image \
         --data "$WORK"/w1{1,2,3}/image.ply --val "$WORK/w14/image.ply" --out "$WORK/image" \
-        --points 4096 --batch 4 --epochs 10 --steps 50 --val-crops 8 --seed 1 2> "$WORK/image.time"
+        --points 4096 --batch 4 --epochs 20 --steps 50 --val-crops 16 --seed 1 2> "$WORK/image.time"
     ship "$WORK/image" image
 fi
 if [ "$what" = kitti ] || [ "$what" = all ]; then
@@ -78,8 +78,11 @@ if [ "$what" = eval ] || [ "$what" = all ]; then
         "$TJY" segment infer --model "models/$m" --in "$WORK/w99/$m.ply" --out "$WORK/w99_$m.pred.ply" --points 4096
         "$TJY" segment eval --pred "$WORK/w99_$m.pred.ply" --truth "$WORK/w99/$m.ply" --json > "models/$m.eval_w99.json"
     done
-    "$TJY" segment infer --model models/kitti --in "$DATA/semantickitti/points/000750.npy" --out "$WORK/k750.pred.ply" --points 4096
     kitti_truth
-    "$TJY" segment eval --pred "$WORK/k750.pred.ply" --truth "$WORK/k750.truth.ply" --json > models/kitti.eval_000750.json
+    # The fine-tuned model, and its source without fine-tuning, on the unseen scan.
+    for m in kitti laser; do
+        "$TJY" segment infer --model "models/$m" --in "$DATA/semantickitti/points/000750.npy" --out "$WORK/k750.$m.pred.ply" --points 4096
+        "$TJY" segment eval --pred "$WORK/k750.$m.pred.ply" --truth "$WORK/k750.truth.ply" --json > "models/$m.eval_000750.json"
+    done
     cat models/*.eval_*.json
 fi

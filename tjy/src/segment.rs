@@ -58,6 +58,10 @@ pub struct Common {
     /// Worker threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Forward/backward passes run at once, each on a share of the batch (the result
+    /// depends on it, not on the core count)
+    #[arg(long, default_value_t = 2)]
+    pub replicas: usize,
 }
 
 #[derive(Args, Debug)]
@@ -197,6 +201,7 @@ fn options(c: &Common, net: NetConfig, lr: f64, trainable: Trainable) -> TrainOp
         val_crops: if c.val.is_empty() { 0 } else { c.val_crops },
         trainable,
         class_names: CLASS_NAMES.iter().map(|s| (*s).to_string()).collect(),
+        replicas: c.replicas,
     }
 }
 

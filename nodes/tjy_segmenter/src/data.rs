@@ -357,7 +357,7 @@ pub fn collate(samples: &[Sample], cfg: &NetConfig, device: &Device) -> NetInput
             }
         })
         .collect();
-    NetInput { batch: b, features, levels }
+    NetInput { batch: b, features, levels, dropout_keep: None }
 }
 
 /// Flat batch-row indices of neighbourhood `nb` for the first `rows` points of level `l`.

@@ -60,6 +60,11 @@ pub struct NetInput {
     pub features: Tensor<3>,
     /// `stages + 1` levels, finest first.
     pub levels: Vec<Level>,
+    /// `[B, N, HEAD_HIDDEN]` dropout keep mask of the head, already scaled by `1 / (1 − p)`.
+    /// Training sets it from its own seeded generator, so that forward passes run at once
+    /// on several threads draw the same masks whatever their order; `None` falls back to
+    /// burn's dropout (the device's generator). Ignored outside training.
+    pub dropout_keep: Option<Tensor<3>>,
 }
 
 /// Gather rows of a channels-last tensor by flat index.
@@ -354,6 +359,9 @@ pub struct TjyRoadNet {
     k: usize,
 }
 
+/// Width of the head's last hidden layer (where its dropout applies).
+pub const HEAD_HIDDEN: usize = 32;
+
 /// 3 FC layers with dropout before the last.
 #[derive(Module, Debug)]
 pub struct Head {
@@ -367,16 +375,30 @@ impl Head {
     pub fn new(d_in: usize, num_classes: usize, dropout: f64, device: &Device) -> Self {
         Self {
             fc1: SharedMlp::new(d_in, 64, true, true, device),
-            fc2: SharedMlp::new(64, 32, true, true, device),
+            fc2: SharedMlp::new(64, HEAD_HIDDEN, true, true, device),
             dropout: DropoutConfig::new(dropout).init(),
-            fc3: LinearConfig::new(32, num_classes).init(device),
+            fc3: LinearConfig::new(HEAD_HIDDEN, num_classes).init(device),
         }
     }
 
+    /// The dropout probability before the last layer.
+    pub fn dropout_prob(&self) -> f64 {
+        self.dropout.prob
+    }
+
+    /// `keep`: a dropout mask to use instead of drawing one (see [`NetInput::dropout_keep`]).
+    ///
     /// # Shapes
-    /// - `x`: `[B, N, d_in]` → `[B, N, classes]`
-    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        self.fc3.forward(self.dropout.forward(self.fc2.forward(self.fc1.forward(x))))
+    /// - `x`: `[B, N, d_in]`, `keep`: `[B, N, HEAD_HIDDEN]` → `[B, N, classes]`
+    pub fn forward(&self, x: Tensor<3>, keep: Option<&Tensor<3>>) -> Tensor<3> {
+        let h = self.fc2.forward(self.fc1.forward(x));
+        let h = match keep {
+            Some(k) if self.dropout.training.is_enabled() && h.device().is_autodiff() && self.dropout.prob > 0.0 => {
+                h * k.clone()
+            }
+            _ => self.dropout.forward(h),
+        };
+        self.fc3.forward(h)
     }
 }
 
@@ -444,6 +466,6 @@ impl TjyRoadNet {
             let interp = gather(f, up, n, 1).reshape([b, n, c]);
             f = dec.forward(Tensor::cat(vec![skips[t].clone(), interp], 2));
         }
-        self.head.forward(f)
+        self.head.forward(f, input.dropout_keep.as_ref())
     }
 }

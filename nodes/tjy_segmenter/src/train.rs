@@ -14,7 +14,7 @@ use crate::config::NetConfig;
 use crate::data::{collate, make_sample, Augment, BalancedSampler, Prepared, IGNORE};
 use crate::io::{load_model, save_model, ModelError};
 use crate::metrics::{Confusion, Scores};
-use crate::model::{Head, TjyRoadNet};
+use crate::model::{Head, TjyRoadNet, HEAD_HIDDEN};
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::activation::log_softmax;
@@ -55,6 +55,17 @@ pub struct TrainOptions {
     pub val_crops: usize,
     pub trainable: Trainable,
     pub class_names: Vec<String>,
+    /// Forward and backward passes run at once, each on a share of the batch on a thread
+    /// of its own (most of burn-flex's operators run on one thread, so two shares use
+    /// both cores of a 2-core machine). The gradients are merged as the whole batch's;
+    /// batch norm sees each share's statistics and each share draws its own dropout mask,
+    /// so the result depends on this number (never on the machine's core count).
+    #[serde(default = "default_replicas")]
+    pub replicas: usize,
+}
+
+fn default_replicas() -> usize {
+    2
 }
 
 /// Serialisable [`Augment`].
@@ -128,8 +139,9 @@ pub fn class_weights(counts: &[usize]) -> Vec<f32> {
     raw.iter().map(|w| (w / mean.max(1e-12)) as f32).collect()
 }
 
-/// Weighted cross-entropy over `[B, N, C]` logits; returns (loss, predictions).
-fn loss_and_pred(logits: Tensor<3>, labels: &[u8], weights: &[f32], device: &Device) -> (Tensor<1>, Vec<u8>) {
+/// Weighted cross-entropy over `[B, N, C]` logits; returns (loss, predictions, the sum of
+/// the label weights the loss is normalised by).
+fn loss_and_pred(logits: Tensor<3>, labels: &[u8], weights: &[f32], device: &Device) -> (Tensor<1>, Vec<u8>, f64) {
     let [b, n, c] = logits.dims();
     let flat = logits.reshape([b * n, c]);
     let mut w = vec![0f32; b * n * c];
@@ -143,7 +155,74 @@ fn loss_and_pred(logits: Tensor<3>, labels: &[u8], weights: &[f32], device: &Dev
     let pred = argmax_rows(&flat.clone().detach(), c);
     let wt = Tensor::<2>::from_data(TensorData::new(w, [b * n, c]), device);
     let loss = (log_softmax(flat, 1) * wt).sum().neg() / f64::from(wsum.max(1e-6));
-    (loss, pred)
+    (loss, pred, f64::from(wsum))
+}
+
+/// The head's dropout keep mask for `b` samples of `n` points (`[b, n, HEAD_HIDDEN]`,
+/// kept entries `1 / (1 − p)`), drawn from `seed`; `None` without dropout.
+fn dropout_keep(p: f64, b: usize, n: usize, seed: u64, device: &Device) -> Option<Tensor<3>> {
+    if p <= 0.0 {
+        return None;
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let kept = (1.0 / (1.0 - p)) as f32;
+    let m: Vec<f32> = (0..b * n * HEAD_HIDDEN).map(|_| if rng.random::<f64>() < p { 0.0 } else { kept }).collect();
+    Some(Tensor::from_data(TensorData::new(m, [b, n, HEAD_HIDDEN]), device))
+}
+
+/// What one share of a batch gives back: its gradients, loss, label-weight sum and
+/// predictions.
+struct Share {
+    grads: GradientsParams,
+    loss: f64,
+    wsum: f64,
+    pred: Vec<u8>,
+}
+
+/// Forward and backward of one share of a batch on `model` (its own leaves: see
+/// [`train`]), with the head's dropout mask drawn from `keep_seed`.
+fn share_step(
+    model: &TjyRoadNet,
+    samples: &[crate::data::Sample],
+    net: &NetConfig,
+    weights: &[f32],
+    keep_seed: u64,
+    device: &Device,
+) -> Share {
+    let mut input = collate(samples, net, device);
+    let n = samples[0].xyz.len();
+    input.dropout_keep = dropout_keep(model.head.dropout_prob(), samples.len(), n, keep_seed, device);
+    let labels: Vec<u8> = samples.iter().flat_map(|s| s.labels.iter().copied()).collect();
+    let (loss, pred, wsum) = loss_and_pred(model.forward(&input), &labels, weights, device);
+    let lv = loss.clone().into_data().try_to_vec::<f32>().unwrap_or_default().first().copied().unwrap_or(f32::NAN);
+    let grads = GradientsParams::from_grads(loss.backward(), model);
+    Share { grads, loss: f64::from(lv), wsum, pred }
+}
+
+/// The gradients of several shares merged as the gradient of the whole batch's loss: each
+/// share's loss is normalised by its own label-weight sum, so share `i` weighs
+/// `wsum_i / Σ wsum`. Summed in share order: the same bits whatever thread finished first.
+struct MergeGrads {
+    shares: Vec<(GradientsParams, f64)>,
+    out: GradientsParams,
+}
+
+impl burn::module::ModuleVisitor for MergeGrads {
+    fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+        let mut acc: Option<Tensor<D>> = None;
+        for (g, w) in &mut self.shares {
+            if let Some(t) = g.remove::<D>(param.id) {
+                let t = t.mul_scalar(*w);
+                acc = Some(match acc {
+                    Some(a) => a + t,
+                    None => t,
+                });
+            }
+        }
+        if let Some(a) = acc {
+            self.out.register(param.id, a);
+        }
+    }
 }
 
 /// Per-row argmax of `[M, C]` scores, on the host.
@@ -278,66 +357,115 @@ pub fn train(
     model = apply_trainable(model.train(), &opts.trainable);
     let aug: Augment = opts.augment.into();
     let mut csv = metrics_csv(out, &opts.class_names, state.epochs_done == 0)?;
-    for epoch in state.epochs_done..opts.epochs {
-        let t0 = std::time::Instant::now();
-        let mut loss_sum = 0.0;
-        let mut conf = Confusion::new(c);
-        for step in 0..opts.steps_per_epoch {
-            let seed = opts.seed.wrapping_add((epoch * opts.steps_per_epoch + step) as u64 * 7919);
-            let samples = crops(&train_s, opts.batch, opts, aug, seed);
-            if samples.is_empty() {
-                return Err(TrainError::NoLabels);
+    let replicas = opts.replicas.clamp(1, opts.batch);
+    std::thread::scope(|scope| -> Result<(), TrainError> {
+        // One long-lived thread per extra share: batch norm keeps its running statistics per
+        // thread and averages them at the next step, which is only the same every run when
+        // the same threads take the same shares.
+        let mut helpers = Vec::new();
+        for _ in 1..replicas {
+            let (job_tx, job_rx) = std::sync::mpsc::channel::<(TjyRoadNet, Vec<crate::data::Sample>, u64)>();
+            let (res_tx, res_rx) = std::sync::mpsc::channel::<Share>();
+            let (net, weights, device) = (&opts.net, &weights, &device);
+            scope.spawn(move || {
+                for (m, samples, keep_seed) in job_rx {
+                    if res_tx.send(share_step(&m, &samples, net, weights, keep_seed, device)).is_err() {
+                        break;
+                    }
+                }
+            });
+            helpers.push((job_tx, res_rx));
+        }
+        for epoch in state.epochs_done..opts.epochs {
+            let t0 = std::time::Instant::now();
+            let mut loss_sum = 0.0;
+            let mut conf = Confusion::new(c);
+            for step in 0..opts.steps_per_epoch {
+                let seed = opts.seed.wrapping_add((epoch * opts.steps_per_epoch + step) as u64 * 7919);
+                let mut samples = crops(&train_s, opts.batch, opts, aug, seed);
+                if samples.is_empty() {
+                    return Err(TrainError::NoLabels);
+                }
+                let labels: Vec<u8> = samples.iter().flat_map(|s| s.labels.iter().copied()).collect();
+                let keep_seed =
+                    |i: usize| (seed ^ 0xD0D0_0000).wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(i as u64);
+                // Share 0 runs here; shares 1.. go to the helpers, each on a fork of the model
+                // (its own autodiff leaves, so the graphs stay apart and the backward passes
+                // run at once).
+                let per = samples.len().div_ceil(replicas);
+                let mut parts: Vec<Vec<crate::data::Sample>> = Vec::new();
+                while samples.len() > per {
+                    let tail = samples.split_off(per);
+                    parts.push(std::mem::replace(&mut samples, tail));
+                }
+                parts.push(samples);
+                let first = parts.remove(0);
+                let sent = parts.len();
+                for (i, (part, (tx, _))) in parts.into_iter().zip(&helpers).enumerate() {
+                    tx.send((model.clone().fork(&device), part, keep_seed(i + 1)))
+                        .map_err(|_| TrainError::Options("a training thread stopped".into()))?;
+                }
+                let mut shares = vec![share_step(&model, &first, &opts.net, &weights, keep_seed(0), &device)];
+                for (_, rx) in helpers.iter().take(sent) {
+                    shares.push(rx.recv().map_err(|_| TrainError::Options("a training thread stopped".into()))?);
+                }
+                let total: f64 = shares.iter().map(|s| s.wsum).sum::<f64>().max(1e-6);
+                let pred: Vec<u8> = shares.iter().flat_map(|s| s.pred.iter().copied()).collect();
+                conf.add(&labels, &pred);
+                loss_sum += shares.iter().map(|s| s.loss * s.wsum / total).sum::<f64>();
+                let grads = if shares.len() == 1 {
+                    shares.pop().map(|s| s.grads).unwrap_or_default()
+                } else {
+                    let mut merge = MergeGrads {
+                        shares: shares.into_iter().map(|s| (s.grads, s.wsum / total)).collect(),
+                        out: GradientsParams::new(),
+                    };
+                    model.visit(&mut merge);
+                    merge.out
+                };
+                model = optim.step(state.lr, model, grads);
             }
-            device.seed(seed);
-            let input = collate(&samples, &opts.net, &device);
-            let labels: Vec<u8> = samples.iter().flat_map(|s| s.labels.iter().copied()).collect();
-            let (loss, pred) = loss_and_pred(model.forward(&input), &labels, &weights, &device);
-            conf.add(&labels, &pred);
-            let lv =
-                loss.clone().into_data().try_to_vec::<f32>().unwrap_or_default().first().copied().unwrap_or(f32::NAN);
-            loss_sum += f64::from(lv);
-            let grads = GradientsParams::from_grads(loss.backward(), &model);
-            model = optim.step(state.lr, model, grads);
+            let train_scores = conf.scores(&CLASS_NAMES);
+            let valid = model.valid();
+            let vconf = evaluate_samples(&valid, &opts.net, &val_crops, opts.batch, &device.clone().inner());
+            let vs = vconf.scores(&CLASS_NAMES);
+            let log = EpochLog {
+                epoch: epoch + 1,
+                lr: state.lr,
+                loss: loss_sum / opts.steps_per_epoch as f64,
+                train_oa: train_scores.oa,
+                val_oa: vs.oa,
+                val_miou: vs.miou,
+                val_iou: per_class(&vconf, &vs),
+                seconds: t0.elapsed().as_secs_f64(),
+            };
+            tracing::info!(
+                "epoch {} loss {:.4} train OA {:.3} val OA {:.3} mIoU {:.3} ({:.0} s)",
+                log.epoch,
+                log.loss,
+                log.train_oa,
+                log.val_oa,
+                log.val_miou,
+                log.seconds
+            );
+            write_csv_row(&mut csv, &log, out)?;
+            let better = val_crops.is_empty() || log.val_miou > state.best_miou;
+            if better {
+                state.best_miou = log.val_miou;
+                save_model(&valid, &opts.net, &out.join("model"))?;
+            }
+            state.history.push(log);
+            state.epochs_done = epoch + 1;
+            state.lr *= opts.lr_decay;
+            // Checkpoint: weights, optimizer, state (written last: it says the rest is complete).
+            save_model(&model.clone(), &opts.net, &ckpt.join("model"))?;
+            let op = ckpt.join("optim.bpk");
+            optim.save(&op).map_err(|e| ModelError::Record { path: op.clone(), message: e.to_string() })?;
+            let text = serde_json::to_string_pretty(&state).map_err(|e| TrainError::Options(e.to_string()))?;
+            std::fs::write(&state_path, text).map_err(io_err(&state_path))?;
         }
-        let train_scores = conf.scores(&CLASS_NAMES);
-        let valid = model.valid();
-        let vconf = evaluate_samples(&valid, &opts.net, &val_crops, opts.batch, &device.clone().inner());
-        let vs = vconf.scores(&CLASS_NAMES);
-        let log = EpochLog {
-            epoch: epoch + 1,
-            lr: state.lr,
-            loss: loss_sum / opts.steps_per_epoch as f64,
-            train_oa: train_scores.oa,
-            val_oa: vs.oa,
-            val_miou: vs.miou,
-            val_iou: per_class(&vconf, &vs),
-            seconds: t0.elapsed().as_secs_f64(),
-        };
-        tracing::info!(
-            "epoch {} loss {:.4} train OA {:.3} val OA {:.3} mIoU {:.3} ({:.0} s)",
-            log.epoch,
-            log.loss,
-            log.train_oa,
-            log.val_oa,
-            log.val_miou,
-            log.seconds
-        );
-        write_csv_row(&mut csv, &log, out)?;
-        let better = val_crops.is_empty() || log.val_miou > state.best_miou;
-        if better {
-            state.best_miou = log.val_miou;
-            save_model(&valid, &opts.net, &out.join("model"))?;
-        }
-        state.history.push(log);
-        state.epochs_done = epoch + 1;
-        state.lr *= opts.lr_decay;
-        // Checkpoint: weights, optimizer, state (written last: it says the rest is complete).
-        save_model(&model.clone(), &opts.net, &ckpt.join("model"))?;
-        let op = ckpt.join("optim.bpk");
-        optim.save(&op).map_err(|e| ModelError::Record { path: op.clone(), message: e.to_string() })?;
-        let text = serde_json::to_string_pretty(&state).map_err(|e| TrainError::Options(e.to_string()))?;
-        std::fs::write(&state_path, text).map_err(io_err(&state_path))?;
-    }
+        Ok(())
+    })?;
     Ok(state.history)
 }
 

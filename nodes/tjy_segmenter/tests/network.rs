@@ -94,6 +94,7 @@ fn learns_save_load_identical_and_named_errors() {
         val_crops: 4,
         trainable: Trainable::All,
         class_names: vec![],
+        replicas: 2,
     };
     let device = Device::flex();
     device.seed(1);
@@ -134,6 +135,47 @@ fn learns_save_load_identical_and_named_errors() {
     std::fs::write(out.join("copy.json"), b"{\"format\": 3}").unwrap();
     assert!(matches!(load_model(&out.join("copy"), &device), Err(ModelError::Meta { .. })));
     let _ = std::fs::remove_dir_all(&out);
+}
+
+/// Training splits each batch over two threads (`replicas`), yet two runs of the same
+/// options give the same model, and a run resumed from its checkpoint ends where one that
+/// never stopped does.
+#[test]
+fn training_is_deterministic_and_resumes_exactly() {
+    let cfg = tiny();
+    let cloud = Prepared::new(&scene(3, 6_000), cfg.num_classes);
+    let opts = |epochs| TrainOptions {
+        net: cfg.clone(),
+        points: 512,
+        batch: 2,
+        steps_per_epoch: 3,
+        epochs,
+        lr: 0.01,
+        lr_decay: 0.9,
+        seed: 5,
+        augment: AugmentOptions::default(),
+        val_crops: 0,
+        trainable: Trainable::All,
+        class_names: vec![],
+        replicas: 2,
+    };
+    let device = Device::flex();
+    let iopts = InferOptions { points: 512, batch: 2, min_votes: 1, seed: 0, ..Default::default() };
+    let run = |name: &str, stops: &[usize]| {
+        let out = tmp(name);
+        for (i, &epochs) in stops.iter().enumerate() {
+            device.seed(1);
+            let model = TjyRoadNet::new(&cfg, &device);
+            train(model, &opts(epochs), std::slice::from_ref(&cloud), &[], &out, i > 0).unwrap();
+        }
+        let (m, c) = load_model(&out.join("model"), &device).unwrap();
+        let p = infer(&m, &c, &cloud, &iopts, &device);
+        let _ = std::fs::remove_dir_all(&out);
+        (p.labels, p.confidence)
+    };
+    let a = run("det_a", &[2]);
+    assert!(a == run("det_b", &[2]), "two runs of the same options differ");
+    assert!(a == run("det_c", &[1, 2]), "a resumed run differs from one that never stopped");
 }
 
 #[test]
