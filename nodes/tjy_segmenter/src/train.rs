@@ -5,6 +5,16 @@
 //! resumed from its checkpoint (`checkpoint/`: weights, optimizer state, `state.json`)
 //! continues exactly as if it had never stopped.
 //!
+//! **Two threads per step.** Most of burn-flex's operators run on one thread, so each
+//! batch is split into `replicas` shares (default 2) whose forward and backward passes run
+//! at once, each share on a long-lived thread of its own and on a fork of the model (its
+//! own autodiff leaves, so the two graphs never merge into one locked graph). The shares'
+//! gradients are merged, weighted by their label weights, into the whole batch's. The
+//! head's dropout mask comes from the run's own seeded generator rather than the device's
+//! shared one, and batch norm's per-thread running statistics are averaged each step, so
+//! the result depends on the seed and `replicas` only: tested, runs and resumed runs alike.
+//! 1.34× per step on 2 cores against one share (BENCHMARKS.md).
+//!
 //! **Fine-tuning** (paper §3): the source model's weights are copied into a network with
 //! a new, freshly initialised head for the target class count; everything is frozen but
 //! the head and the chosen decoder layers (the paper's best: decoder layer 4, the one
@@ -180,18 +190,19 @@ struct Share {
 }
 
 /// Forward and backward of one share of a batch on `model` (its own leaves: see
-/// [`train`]), with the head's dropout mask drawn from `keep_seed`.
+/// [`train`]), with the head's dropout mask drawn from `keep_seed` (`None`: from the
+/// device's generator, as a single share does).
 fn share_step(
     model: &TjyRoadNet,
     samples: &[crate::data::Sample],
     net: &NetConfig,
     weights: &[f32],
-    keep_seed: u64,
+    keep_seed: Option<u64>,
     device: &Device,
 ) -> Share {
     let mut input = collate(samples, net, device);
     let n = samples[0].xyz.len();
-    input.dropout_keep = dropout_keep(model.head.dropout_prob(), samples.len(), n, keep_seed, device);
+    input.dropout_keep = keep_seed.and_then(|s| dropout_keep(model.head.dropout_prob(), samples.len(), n, s, device));
     let labels: Vec<u8> = samples.iter().flat_map(|s| s.labels.iter().copied()).collect();
     let (loss, pred, wsum) = loss_and_pred(model.forward(&input), &labels, weights, device);
     let lv = loss.clone().into_data().try_to_vec::<f32>().unwrap_or_default().first().copied().unwrap_or(f32::NAN);
@@ -318,8 +329,8 @@ pub fn train(
             opts.net.sub_ratio.pow(opts.net.stages() as u32)
         )));
     }
-    if opts.batch == 0 || opts.steps_per_epoch == 0 {
-        return Err(TrainError::Options("batch and steps_per_epoch must be ≥ 1".into()));
+    if opts.batch == 0 || opts.steps_per_epoch == 0 || opts.replicas == 0 {
+        return Err(TrainError::Options("batch, steps_per_epoch and replicas must be ≥ 1".into()));
     }
     std::fs::create_dir_all(out.join("checkpoint")).map_err(io_err(out))?;
     let device = Device::flex().autodiff();
@@ -357,7 +368,7 @@ pub fn train(
     model = apply_trainable(model.train(), &opts.trainable);
     let aug: Augment = opts.augment.into();
     let mut csv = metrics_csv(out, &opts.class_names, state.epochs_done == 0)?;
-    let replicas = opts.replicas.clamp(1, opts.batch);
+    let replicas = opts.replicas.min(opts.batch);
     std::thread::scope(|scope| -> Result<(), TrainError> {
         // One long-lived thread per extra share: batch norm keeps its running statistics per
         // thread and averages them at the next step, which is only the same every run when
@@ -369,7 +380,7 @@ pub fn train(
             let (net, weights, device) = (&opts.net, &weights, &device);
             scope.spawn(move || {
                 for (m, samples, keep_seed) in job_rx {
-                    if res_tx.send(share_step(&m, &samples, net, weights, keep_seed, device)).is_err() {
+                    if res_tx.send(share_step(&m, &samples, net, weights, Some(keep_seed), device)).is_err() {
                         break;
                     }
                 }
@@ -405,7 +416,15 @@ pub fn train(
                     tx.send((model.clone().fork(&device), part, keep_seed(i + 1)))
                         .map_err(|_| TrainError::Options("a training thread stopped".into()))?;
                 }
-                let mut shares = vec![share_step(&model, &first, &opts.net, &weights, keep_seed(0), &device)];
+                // One share draws its dropout from the device's generator, seeded per step
+                // (runs with `replicas` 1 are those of the single-threaded trainer).
+                let own = if sent == 0 {
+                    device.seed(seed);
+                    None
+                } else {
+                    Some(keep_seed(0))
+                };
+                let mut shares = vec![share_step(&model, &first, &opts.net, &weights, own, &device)];
                 for (_, rx) in helpers.iter().take(sent) {
                     shares.push(rx.recv().map_err(|_| TrainError::Options("a training thread stopped".into()))?);
                 }
