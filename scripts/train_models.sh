@@ -13,7 +13,9 @@
 # paper's decoder-layer-4-only setting here: BENCHMARKS.md) and is evaluated on 000750.
 # kitti_scratch is the comparison for it: the same network trained on 000700 alone from
 # random weights with the same budget (15 x 20 steps), evaluated on 000750 beside it
-# (out/train/kitti_scratch, not shipped). `worlds` only generates the training scenes.
+# (out/train/kitti_scratch, not shipped). Both run each batch as one share (--replicas 1),
+# one trainer for the pair: on these short runs the two-share trainer gave the opposite
+# order (BENCHMARKS.md). `worlds` only generates the training scenes.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/tjyroad/target}"
@@ -59,13 +61,13 @@ fi
 if [ "$what" = kitti ] || [ "$what" = all ]; then
     "$TJY" segment finetune --model models/laser --classes 7 --all-layers --lr 0.01 \
         --data "$DATA/semantickitti/points/000700.npy" --out "$WORK/kitti" \
-        --points 4096 --batch 4 --epochs 15 --steps 20 --seed 1
+        --points 4096 --batch 4 --epochs 15 --steps 20 --seed 1 --replicas 1
     ship "$WORK/kitti" kitti
 fi
 if [ "$what" = kitti_scratch ] || [ "$what" = all ]; then
     "$TJY" segment train --variant laser \
         --data "$DATA/semantickitti/points/000700.npy" --out "$WORK/kitti_scratch" \
-        --points 4096 --batch 4 --epochs 15 --steps 20 --seed 1
+        --points 4096 --batch 4 --epochs 15 --steps 20 --seed 1 --replicas 1
     "$TJY" segment infer --model "$WORK/kitti_scratch/model" --in "$DATA/semantickitti/points/000750.npy" \
         --out "$WORK/k750.scratch.pred.ply" --points 4096
     kitti_truth
