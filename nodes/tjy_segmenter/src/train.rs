@@ -180,14 +180,19 @@ fn dropout_keep(p: f64, b: usize, n: usize, seed: u64, device: &Device) -> Optio
     Some(Tensor::from_data(TensorData::new(m, [b, n, HEAD_HIDDEN]), device))
 }
 
-/// What one share of a batch gives back: its gradients, loss, label-weight sum and
-/// predictions.
+/// What one share of a batch gives back: its gradients, loss, label-weight sum, labels
+/// and predictions.
 struct Share {
     grads: GradientsParams,
     loss: f64,
     wsum: f64,
+    labels: Vec<u8>,
     pred: Vec<u8>,
 }
+
+/// A helper thread's inbox (a fork of the model, its share, the share's dropout seed) and
+/// outbox.
+type Helper = (std::sync::mpsc::Sender<(TjyRoadNet, Vec<crate::data::Sample>, u64)>, std::sync::mpsc::Receiver<Share>);
 
 /// Forward and backward of one share of a batch on `model` (its own leaves: see
 /// [`train`]), with the head's dropout mask drawn from `keep_seed` (`None`: from the
@@ -207,7 +212,63 @@ fn share_step(
     let (loss, pred, wsum) = loss_and_pred(model.forward(&input), &labels, weights, device);
     let lv = loss.clone().into_data().try_to_vec::<f32>().unwrap_or_default().first().copied().unwrap_or(f32::NAN);
     let grads = GradientsParams::from_grads(loss.backward(), model);
-    Share { grads, loss: f64::from(lv), wsum, pred }
+    Share { grads, loss: f64::from(lv), wsum, labels, pred }
+}
+
+/// One optimiser step's work on `samples` (step seed `seed`): share 0 runs here, shares
+/// 1.. go to `helpers`, each on a fork of the model (its own autodiff leaves, so the graphs
+/// stay apart and the backward passes run at once). Returns the whole batch's gradients,
+/// its loss, and each share's (labels, predictions).
+fn batch_step(
+    model: &TjyRoadNet,
+    mut samples: Vec<crate::data::Sample>,
+    helpers: &[Helper],
+    net: &NetConfig,
+    weights: &[f32],
+    seed: u64,
+    device: &Device,
+) -> Result<(GradientsParams, f64, Vec<(Vec<u8>, Vec<u8>)>), TrainError> {
+    let stopped = || TrainError::Options("a training thread stopped".into());
+    let keep_seed = |i: usize| (seed ^ 0xD0D0_0000).wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(i as u64);
+    let per = samples.len().div_ceil(helpers.len() + 1);
+    let mut parts: Vec<Vec<crate::data::Sample>> = Vec::new();
+    while samples.len() > per {
+        let tail = samples.split_off(per);
+        parts.push(std::mem::replace(&mut samples, tail));
+    }
+    parts.push(samples);
+    let first = parts.remove(0);
+    let sent = parts.len();
+    for (i, (part, (tx, _))) in parts.into_iter().zip(helpers).enumerate() {
+        tx.send((model.clone().fork(device), part, keep_seed(i + 1))).map_err(|_| stopped())?;
+    }
+    // One share draws its dropout from the device's generator, seeded per step (runs with
+    // `replicas` 1 are those of the single-threaded trainer).
+    let own = if sent == 0 {
+        device.seed(seed);
+        None
+    } else {
+        Some(keep_seed(0))
+    };
+    let mut shares = vec![share_step(model, &first, net, weights, own, device)];
+    for (_, rx) in helpers.iter().take(sent) {
+        shares.push(rx.recv().map_err(|_| stopped())?);
+    }
+    let total: f64 = shares.iter().map(|s| s.wsum).sum::<f64>().max(1e-6);
+    let loss = shares.iter().map(|s| s.loss * s.wsum / total).sum::<f64>();
+    let mut seen = Vec::with_capacity(shares.len());
+    let mut merge = MergeGrads { shares: Vec::with_capacity(shares.len()), out: GradientsParams::new() };
+    for s in shares {
+        seen.push((s.labels, s.pred));
+        merge.shares.push((s.grads, s.wsum / total));
+    }
+    let grads = if merge.shares.len() == 1 {
+        merge.shares.pop().map(|(g, _)| g).unwrap_or_default()
+    } else {
+        model.visit(&mut merge);
+        merge.out
+    };
+    Ok((grads, loss, seen))
 }
 
 /// The gradients of several shares merged as the gradient of the whole batch's loss: each
@@ -373,7 +434,7 @@ pub fn train(
         // One long-lived thread per extra share: batch norm keeps its running statistics per
         // thread and averages them at the next step, which is only the same every run when
         // the same threads take the same shares.
-        let mut helpers = Vec::new();
+        let mut helpers: Vec<Helper> = Vec::new();
         for _ in 1..replicas {
             let (job_tx, job_rx) = std::sync::mpsc::channel::<(TjyRoadNet, Vec<crate::data::Sample>, u64)>();
             let (res_tx, res_rx) = std::sync::mpsc::channel::<Share>();
@@ -393,55 +454,15 @@ pub fn train(
             let mut conf = Confusion::new(c);
             for step in 0..opts.steps_per_epoch {
                 let seed = opts.seed.wrapping_add((epoch * opts.steps_per_epoch + step) as u64 * 7919);
-                let mut samples = crops(&train_s, opts.batch, opts, aug, seed);
+                let samples = crops(&train_s, opts.batch, opts, aug, seed);
                 if samples.is_empty() {
                     return Err(TrainError::NoLabels);
                 }
-                let labels: Vec<u8> = samples.iter().flat_map(|s| s.labels.iter().copied()).collect();
-                let keep_seed =
-                    |i: usize| (seed ^ 0xD0D0_0000).wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(i as u64);
-                // Share 0 runs here; shares 1.. go to the helpers, each on a fork of the model
-                // (its own autodiff leaves, so the graphs stay apart and the backward passes
-                // run at once).
-                let per = samples.len().div_ceil(replicas);
-                let mut parts: Vec<Vec<crate::data::Sample>> = Vec::new();
-                while samples.len() > per {
-                    let tail = samples.split_off(per);
-                    parts.push(std::mem::replace(&mut samples, tail));
+                let (grads, loss, seen) = batch_step(&model, samples, &helpers, &opts.net, &weights, seed, &device)?;
+                for (labels, pred) in &seen {
+                    conf.add(labels, pred);
                 }
-                parts.push(samples);
-                let first = parts.remove(0);
-                let sent = parts.len();
-                for (i, (part, (tx, _))) in parts.into_iter().zip(&helpers).enumerate() {
-                    tx.send((model.clone().fork(&device), part, keep_seed(i + 1)))
-                        .map_err(|_| TrainError::Options("a training thread stopped".into()))?;
-                }
-                // One share draws its dropout from the device's generator, seeded per step
-                // (runs with `replicas` 1 are those of the single-threaded trainer).
-                let own = if sent == 0 {
-                    device.seed(seed);
-                    None
-                } else {
-                    Some(keep_seed(0))
-                };
-                let mut shares = vec![share_step(&model, &first, &opts.net, &weights, own, &device)];
-                for (_, rx) in helpers.iter().take(sent) {
-                    shares.push(rx.recv().map_err(|_| TrainError::Options("a training thread stopped".into()))?);
-                }
-                let total: f64 = shares.iter().map(|s| s.wsum).sum::<f64>().max(1e-6);
-                let pred: Vec<u8> = shares.iter().flat_map(|s| s.pred.iter().copied()).collect();
-                conf.add(&labels, &pred);
-                loss_sum += shares.iter().map(|s| s.loss * s.wsum / total).sum::<f64>();
-                let grads = if shares.len() == 1 {
-                    shares.pop().map(|s| s.grads).unwrap_or_default()
-                } else {
-                    let mut merge = MergeGrads {
-                        shares: shares.into_iter().map(|s| (s.grads, s.wsum / total)).collect(),
-                        out: GradientsParams::new(),
-                    };
-                    model.visit(&mut merge);
-                    merge.out
-                };
+                loss_sum += loss;
                 model = optim.step(state.lr, model, grads);
             }
             let train_scores = conf.scores(&CLASS_NAMES);
