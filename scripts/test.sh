@@ -16,6 +16,8 @@ export TJY_PYTHON
 # Shared-memory state of processes killed in an earlier run.
 rm -f /dev/shm/tjy_c* /dev/shm/tjy_cli* /dev/shm/tjy_bench* 2>/dev/null || true
 
+# The `ci` profile (Cargo.toml) is release without cross-crate LTO: the tests run at
+# release speed, and a run that rebuilds the workspace takes minutes, not half an hour.
 cargo fmt --all -- --check
-cargo build --release --workspace --all-targets
-cargo test --release --workspace
+cargo build --profile ci --workspace --all-targets
+cargo test --profile ci --workspace
