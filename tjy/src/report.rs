@@ -157,6 +157,17 @@ struct FineStep {
     curve_m: Vec<f64>,
 }
 
+/// `E = T_true⁻¹ · T_est`: how far the estimated transform is from the truth. The
+/// translation is taken at the source cloud's centroid (where the data is), not at the
+/// `uav_map` origin, which can lie far from it and would add rotation × lever arm.
+#[derive(Debug, Serialize)]
+struct RegistrationError {
+    rotation_deg: f64,
+    translation_m: f64,
+    /// The source centroid the translation is measured at (the source frame).
+    at: [f64; 3],
+}
+
 #[derive(Debug, Serialize)]
 struct Registration {
     from: String,
@@ -164,6 +175,8 @@ struct Registration {
     reason: Option<String>,
     rotation_deg: Option<f64>,
     translation_m: Option<f64>,
+    /// The estimate against the test world's true `t_map_uavmap` (with `--truth`).
+    error_vs_truth: Option<RegistrationError>,
     transform: Option<Value>,
     coarse: Value,
     steps: Vec<FineStep>,
@@ -348,7 +361,7 @@ fn gather(a: &ReportArgs, html_path: &Path) -> Report {
         }
     }
     pictures.push(Section::from_result(scene_picture(dir)));
-    let registration = Section::from_result(registration(dir, bag_reports.get("/fuser/report")));
+    let registration = Section::from_result(registration(dir, bag_reports.get("/fuser/report"), a.truth.as_deref()));
     let reconstruction = Section::from_result(reconstruction(dir, bag_reports.get("/recon/report")));
     let assets = Section::from_result(assets(dir));
     let lanes = match (&a.truth, &fused) {
@@ -689,7 +702,45 @@ fn scene_picture(dir: &Path) -> std::result::Result<Picture, String> {
 
 // ---- registration ------------------------------------------------------------------------
 
-fn registration(dir: &Path, from_bag: Option<&String>) -> std::result::Result<Registration, String> {
+/// The estimated `target_from_source` (3×4 or 4×4 rows) against the truth, at `at`.
+fn registration_error(est: &[Vec<f64>], truth: &[[f64; 4]; 4], at: [f64; 3]) -> Option<RegistrationError> {
+    if est.len() < 3 || est.iter().take(3).any(|r| r.len() < 4) {
+        return None;
+    }
+    let iso = |r: [[f64; 4]; 3]| {
+        let rot = nalgebra::Matrix3::from_fn(|i, j| r[i][j]);
+        (rot, nalgebra::Vector3::new(r[0][3], r[1][3], r[2][3]))
+    };
+    let (re, te) = iso(std::array::from_fn(|i| std::array::from_fn(|j| est[i][j])));
+    let (rt, tt) = iso(std::array::from_fn(|i| truth[i]));
+    let p = nalgebra::Vector3::from(at);
+    // Where each transform puts the centroid, and the rotation between them.
+    let moved = (re * p + te) - (rt * p + tt);
+    let d = rt.transpose() * re;
+    let angle = ((d.trace() - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees();
+    Some(RegistrationError { rotation_deg: angle, translation_m: moved.norm(), at })
+}
+
+/// The centroid of the test world's source cloud (`uav_cloud.ply`, in the source frame).
+fn source_centroid(truth: &Path) -> Option<[f64; 3]> {
+    let c = tjy_cloud::read(&truth.join("uav_cloud.ply")).ok()?;
+    if c.xyz.is_empty() {
+        return None;
+    }
+    let mut sum = [0.0f64; 3];
+    for p in &c.xyz {
+        for k in 0..3 {
+            sum[k] += p[k];
+        }
+    }
+    Some(sum.map(|x| x / c.xyz.len() as f64))
+}
+
+fn registration(
+    dir: &Path,
+    from_bag: Option<&String>,
+    truth: Option<&Path>,
+) -> std::result::Result<Registration, String> {
     let p = dir.join("fuser_report.json");
     let (from, v) = if p.is_file() {
         ("fuser_report.json".to_string(), read_json(&p)?)
@@ -711,6 +762,10 @@ fn registration(dir: &Path, from_bag: Option<&String>) -> std::result::Result<Re
             (Some(rot), Some(t))
         }
         _ => (None, None),
+    };
+    let error_vs_truth = match (&m, truth.and_then(|t| Some((uav_transform(t)?, source_centroid(t)?)))) {
+        (Some(m), Some((t, at))) => registration_error(m, &t, at),
+        _ => None,
     };
     let steps: Vec<FineStep> = v["fine"]
         .as_array()
@@ -740,6 +795,7 @@ fn registration(dir: &Path, from_bag: Option<&String>) -> std::result::Result<Re
         reason: v["reason"].as_str().map(str::to_string),
         rotation_deg,
         translation_m,
+        error_vs_truth,
         transform,
         coarse: v.get("coarse").cloned().unwrap_or(Value::Null),
         steps,
@@ -1518,6 +1574,13 @@ fn html_registration(h: &mut String, g: &Registration) {
         ("rotation of target_from_source (°)".to_string(), opt(g.rotation_deg, 4)),
         ("translation of target_from_source (m)".to_string(), opt(g.translation_m, 4)),
     ];
+    if let Some(e) = &g.error_vs_truth {
+        rows.push(("rotation error against the truth (°)".to_string(), format!("{:.4}", e.rotation_deg)));
+        rows.push((
+            "translation error against the truth, at the source centroid (m)".to_string(),
+            format!("{:.4}", e.translation_m),
+        ));
+    }
     for k in ["source", "target", "output"] {
         if let Some(v) = g.points.get(k) {
             rows.push((format!("{k} points"), json_cell(v)));
@@ -1748,5 +1811,40 @@ fn html_launch(h: &mut String, v: &Value) {
         h.push_str("</table>");
     } else {
         let _ = write!(h, "<pre>{}</pre>", esc(&serde_json::to_string_pretty(v).unwrap_or_default()));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rows(r: nalgebra::Matrix3<f64>, t: nalgebra::Vector3<f64>) -> Vec<Vec<f64>> {
+        (0..3).map(|i| vec![r[(i, 0)], r[(i, 1)], r[(i, 2)], t[i]]).collect()
+    }
+
+    #[test]
+    fn registration_error_is_measured_at_the_source_centroid() {
+        let rot =
+            |deg: f64| *nalgebra::Rotation3::from_axis_angle(&nalgebra::Vector3::z_axis(), deg.to_radians()).matrix();
+        let (rt, tt) = (rot(2.0), nalgebra::Vector3::new(5.0, -0.4, -1.4));
+        let truth: [[f64; 4]; 4] = std::array::from_fn(|i| {
+            if i == 3 {
+                [0.0, 0.0, 0.0, 1.0]
+            } else {
+                [rt[(i, 0)], rt[(i, 1)], rt[(i, 2)], tt[i]]
+            }
+        });
+        let at = [100.0, 50.0, 3.0];
+        let e = registration_error(&rows(rt, tt), &truth, at).unwrap();
+        assert!(e.rotation_deg < 1e-6 && e.translation_m < 1e-9, "{e:?}");
+        // 0.1° more, turned about the centroid itself: no translation error there.
+        let p = nalgebra::Vector3::from(at);
+        let (re, te) = (rot(2.1), tt + rt * p - rot(2.1) * p);
+        let e = registration_error(&rows(re, te), &truth, at).unwrap();
+        assert!((e.rotation_deg - 0.1).abs() < 1e-9 && e.translation_m < 1e-9, "{e:?}");
+        // The same estimate measured at the origin shows the lever arm: 0.1° × 112 m ≈ 0.2 m.
+        let e = registration_error(&rows(re, te), &truth, [0.0; 3]).unwrap();
+        assert!((e.translation_m - 0.1f64.to_radians() * p.xy().norm()).abs() < 1e-6, "{e:?}");
+        assert!(registration_error(&vec![vec![1.0; 4]; 2], &truth, at).is_none(), "too few rows");
     }
 }

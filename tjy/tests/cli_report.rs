@@ -219,6 +219,12 @@ fn report_names_every_section_embeds_the_pictures_and_measures_the_bag() {
     assert_eq!(reg["steps"].as_array().unwrap().len(), 3, "all, road, façades: {reg}");
     assert_eq!(reg["degenerate"], false, "{reg}");
     assert!(reg["rotation_deg"].as_f64().unwrap() < 3.0, "{reg}");
+    // Against the truth's t_map_uavmap: the fine steps started there and stay near it, while
+    // the transform itself turns 2.4°.
+    let err = &reg["error_vs_truth"];
+    assert!(err["rotation_deg"].as_f64().unwrap() < 0.3, "{err}");
+    assert!(err["translation_m"].as_f64().unwrap() < 0.1, "{err}");
+    assert!(html.contains("rotation error against the truth"));
     assert!(html.contains("RMSE per iteration"));
     // Reconstruction and assets from report.json / assets.json.
     assert!(r["reconstruction"]["ok"]["report"]["input_points"].as_u64().unwrap() > 0);
