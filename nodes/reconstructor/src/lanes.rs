@@ -657,24 +657,17 @@ fn minimal(g: &Raster, s: &mut [bool]) {
             }
             let xy = |n: usize| ((n % g.w) as i64, (n / g.w) as i64);
             // Union-find over at most 8 neighbours.
-            let mut root: Vec<usize> = (0..nb.len()).collect();
-            fn find(r: &mut [usize], mut a: usize) -> usize {
-                while r[a] != a {
-                    a = r[a];
-                }
-                a
-            }
+            let mut uf = tjy_cloud::cluster::UnionFind::new(nb.len());
             for a in 0..nb.len() {
                 for b in a + 1..nb.len() {
                     let (pa, pb) = (xy(nb[a]), xy(nb[b]));
                     if (pa.0 - pb.0).abs() <= 1 && (pa.1 - pb.1).abs() <= 1 {
-                        let (ra, rb) = (find(&mut root, a), find(&mut root, b));
-                        root[ra] = rb;
+                        uf.union(a as u32, b as u32);
                     }
                 }
             }
-            let r0 = find(&mut root, 0);
-            if (1..nb.len()).all(|a| find(&mut root, a) == r0) {
+            let r0 = uf.find(0);
+            if (1..nb.len()).all(|a| uf.find(a as u32) == r0) {
                 s[k] = false;
                 changed = true;
             }

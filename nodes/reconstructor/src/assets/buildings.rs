@@ -171,29 +171,20 @@ fn merge_stacked(pts: &[[f64; 3]], clusters: Vec<Vec<u32>>, overlap: f64) -> Vec
         })
         .collect();
     let area = |b: &[f64; 4]| (b[2] - b[0]).max(0.0) * (b[3] - b[1]).max(0.0);
-    let mut parent: Vec<usize> = (0..clusters.len()).collect();
-    fn root(p: &mut [usize], mut i: usize) -> usize {
-        while p[i] != i {
-            p[i] = p[p[i]];
-            i = p[i];
-        }
-        i
-    }
+    let mut uf = tjy_cloud::cluster::UnionFind::new(clusters.len());
     for a in 0..clusters.len() {
         for b in 0..a {
             let (x, y) = (&boxes[a], &boxes[b]);
             let inter = (x[2].min(y[2]) - x[0].max(y[0])).max(0.0) * (x[3].min(y[3]) - x[1].max(y[1])).max(0.0);
             let small = area(x).min(area(y));
             if inter > 0.0 && inter >= overlap * small {
-                let (ra, rb) = (root(&mut parent, a), root(&mut parent, b));
-                parent[ra.max(rb)] = ra.min(rb);
+                uf.union(a as u32, b as u32);
             }
         }
     }
     let mut groups: Vec<Vec<u32>> = vec![Vec::new(); clusters.len()];
     for (k, c) in clusters.into_iter().enumerate() {
-        let r = root(&mut parent, k);
-        groups[r].extend(c);
+        groups[uf.find(k as u32) as usize].extend(c);
     }
     let mut out: Vec<Vec<u32>> = groups.into_iter().filter(|g| !g.is_empty()).collect();
     for g in &mut out {
