@@ -702,23 +702,30 @@ fn scene_picture(dir: &Path) -> std::result::Result<Picture, String> {
 
 // ---- registration ------------------------------------------------------------------------
 
-/// The estimated `target_from_source` (3×4 or 4×4 rows) against the truth, at `at`.
-fn registration_error(est: &[Vec<f64>], truth: &[[f64; 4]; 4], at: [f64; 3]) -> Option<RegistrationError> {
-    if est.len() < 3 || est.iter().take(3).any(|r| r.len() < 4) {
+type Rigid = (nalgebra::Matrix3<f64>, nalgebra::Vector3<f64>);
+
+/// Rotation and translation of a transform given as rows (3×4 or 4×4); `None` for fewer.
+fn rigid(rows: &[Vec<f64>]) -> Option<Rigid> {
+    if rows.len() < 3 || rows.iter().take(3).any(|r| r.len() < 4) {
         return None;
     }
-    let iso = |r: [[f64; 4]; 3]| {
-        let rot = nalgebra::Matrix3::from_fn(|i, j| r[i][j]);
-        (rot, nalgebra::Vector3::new(r[0][3], r[1][3], r[2][3]))
-    };
-    let (re, te) = iso(std::array::from_fn(|i| std::array::from_fn(|j| est[i][j])));
-    let (rt, tt) = iso(std::array::from_fn(|i| truth[i]));
+    let rot = nalgebra::Matrix3::from_fn(|i, j| rows[i][j]);
+    Some((rot, nalgebra::Vector3::new(rows[0][3], rows[1][3], rows[2][3])))
+}
+
+/// The angle of a rotation matrix (°).
+fn angle_deg(r: &nalgebra::Matrix3<f64>) -> f64 {
+    ((r.trace() - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees()
+}
+
+/// The estimated `target_from_source` against the truth (4×4 rows), at `at`.
+fn registration_error((re, te): &Rigid, truth: &[[f64; 4]; 4], at: [f64; 3]) -> RegistrationError {
+    let rt = nalgebra::Matrix3::from_fn(|i, j| truth[i][j]);
+    let tt = nalgebra::Vector3::new(truth[0][3], truth[1][3], truth[2][3]);
     let p = nalgebra::Vector3::from(at);
     // Where each transform puts the centroid, and the rotation between them.
     let moved = (re * p + te) - (rt * p + tt);
-    let d = rt.transpose() * re;
-    let angle = ((d.trace() - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees();
-    Some(RegistrationError { rotation_deg: angle, translation_m: moved.norm(), at })
+    RegistrationError { rotation_deg: angle_deg(&(rt.transpose() * re)), translation_m: moved.norm(), at }
 }
 
 /// The centroid of the test world's source cloud (`uav_cloud.ply`, in the source frame).
@@ -754,17 +761,10 @@ fn registration(
     let m: Option<Vec<Vec<f64>>> = transform.as_ref().and_then(|t| {
         t.as_array()?.iter().map(|r| r.as_array().map(|r| r.iter().filter_map(Value::as_f64).collect())).collect()
     });
-    let (rotation_deg, translation_m) = match &m {
-        Some(m) if m.len() >= 3 && m.iter().take(3).all(|r| r.len() >= 4) => {
-            let tr = m[0][0] + m[1][1] + m[2][2];
-            let rot = ((tr - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees();
-            let t = (m[0][3] * m[0][3] + m[1][3] * m[1][3] + m[2][3] * m[2][3]).sqrt();
-            (Some(rot), Some(t))
-        }
-        _ => (None, None),
-    };
-    let error_vs_truth = match (&m, truth.and_then(|t| Some((uav_transform(t)?, source_centroid(t)?)))) {
-        (Some(m), Some((t, at))) => registration_error(m, &t, at),
+    let est = m.as_deref().and_then(rigid);
+    let (rotation_deg, translation_m) = est.as_ref().map(|(r, t)| (angle_deg(r), t.norm())).unzip();
+    let error_vs_truth = match (&est, truth.and_then(|t| Some((uav_transform(t)?, source_centroid(t)?)))) {
+        (Some(e), Some((t, at))) => Some(registration_error(e, &t, at)),
         _ => None,
     };
     let steps: Vec<FineStep> = v["fine"]
@@ -1818,8 +1818,8 @@ fn html_launch(h: &mut String, v: &Value) {
 mod tests {
     use super::*;
 
-    fn rows(r: nalgebra::Matrix3<f64>, t: nalgebra::Vector3<f64>) -> Vec<Vec<f64>> {
-        (0..3).map(|i| vec![r[(i, 0)], r[(i, 1)], r[(i, 2)], t[i]]).collect()
+    fn rows(r: nalgebra::Matrix3<f64>, t: nalgebra::Vector3<f64>) -> Rigid {
+        rigid(&(0..3).map(|i| vec![r[(i, 0)], r[(i, 1)], r[(i, 2)], t[i]]).collect::<Vec<_>>()).unwrap()
     }
 
     #[test]
@@ -1835,16 +1835,16 @@ mod tests {
             }
         });
         let at = [100.0, 50.0, 3.0];
-        let e = registration_error(&rows(rt, tt), &truth, at).unwrap();
+        let e = registration_error(&rows(rt, tt), &truth, at);
         assert!(e.rotation_deg < 1e-6 && e.translation_m < 1e-9, "{e:?}");
         // 0.1° more, turned about the centroid itself: no translation error there.
         let p = nalgebra::Vector3::from(at);
         let (re, te) = (rot(2.1), tt + rt * p - rot(2.1) * p);
-        let e = registration_error(&rows(re, te), &truth, at).unwrap();
+        let e = registration_error(&rows(re, te), &truth, at);
         assert!((e.rotation_deg - 0.1).abs() < 1e-9 && e.translation_m < 1e-9, "{e:?}");
         // The same estimate measured at the origin shows the lever arm: 0.1° × 112 m ≈ 0.2 m.
-        let e = registration_error(&rows(re, te), &truth, [0.0; 3]).unwrap();
+        let e = registration_error(&rows(re, te), &truth, [0.0; 3]);
         assert!((e.translation_m - 0.1f64.to_radians() * p.xy().norm()).abs() < 1e-6, "{e:?}");
-        assert!(registration_error(&vec![vec![1.0; 4]; 2], &truth, at).is_none(), "too few rows");
+        assert!(rigid(&vec![vec![1.0; 4]; 2]).is_none(), "too few rows");
     }
 }
