@@ -24,7 +24,7 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use tjy_cloud::{Cloud, KdTree};
+use tjy_cloud::{Cloud, Grid, KdTree};
 
 /// Label of a point without truth (ignored by the loss and the metrics).
 pub const IGNORE: u8 = 255;
@@ -279,14 +279,19 @@ pub fn make_sample_from(p: &Prepared, mut idx: Vec<u32>, n: usize, cfg: &NetConf
 pub fn pyramid(xyz: &[[f32; 3]], cfg: &NetConfig) -> Vec<SampleLevel> {
     let sizes = level_sizes(xyz.len(), cfg);
     let span = cfg.max_span();
-    let trees: Vec<KdTree> = sizes.iter().map(|&n| KdTree::new(&xyz[..n])).collect();
+    // Every point's `span` nearest (91 with dilation 6) by a grid, which answers such
+    // large-k queries ~3× faster than the kd-tree (same answers); the kd-trees serve the
+    // nearest-point lookups of the upsampling.
+    let per_cell = (span as f64 / 6.0).max(1.0);
+    // `coarser[l]`: the kd-tree of level l + 1.
+    let coarser: Vec<KdTree> = sizes[1..].iter().map(|&n| KdTree::new(&xyz[..n])).collect();
     (0..sizes.len())
         .map(|l| {
             let n = sizes[l];
             let pts = &xyz[..n];
             let knn = if l < cfg.stages() {
                 // A row without any neighbour (a non-finite point) points at itself.
-                let t = trees[l].knn_batch(pts, span);
+                let t = Grid::new(pts, per_cell).knn_table(pts, span);
                 t.indices
                     .iter()
                     .enumerate()
@@ -296,7 +301,7 @@ pub fn pyramid(xyz: &[[f32; 3]], cfg: &NetConfig) -> Vec<SampleLevel> {
                 Vec::new()
             };
             let up = if l < cfg.stages() {
-                pts.iter().map(|&q| trees[l + 1].nearest(q).map_or(0, |nb| nb.index)).collect()
+                pts.iter().map(|&q| coarser[l].nearest(q).map_or(0, |nb| nb.index)).collect()
             } else {
                 Vec::new()
             };

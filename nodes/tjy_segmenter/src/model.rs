@@ -21,6 +21,7 @@ use crate::config::{Neighbourhood, NetConfig, IN_FEATURES};
 use burn::module::Module;
 use burn::nn::{BatchNorm, BatchNormConfig, Dropout, DropoutConfig, Linear, LinearConfig};
 use burn::tensor::activation::{leaky_relu, softmax};
+use burn::tensor::module::linear;
 use burn::tensor::{Device, Int, Tensor};
 
 /// One level of the point pyramid, as index tensors over the batch's flattened rows
@@ -77,6 +78,30 @@ fn gather(x: Tensor<3>, idx: &Tensor<1, Int>, m: usize, k: usize) -> Tensor<4> {
     x.reshape([b * n, c]).select(0, idx.clone()).reshape([b, m, k, c])
 }
 
+/// Whether `bn` normalises by the batch's own statistics (a training pass), as
+/// [`BatchNorm::forward`] decides: else it applies its running statistics, an affine map.
+fn bn_trains<const D: usize>(bn: &BatchNorm, x: &Tensor<D>) -> bool {
+    x.device().is_autodiff() && bn.training.is_enabled()
+}
+
+/// Batch norm with running statistics folded into the linear map before it:
+/// `(x·W + b − μ) · s + β` with `s = γ / √(σ² + ε)` is `x·(W·s) + ((b − μ)·s + β)`. One
+/// product and one bias instead of the product and four passes over its output.
+///
+/// # Shapes
+/// - `w`: `[d_in, d_out]`, `b`: `[d_out]` → (`[d_in, d_out]`, `[d_out]`)
+fn fold_bn(w: Tensor<2>, b: Option<Tensor<1>>, bn: &BatchNorm) -> (Tensor<2>, Tensor<1>) {
+    let device = w.device();
+    let mean = bn.running_mean.value().to_device(&device);
+    let var = bn.running_var.value().to_device(&device);
+    let s = bn.gamma.val() / (var + bn.epsilon).sqrt();
+    let shift = match b {
+        Some(b) => b - mean,
+        None => mean.neg(),
+    };
+    (w * s.clone().unsqueeze_dim::<2>(0), shift * s + bn.beta.val())
+}
+
 /// Linear + batch norm + leaky ReLU over the last axis ("shared MLP", a 1×1 convolution).
 #[derive(Module, Debug)]
 pub struct SharedMlp {
@@ -102,10 +127,15 @@ impl SharedMlp {
         let mut dims = x.dims();
         let c = dims[D - 1];
         let rows = dims[..D - 1].iter().product::<usize>();
-        let mut y = self.linear.forward(x.reshape([rows, c]));
-        if let Some(bn) = &self.bn {
-            y = bn.forward(y);
-        }
+        let x = x.reshape([rows, c]);
+        let y = match &self.bn {
+            Some(bn) if !bn_trains(bn, &x) => {
+                let (w, bias) = fold_bn(self.linear.weight.val(), self.linear.bias.as_ref().map(|b| b.val()), bn);
+                linear(x, w, Some(bias))
+            }
+            Some(bn) => bn.forward(self.linear.forward(x)),
+            None => self.linear.forward(x),
+        };
         dims[D - 1] = self.d_out;
         let y = y.reshape(dims);
         if self.act {
@@ -171,8 +201,18 @@ impl Rce {
             pair.push(softmax(f2.forward(f1.forward(g)), 2));
         }
         let point_in = if self.normals { Tensor::cat(vec![xyz.clone(), normal.clone()], 2) } else { xyz.clone() };
-        let h = self.pair.forward(Tensor::cat(pair, 3)) + self.point.forward(point_in).unsqueeze_dim::<4>(2);
-        let h = self.bn.forward(h.reshape([b * n * k, self.d_out])).reshape([b, n, k, self.d_out]);
+        let pair = Tensor::cat(pair, 3);
+        let h = if bn_trains(&self.bn, &pair) {
+            let h = self.pair.forward(pair) + self.point.forward(point_in).unsqueeze_dim::<4>(2);
+            self.bn.forward(h.reshape([b * n * k, self.d_out])).reshape([b, n, k, self.d_out])
+        } else {
+            // Running statistics: the norm folds into both maps, its shift into the
+            // per-point part (n rows, not n·k).
+            let (wp, shift) = fold_bn(self.pair.weight.val(), None, &self.bn);
+            let (wq, _) = fold_bn(self.point.weight.val(), None, &self.bn);
+            let point = linear(point_in, wq, Some(shift));
+            linear(pair, wp, None) + point.unsqueeze_dim::<4>(2)
+        };
         leaky_relu(h, 0.2)
     }
 }
@@ -224,15 +264,23 @@ impl Cau {
         }
     }
 
+    /// Head `h` summarises the neighbours as `a_h = Σ_j w_jh · (f_j · V_h)`, with `V_h` the
+    /// value map's columns of that head. The map is linear, so that is `(Σ_j w_jh f_j) · V_h`:
+    /// the neighbours are first weighed (a `[H, k] × [k, c]` product per point), then each
+    /// head's sum is projected, once per point instead of once per neighbour (K× fewer
+    /// multiply-adds than projecting every neighbour, the same function).
+    ///
     /// # Shapes
     /// - `f`: `[B, n, k, c]` (`c` divisible by `heads`) → `[B, n, d_out]`
     pub fn forward(&self, f: Tensor<4>) -> Tensor<3> {
         let [b, n, k, c] = f.dims();
         let h = self.heads;
         // Local: per head, softmax over the K neighbours.
-        let w = softmax(self.score.forward(f.clone()), 2).unsqueeze_dim::<5>(4); // [B,n,k,H,1]
-        let v = self.value.forward(f).reshape([b, n, k, h, c / h]);
-        let a = (v * w).sum_dim(2).reshape([b, n, h, c / h]);
+        let w = softmax(self.score.forward(f.clone()), 2).reshape([b * n, k, h]);
+        let u = w.swap_dims(1, 2).matmul(f.reshape([b * n, k, c])); // [B·n, H, c]
+                                                                    // Each head's sum times that head's value columns: [H, B·n, c] × [H, c, c/H].
+        let v = self.value.weight.val().reshape([c, h, c / h]).swap_dims(0, 1);
+        let a = u.swap_dims(0, 1).matmul(v).swap_dims(0, 1).reshape([b, n, h, c / h]);
         // Global: softmax across heads (scaled by H so uniform weights keep magnitudes).
         let g = softmax(self.head_score.forward(a.clone()), 2) * (h as f64);
         self.mlp.forward((a * g).reshape([b, n, c]))
