@@ -116,6 +116,17 @@ impl NetConfig {
         }
     }
 
+    /// The neighbourhoods RCE encodes (the scales, then the last aggregation's), sorted:
+    /// those the data side computes pair geometry for.
+    pub fn rce_neighbourhoods(&self) -> Vec<Neighbourhood> {
+        let mut v: Vec<Neighbourhood> =
+            self.rce_scales().into_iter().map(|k| Neighbourhood { k, dilation: 1 }).collect();
+        v.extend(self.last_neighbourhoods());
+        v.sort();
+        v.dedup();
+        v
+    }
+
     /// Every neighbourhood the data must provide per level, sorted, first the plain `k`.
     pub fn neighbourhoods(&self) -> Vec<Neighbourhood> {
         let mut v = vec![Neighbourhood { k: self.k, dilation: 1 }];

@@ -19,7 +19,7 @@
 //! indices (each point's nearest in the coarser level).
 
 use crate::config::{Neighbourhood, NetConfig, IN_FEATURES};
-use crate::model::{Level, NetInput};
+use crate::model::{Level, Neighbours, NetInput};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
@@ -282,7 +282,7 @@ pub fn pyramid(xyz: &[[f32; 3]], cfg: &NetConfig) -> Vec<SampleLevel> {
     // Every point's `span` nearest (91 with dilation 6) by a grid, which answers such
     // large-k queries ~3× faster than the kd-tree (same answers); the kd-trees serve the
     // nearest-point lookups of the upsampling.
-    let per_cell = (span as f64 / 6.0).max(1.0);
+    let per_cell = (span as f64 / 11.0).max(1.0);
     // `coarser[l]`: the kd-tree of level l + 1.
     let coarser: Vec<KdTree> = sizes[1..].iter().map(|&n| KdTree::new(&xyz[..n])).collect();
     (0..sizes.len())
@@ -327,17 +327,26 @@ pub fn collate(samples: &[Sample], cfg: &NetConfig, device: &Device) -> NetInput
     let feats: Vec<f32> = samples.iter().flat_map(|s| s.features.iter().flatten().copied()).collect();
     let features = Tensor::from_data(TensorData::new(feats, [b, n, IN_FEATURES]), device);
     let nbs = cfg.neighbourhoods();
+    let encoded = cfg.rce_neighbourhoods();
     let depth = samples[0].levels.len();
     let levels = (0..depth)
         .map(|l| {
             let nl = samples[0].levels[l].n;
-            let xyz: Vec<f32> = samples.iter().flat_map(|s| s.xyz[..nl].iter().flatten().copied()).collect();
-            let nrm: Vec<f32> = samples.iter().flat_map(|s| s.normals[..nl].iter().flatten().copied()).collect();
+            let width = if cfg.normals { 6 } else { 3 };
+            let mut point_in = Vec::with_capacity(b * nl * width);
+            for s in samples {
+                for i in 0..nl {
+                    point_in.extend_from_slice(&s.xyz[i]);
+                    if cfg.normals {
+                        point_in.extend_from_slice(&s.normals[i]);
+                    }
+                }
+            }
             let last = l + 1 == depth;
             let neighbours = if last {
                 Vec::new()
             } else {
-                nbs.iter().map(|&nb| (nb, int_tensor(neighbour_rows(samples, l, nl, nb), device))).collect()
+                nbs.iter().map(|&nb| neighbours(samples, l, nl, nb, encoded.contains(&nb), cfg, device)).collect()
             };
             let pool = (!last).then(|| {
                 let next = samples[0].levels[l + 1].n;
@@ -354,8 +363,7 @@ pub fn collate(samples: &[Sample], cfg: &NetConfig, device: &Device) -> NetInput
             });
             Level {
                 n: nl,
-                xyz: Tensor::from_data(TensorData::new(xyz, [b, nl, 3]), device),
-                normal: Tensor::from_data(TensorData::new(nrm, [b, nl, 3]), device),
+                point_in: Tensor::from_data(TensorData::new(point_in, [b, nl, width]), device),
                 neighbours,
                 pool,
                 up,
@@ -363,6 +371,51 @@ pub fn collate(samples: &[Sample], cfg: &NetConfig, device: &Device) -> NetInput
         })
         .collect();
     NetInput { batch: b, features, levels, dropout_keep: None }
+}
+
+/// Neighbourhood `nb` of every point of level `l` (`n` points per sample): its flat
+/// batch-row indices and, where RCE encodes it (`geometry`), each pair's offset, distance
+/// and (with DWM) the angle to the centre's normal.
+fn neighbours(
+    samples: &[Sample],
+    l: usize,
+    n: usize,
+    nb: Neighbourhood,
+    geometry: bool,
+    cfg: &NetConfig,
+    device: &Device,
+) -> Neighbours {
+    let idx = int_tensor(neighbour_rows(samples, l, n, nb), device);
+    if !geometry {
+        return Neighbours { nb, idx, offsets: None, dwm_in: None };
+    }
+    let rows = samples.len() * n * nb.k;
+    let g = if cfg.normals { 2 } else { 1 };
+    let mut offsets = Vec::with_capacity(rows * 4);
+    let mut dwm = Vec::with_capacity(if cfg.dwm { rows * g } else { 0 });
+    for s in samples {
+        let lv = &s.levels[l];
+        for i in 0..n {
+            let (pi, ni) = (s.xyz[i], s.normals[i]);
+            let row = &lv.knn[i * lv.span..(i + 1) * lv.span];
+            for j in 0..nb.k {
+                let pj = s.xyz[row[(j * nb.dilation).min(lv.span - 1)] as usize];
+                let d = [pi[0] - pj[0], pi[1] - pj[1], pi[2] - pj[2]];
+                let dist = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + 1e-12).sqrt();
+                offsets.extend_from_slice(&[d[0], d[1], d[2], dist]);
+                if cfg.dwm {
+                    dwm.push(dist);
+                    if cfg.normals {
+                        // cos of the angle between the centre normal and P_j − P_i.
+                        dwm.push(-(d[0] * ni[0] + d[1] * ni[1] + d[2] * ni[2]) / (dist + 1e-6));
+                    }
+                }
+            }
+        }
+    }
+    let offsets = Some(Tensor::from_data(TensorData::new(offsets, [rows, 4]), device));
+    let dwm_in = cfg.dwm.then(|| Tensor::from_data(TensorData::new(dwm, [rows, g]), device));
+    Neighbours { nb, idx, offsets, dwm_in }
 }
 
 /// Flat batch-row indices of neighbourhood `nb` for the first `rows` points of level `l`.

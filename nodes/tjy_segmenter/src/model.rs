@@ -30,12 +30,11 @@ use burn::tensor::{Device, Int, Tensor};
 pub struct Level {
     /// Points per sample at this level.
     pub n: usize,
-    /// `[B, n, 3]` positions (centred per sample).
-    pub xyz: Tensor<3>,
-    /// `[B, n, 3]` unit normals (zeros where unknown).
-    pub normal: Tensor<3>,
-    /// Per neighbourhood the config asks for: flat `[B·n·k]` row indices into this level.
-    pub neighbours: Vec<(Neighbourhood, Tensor<1, Int>)>,
+    /// `[B, n, 3 or 6]` RCE's per-point input: positions (centred per sample), then unit
+    /// normals (zeros where unknown) when the config uses normals.
+    pub point_in: Tensor<3>,
+    /// Per neighbourhood the config asks for.
+    pub neighbours: Vec<Neighbours>,
     /// Pooling to the next level: flat `[B·n_next·k]` row indices into this level (the
     /// plain K neighbours of the first `n_next` points). `None` on the coarsest level.
     pub pool: Option<Tensor<1, Int>>,
@@ -44,10 +43,26 @@ pub struct Level {
     pub up: Option<Tensor<1, Int>>,
 }
 
+/// One neighbourhood of a level: who the neighbours are and, for the neighbourhoods RCE
+/// encodes, the geometry of each pair. The geometry depends on the data only, so the data
+/// side computes it in one pass (no gradient flows into positions).
+#[derive(Debug, Clone)]
+pub struct Neighbours {
+    pub nb: Neighbourhood,
+    /// Flat `[B·n·k]` row indices into this level.
+    pub idx: Tensor<1, Int>,
+    /// `[B·n·k, 4]`: `P_i − P_j` and `‖P_i − P_j‖`; `None` where no RCE uses this
+    /// neighbourhood (the pooling's plain K).
+    pub offsets: Option<Tensor<2>>,
+    /// `[B·n·k, 1 or 2]`, DWM's input: `‖P_i − P_j‖`, then `cos∠(N_i, P_j − P_i)` with
+    /// normals; `None` without DWM.
+    pub dwm_in: Option<Tensor<2>>,
+}
+
 impl Level {
-    fn neighbourhood(&self, nb: Neighbourhood) -> &Tensor<1, Int> {
-        match self.neighbours.iter().find(|(n, _)| *n == nb) {
-            Some((_, t)) => t,
+    fn neighbourhood(&self, nb: Neighbourhood) -> &Neighbours {
+        match self.neighbours.iter().find(|n| n.nb == nb) {
+            Some(t) => t,
             None => panic!("the batch lacks neighbourhood {nb:?}: built for another config"),
         }
     }
@@ -76,6 +91,25 @@ pub struct NetInput {
 fn gather(x: Tensor<3>, idx: &Tensor<1, Int>, m: usize, k: usize) -> Tensor<4> {
     let [b, n, c] = x.dims();
     x.reshape([b * n, c]).select(0, idx.clone()).reshape([b, m, k, c])
+}
+
+/// `x · w + b` over the last axis as one 2-D product. burn's `linear` keeps an input of
+/// shape `[.., k, c]` whose `k` fills its row tiles (a neighbourhood of 16) as a batch of
+/// `[k, c]` products, one per point: many small products instead of one large one.
+///
+/// # Shapes
+/// - `x`: `[..., d_in]`, `w`: `[d_in, d_out]`, `b`: `[d_out]` → `[..., d_out]`
+fn linear_rows<const D: usize>(x: Tensor<D>, w: Tensor<2>, b: Option<Tensor<1>>) -> Tensor<D> {
+    let mut dims = x.dims();
+    let c = dims[D - 1];
+    let rows = dims[..D - 1].iter().product::<usize>();
+    dims[D - 1] = w.dims()[1];
+    linear(x.reshape([rows, c]), w, b).reshape(dims)
+}
+
+/// [`linear_rows`] with a [`Linear`]'s weights.
+fn apply<const D: usize>(l: &Linear, x: Tensor<D>) -> Tensor<D> {
+    linear_rows(x, l.weight.val(), l.bias.as_ref().map(|b| b.val()))
 }
 
 /// Whether `bn` normalises by the batch's own statistics (a training pass), as
@@ -124,18 +158,50 @@ impl SharedMlp {
     /// # Shapes
     /// - `x`: `[..., d_in]` → `[..., d_out]`
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        let mut dims = x.dims();
-        let c = dims[D - 1];
+        self.forward_parts(vec![x])
+    }
+
+    /// The layer applied to the concatenation of `parts` along the last axis, without
+    /// concatenating: each part through its rows of the weights, the products summed.
+    ///
+    /// # Shapes
+    /// - `parts`: `[..., d_i]` each, `Σ d_i = d_in` → `[..., d_out]`
+    ///
+    /// # Panics
+    /// If `parts` is empty.
+    pub fn forward_parts<const D: usize>(&self, parts: Vec<Tensor<D>>) -> Tensor<D> {
+        let Some(first) = parts.first() else { panic!("a shared MLP needs an input") };
+        let mut dims = first.dims();
         let rows = dims[..D - 1].iter().product::<usize>();
-        let x = x.reshape([rows, c]);
-        let y = match &self.bn {
-            Some(bn) if !bn_trains(bn, &x) => {
-                let (w, bias) = fold_bn(self.linear.weight.val(), self.linear.bias.as_ref().map(|b| b.val()), bn);
-                linear(x, w, Some(bias))
+        let (w, bias) = (self.linear.weight.val(), self.linear.bias.as_ref().map(|b| b.val()));
+        let trains = self.bn.as_ref().is_some_and(|bn| bn_trains(bn, first));
+        let (w, bias) = match &self.bn {
+            Some(bn) if !trains => {
+                let (w, b) = fold_bn(w, bias, bn);
+                (w, Some(b))
             }
-            Some(bn) => bn.forward(self.linear.forward(x)),
-            None => self.linear.forward(x),
+            _ => (w, bias),
         };
+        let single = parts.len() == 1;
+        let mut bias = bias;
+        let mut start = 0;
+        let mut y: Option<Tensor<2>> = None;
+        for x in parts {
+            let c = x.dims()[D - 1];
+            let wx = if single { w.clone() } else { w.clone().slice([start..start + c]) };
+            let t = linear(x.reshape([rows, c]), wx, bias.take());
+            start += c;
+            y = Some(match y {
+                Some(y) => y + t,
+                None => t,
+            });
+        }
+        let Some(mut y) = y else { panic!("a shared MLP needs an input") };
+        if trains {
+            if let Some(bn) = &self.bn {
+                y = bn.forward(y);
+            }
+        }
         dims[D - 1] = self.d_out;
         let y = y.reshape(dims);
         if self.act {
@@ -178,41 +244,43 @@ impl Rce {
     }
 
     /// Encodes each point's neighbourhood, with `w_ij = softmax_j f(‖P_i − P_j‖,
-    /// cos∠(N_i, P_j − P_i))` (DWM).
+    /// cos∠(N_i, P_j − P_i))` (DWM). The pair map's input `[P_i − P_j, ‖·‖, w_ij]` is never
+    /// concatenated: its first four columns come ready from the data side, and `w_ij`'s
+    /// row of the map is added as an outer product.
     ///
     /// # Shapes
-    /// - `xyz`, `normal`: `[B, n, 3]`; `idx`: `[B·n·k]`
+    /// - `point_in`: `[B, n, 3 or 6]`; `nbh`'s tensors: `[B·n·k, ..]`
     /// - output: `[B, n, k, d_out]`
-    pub fn forward(&self, xyz: &Tensor<3>, normal: &Tensor<3>, idx: &Tensor<1, Int>, k: usize) -> Tensor<4> {
-        let [b, n, _] = xyz.dims();
-        let pj = gather(xyz.clone(), idx, n, k);
-        let diff = xyz.clone().unsqueeze_dim::<4>(2) - pj; // [B,n,k,3], P_i broadcast
-        let dist = (diff.clone().powi_scalar(2).sum_dim(3) + 1e-12).sqrt();
-        let mut pair = vec![diff.clone(), dist.clone()];
-        if let Some((f1, f2)) = &self.dwm {
-            let g = if self.normals {
-                // cos of the angle between the centre normal and the offset P_j − P_i.
-                let ni = normal.clone().unsqueeze_dim::<4>(2);
-                let cos = (diff.neg() * ni).sum_dim(3) / (dist.clone() + 1e-6);
-                Tensor::cat(vec![dist, cos], 3)
-            } else {
-                dist
-            };
-            pair.push(softmax(f2.forward(f1.forward(g)), 2));
-        }
-        let point_in = if self.normals { Tensor::cat(vec![xyz.clone(), normal.clone()], 2) } else { xyz.clone() };
-        let pair = Tensor::cat(pair, 3);
-        let h = if bn_trains(&self.bn, &pair) {
-            let h = self.pair.forward(pair) + self.point.forward(point_in).unsqueeze_dim::<4>(2);
-            self.bn.forward(h.reshape([b * n * k, self.d_out])).reshape([b, n, k, self.d_out])
+    ///
+    /// # Panics
+    /// If the batch was built for another config (no pair geometry, or no DWM input where
+    /// this unit has DWM).
+    pub fn forward(&self, point_in: &Tensor<3>, nbh: &Neighbours, k: usize) -> Tensor<4> {
+        let [b, n, _] = point_in.dims();
+        let (rows, d) = (b * n * k, self.d_out);
+        let offsets = nbh.offsets.clone().unwrap_or_else(|| panic!("no pair geometry for {:?}", nbh.nb));
+        let w = self.dwm.as_ref().map(|(f1, f2)| {
+            let g = nbh.dwm_in.clone().unwrap_or_else(|| panic!("no DWM input for {:?}", nbh.nb));
+            // Softmax over each point's k neighbours.
+            softmax(f2.forward(f1.forward(g)).reshape([b * n, k]), 1).reshape([rows, 1])
+        });
+        let trains = bn_trains(&self.bn, point_in);
+        let (wp, wq, shift) = if trains {
+            (self.pair.weight.val(), self.point.weight.val(), None)
         } else {
             // Running statistics: the norm folds into both maps, its shift into the
             // per-point part (n rows, not n·k).
             let (wp, shift) = fold_bn(self.pair.weight.val(), None, &self.bn);
             let (wq, _) = fold_bn(self.point.weight.val(), None, &self.bn);
-            let point = linear(point_in, wq, Some(shift));
-            linear(pair, wp, None) + point.unsqueeze_dim::<4>(2)
+            (wp, wq, Some(shift))
         };
+        let mut h = offsets.matmul(wp.clone().slice([0..4]));
+        if let Some(w) = w {
+            h = h + w * wp.slice([4..5]);
+        }
+        let point = linear_rows(point_in.clone(), wq, shift);
+        let h = h.reshape([b, n, k, d]) + point.unsqueeze_dim::<4>(2);
+        let h = if trains { self.bn.forward(h.reshape([rows, d])).reshape([b, n, k, d]) } else { h };
         leaky_relu(h, 0.2)
     }
 }
@@ -233,10 +301,11 @@ impl AttPool {
     }
 
     /// # Shapes
-    /// - `f`: `[B, n, k, c]` → `[B, n, d_out]`
-    pub fn forward(&self, f: Tensor<4>) -> Tensor<3> {
+    /// - `enc`: `[B, n, k, c_e]`, `neigh`: `[B, n, k, c − c_e]` → `[B, n, d_out]`
+    pub fn forward(&self, enc: Tensor<4>, neigh: Tensor<4>) -> Tensor<3> {
+        let f = Tensor::cat(vec![enc, neigh], 3);
         let [b, n, _, c] = f.dims();
-        let s = softmax(self.score.forward(f.clone()), 2);
+        let s = softmax(apply(&self.score, f.clone()), 2);
         self.mlp.forward((f * s).sum_dim(2).reshape([b, n, c]))
     }
 }
@@ -268,21 +337,32 @@ impl Cau {
     /// value map's columns of that head. The map is linear, so that is `(Σ_j w_jh f_j) · V_h`:
     /// the neighbours are first weighed (a `[H, k] × [k, c]` product per point), then each
     /// head's sum is projected, once per point instead of once per neighbour (K× fewer
-    /// multiply-adds than projecting every neighbour, the same function).
+    /// multiply-adds than projecting every neighbour, the same function). The input
+    /// `f_j = [enc_j, neigh_j]` is taken in its two parts, each through its rows of the
+    /// maps, so it is never concatenated.
     ///
     /// # Shapes
-    /// - `f`: `[B, n, k, c]` (`c` divisible by `heads`) → `[B, n, d_out]`
-    pub fn forward(&self, f: Tensor<4>) -> Tensor<3> {
-        let [b, n, k, c] = f.dims();
+    /// - `enc`: `[B, n, k, c_e]`, `neigh`: `[B, n, k, c − c_e]` (`c` divisible by `heads`)
+    /// - output: `[B, n, d_out]`
+    pub fn forward(&self, enc: Tensor<4>, neigh: Tensor<4>) -> Tensor<3> {
+        let [b, n, k, ce] = enc.dims();
+        let c = ce + neigh.dims()[3];
         let h = self.heads;
         // Local: per head, softmax over the K neighbours.
-        let w = softmax(self.score.forward(f.clone()), 2).reshape([b * n, k, h]);
-        let u = w.swap_dims(1, 2).matmul(f.reshape([b * n, k, c])); // [B·n, H, c]
-                                                                    // Each head's sum times that head's value columns: [H, B·n, c] × [H, c, c/H].
+        let ws = self.score.weight.val();
+        let score = linear_rows(enc.clone(), ws.clone().slice([0..ce]), self.score.bias.as_ref().map(|b| b.val()))
+            + linear_rows(neigh.clone(), ws.slice([ce..c]), None);
+        let w = softmax(score.reshape([b * n, k, h]).swap_dims(1, 2), 2); // [B·n, H, k]
+                                                                          // Each head's weighed sum times that head's value columns: [H, B·n, c_x] × [H, c_x, c/H].
         let v = self.value.weight.val().reshape([c, h, c / h]).swap_dims(0, 1);
-        let a = u.swap_dims(0, 1).matmul(v).swap_dims(0, 1).reshape([b, n, h, c / h]);
+        let part = |x: Tensor<4>, cols: std::ops::Range<usize>| {
+            let u = w.clone().matmul(x.reshape([b * n, k, cols.len()])); // [B·n, H, c_x]
+            u.swap_dims(0, 1).matmul(v.clone().slice([0..h, cols, 0..c / h]))
+        };
+        let a = part(enc, 0..ce) + part(neigh, ce..c);
+        let a = a.swap_dims(0, 1).reshape([b, n, h, c / h]);
         // Global: softmax across heads (scaled by H so uniform weights keep magnitudes).
-        let g = softmax(self.head_score.forward(a.clone()), 2) * (h as f64);
+        let g = softmax(apply(&self.head_score, a.clone()), 2) * (h as f64);
         self.mlp.forward((a * g).reshape([b, n, c]))
     }
 }
@@ -304,11 +384,11 @@ impl Aggregate {
     }
 
     /// # Shapes
-    /// - `f`: `[B, n, k, c]` → `[B, n, d_out]`
-    pub fn forward(&self, f: Tensor<4>) -> Tensor<3> {
+    /// - `enc`: `[B, n, k, c_e]`, `neigh`: `[B, n, k, c − c_e]` → `[B, n, d_out]`
+    pub fn forward(&self, enc: Tensor<4>, neigh: Tensor<4>) -> Tensor<3> {
         match (&self.cau, &self.att) {
-            (Some(cau), _) => cau.forward(f),
-            (None, Some(att)) => att.forward(f),
+            (Some(cau), _) => cau.forward(enc, neigh),
+            (None, Some(att)) => att.forward(enc, neigh),
             (None, None) => panic!("Aggregate without a unit"),
         }
     }
@@ -349,14 +429,14 @@ impl Unit {
             .zip(&self.agg)
             .zip(self.ks.iter().zip(&self.dilations))
             .map(|((rce, agg), (&k, &dilation))| {
-                let idx = level.neighbourhood(Neighbourhood { k, dilation });
-                let enc = rce.forward(&level.xyz, &level.normal, idx, k);
-                let neigh = gather(feat.clone(), idx, n, k);
-                agg.forward(Tensor::cat(vec![enc, neigh], 3))
+                let nbh = level.neighbourhood(Neighbourhood { k, dilation });
+                let enc = rce.forward(&level.point_in, nbh, k);
+                let neigh = gather(feat.clone(), &nbh.idx, n, k);
+                agg.forward(enc, neigh)
             })
             .collect();
         match &self.fuse {
-            Some(fuse) => fuse.forward(Tensor::cat(outs, 2)),
+            Some(fuse) => fuse.forward_parts(outs),
             None => outs.into_iter().next().expect("a unit has a neighbourhood"),
         }
     }
@@ -446,7 +526,7 @@ impl Head {
             }
             _ => self.dropout.forward(h),
         };
-        self.fc3.forward(h)
+        apply(&self.fc3, h)
     }
 }
 
@@ -512,8 +592,126 @@ impl TjyRoadNet {
             let n = levels[t].n;
             let [b, _, c] = f.dims();
             let interp = gather(f, up, n, 1).reshape([b, n, c]);
-            f = dec.forward(Tensor::cat(vec![skips[t].clone(), interp], 2));
+            f = dec.forward_parts(vec![skips[t].clone(), interp]);
         }
         self.head.forward(f, input.dropout_keep.as_ref())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! The reorganised layers against the textbook form of the same functions: concatenate
+    //! the inputs, apply every map to every neighbour, normalise after the product.
+
+    use super::*;
+    use crate::data::{collate, pyramid, Sample};
+    use burn::module::{Param, RunningState};
+    use burn::tensor::Distribution;
+
+    fn rand<const D: usize>(shape: [usize; D], device: &Device) -> Tensor<D> {
+        Tensor::random(shape, Distribution::Normal(0.0, 1.0), device)
+    }
+
+    fn max_diff<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> f32 {
+        (a - b).abs().max().into_scalar()
+    }
+
+    /// Running statistics and affine parameters away from their initial 0/1.
+    fn perturb(bn: &mut BatchNorm, device: &Device) {
+        let [c] = bn.gamma.val().dims();
+        bn.running_mean = RunningState::new(rand([c], device));
+        bn.running_var = RunningState::new(rand([c], device).abs() + 0.5);
+        bn.gamma = Param::from_tensor(rand([c], device));
+        bn.beta = Param::from_tensor(rand([c], device));
+    }
+
+    /// A crop of `n` scattered points with unit normals, its pyramid built for `cfg`.
+    fn sample(n: usize, cfg: &NetConfig, seed: u64) -> Sample {
+        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        };
+        let xyz: Vec<[f32; 3]> = (0..n).map(|_| [4.0 * next(), 4.0 * next(), next()]).collect();
+        let normals = (0..n)
+            .map(|_| {
+                let v = [next(), next(), next() + 1.0];
+                let l = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+                v.map(|c| c / l)
+            })
+            .collect();
+        let levels = pyramid(&xyz, cfg);
+        Sample {
+            points: (0..n as u32).collect(),
+            features: vec![[0.0; IN_FEATURES]; n],
+            xyz,
+            normals,
+            labels: vec![0; n],
+            levels,
+        }
+    }
+
+    #[test]
+    fn cau_equals_projecting_every_neighbour() {
+        let device = Device::flex();
+        let mut cau = Cau::new(16, 12, 4, &device);
+        if let Some(bn) = &mut cau.mlp.bn {
+            perturb(bn, &device);
+        }
+        let (enc, neigh) = (rand([2, 5, 6, 8], &device), rand([2, 5, 6, 8], &device));
+        let f = Tensor::cat(vec![enc.clone(), neigh.clone()], 3);
+        let w = softmax(cau.score.forward(f.clone()), 2).unsqueeze_dim::<5>(4);
+        let v = cau.value.forward(f).reshape([2, 5, 6, 4, 4]);
+        let a = (v * w).sum_dim(2).reshape([2, 5, 4, 4]);
+        let g = softmax(cau.head_score.forward(a.clone()), 2) * 4.0;
+        let want = cau.mlp.forward((a * g).reshape([2, 5, 16]));
+        assert!(max_diff(cau.forward(enc, neigh), want) < 1e-4);
+    }
+
+    #[test]
+    fn folded_batch_norm_and_split_inputs_equal_the_layers() {
+        let device = Device::flex();
+        let mut mlp = SharedMlp::new(10, 7, true, true, &device);
+        if let Some(bn) = &mut mlp.bn {
+            perturb(bn, &device);
+        }
+        let (x1, x2) = (rand([3, 9, 4], &device), rand([3, 9, 6], &device));
+        let x = Tensor::cat(vec![x1.clone(), x2.clone()], 2);
+        let bn = mlp.bn.as_ref().unwrap();
+        let want = leaky_relu(bn.forward(mlp.linear.forward(x.clone().reshape([27, 10]))).reshape([3, 9, 7]), 0.2);
+        assert!(max_diff(mlp.forward_parts(vec![x1, x2]), want.clone()) < 1e-4);
+        assert!(max_diff(mlp.forward(x), want) < 1e-4);
+    }
+
+    #[test]
+    fn rce_equals_eq4_from_the_positions() {
+        let device = Device::flex();
+        let cfg = NetConfig::laser(7);
+        let samples = [sample(200, &cfg, 1), sample(200, &cfg, 2)];
+        let input = collate(&samples, &cfg, &device);
+        let level = &input.levels[0];
+        let (b, n) = (2, 200);
+        for nb in cfg.rce_neighbourhoods() {
+            let k = nb.k;
+            let nbh = level.neighbourhood(nb);
+            let mut rce = Rce::new(8, true, true, &device);
+            perturb(&mut rce.bn, &device);
+            // Eq. 4 from the positions and normals, as the network computed it before the
+            // data side supplied the pair geometry.
+            let xyz = level.point_in.clone().slice([0..b, 0..n, 0..3]);
+            let normal = level.point_in.clone().slice([0..b, 0..n, 3..6]);
+            let diff = xyz.clone().unsqueeze_dim::<4>(2) - gather(xyz, &nbh.idx, n, k);
+            let dist = (diff.clone().powi_scalar(2).sum_dim(3) + 1e-12).sqrt();
+            let cos = (diff.clone().neg() * normal.unsqueeze_dim::<4>(2)).sum_dim(3) / (dist.clone() + 1e-6);
+            let (f1, f2) = rce.dwm.as_ref().unwrap();
+            let w = softmax(f2.forward(f1.forward(Tensor::cat(vec![dist.clone(), cos], 3))), 2);
+            let h = rce.pair.forward(Tensor::cat(vec![diff, dist, w], 3))
+                + rce.point.forward(level.point_in.clone()).unsqueeze_dim::<4>(2);
+            let want = leaky_relu(rce.bn.forward(h.reshape([b * n * k, 8])).reshape([b, n, k, 8]), 0.2);
+            let got = rce.forward(&level.point_in, nbh, k);
+            assert!(max_diff(got, want) < 1e-4, "{nb:?}");
+        }
     }
 }
