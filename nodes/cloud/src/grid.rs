@@ -144,9 +144,10 @@ impl Grid {
                 break;
             }
             if keys.len() >= want {
-                keys.select_nth_unstable(want - 1);
-                let kth = f64::from(unkey(keys[want - 1]).dist2);
-                if kth < reach * reach * (1.0 - MARGIN) {
+                // Done once `want` candidates are inside the searched ball: a count, not a
+                // selection (a key below `inside` has dist2 < t ≤ reach²·(1 − margin)).
+                let inside = below(reach * reach * (1.0 - MARGIN));
+                if keys.iter().filter(|&&key| key < inside).count() >= want {
                     break;
                 }
             }
@@ -236,6 +237,19 @@ impl Grid {
 /// `f32` (a squared distance, never NaN or negative) order as its value.
 fn key(dist2: f32, index: u32) -> u64 {
     (u64::from(dist2.to_bits()) << 32) | u64::from(index)
+}
+
+/// The smallest key of a candidate at a squared distance `t` or more, for the largest
+/// `f32` `t` not above `r2`: every key below it is a candidate with `dist2 < r2`.
+fn below(r2: f64) -> u64 {
+    let mut t = r2 as f32;
+    if f64::from(t) > r2 {
+        t = t.next_down();
+    }
+    if t <= 0.0 {
+        return 0;
+    }
+    key(t, 0)
 }
 
 fn unkey(key: u64) -> Neighbour {
