@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Trains the shipped segmentation models (models/laser, models/image, models/kitti) on
-# this machine (2 cores: each training run is sized to finish within ~40 minutes).
+# this machine (2 cores: each training run is sized to finish within ~45 minutes; the
+# issue allows 60).
 #
 #   scripts/train_models.sh [worlds|laser|image|kitti|kitti_scratch|eval|all]   (default: all)
 #
@@ -19,8 +20,14 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/tjyroad/target}"
-cargo build --release -p tjy
-TJY="$CARGO_TARGET_DIR/release/tjy"
+# TJY_BIN: a tjy binary already built from this tree (e.g. the `ci` profile's, the same
+# code without link-time optimisation); otherwise the release build.
+if [ -n "${TJY_BIN:-}" ]; then
+    TJY="$TJY_BIN"
+else
+    cargo build --release -p tjy
+    TJY="$CARGO_TARGET_DIR/release/tjy"
+fi
 WORK="${TJY_TRAIN_DIR:-out/train}"
 DATA="${TJY_DATA:-../shared/data}"
 what="${1:-all}"
@@ -49,7 +56,7 @@ ship() { # run dir → models/NAME
 if [ "$what" = laser ] || [ "$what" = all ]; then
     /usr/bin/time -v "$TJY" segment train --variant laser \
         --data "$WORK"/w1{1,2,3}/laser.ply --val "$WORK/w14/laser.ply" --out "$WORK/laser" \
-        --points 4096 --batch 4 --epochs 20 --steps 50 --val-crops 16 --seed 1 2> "$WORK/laser.time"
+        --points 4096 --batch 4 --epochs 40 --steps 50 --val-crops 16 --seed 1 2> "$WORK/laser.time"
     ship "$WORK/laser" laser
 fi
 if [ "$what" = image ] || [ "$what" = all ]; then

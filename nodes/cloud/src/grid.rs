@@ -53,26 +53,7 @@ impl Grid {
     /// Indexes `points` in cells holding about `per_cell` points each (clamped to ≥ 1).
     pub fn new(points: &[[f32; 3]], per_cell: f64) -> Self {
         let per_cell = if per_cell.is_finite() { per_cell.max(1.0) } else { 1.0 };
-        let live: Vec<u32> = (0..points.len() as u32).filter(|&i| indexable(points[i as usize])).collect();
-        let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-        for &i in &live {
-            for d in 0..3 {
-                let c = f64::from(points[i as usize][d]);
-                lo[d] = lo[d].min(c);
-                hi[d] = hi[d].max(c);
-            }
-        }
-        if live.is_empty() {
-            return Self {
-                origin: [0.0; 3],
-                h: 1.0,
-                dims: [1; 3],
-                start: vec![0, 0],
-                members: Vec::new(),
-                pos: Vec::new(),
-            };
-        }
-        let ext: [f64; 3] = std::array::from_fn(|d| hi[d] - lo[d]);
+        let Some((live, lo, ext)) = indexable_box(points) else { return Self::empty() };
         let n = live.len() as f64;
         let mut h = box_cell(ext, n / per_cell);
         // One correction from the occupancy: points per occupied cell grow as h^dim of the
@@ -82,7 +63,15 @@ impl Grid {
         if fill > 0.0 {
             h *= (per_cell / fill).sqrt();
         }
-        h = h.max(min_cell(ext, live.len()));
+        Self::build(points, &live, lo, ext, h)
+    }
+
+    fn empty() -> Self {
+        Self { origin: [0.0; 3], h: 1.0, dims: [1; 3], start: vec![0, 0], members: Vec::new(), pos: Vec::new() }
+    }
+
+    fn build(points: &[[f32; 3]], live: &[u32], lo: [f64; 3], ext: [f64; 3], h: f64) -> Self {
+        let h = h.max(min_cell(ext, live.len()));
         let dims = dims_for(ext, h);
         let cells = dims.iter().product::<usize>();
         let cell_of = |p: [f32; 3]| -> usize {
@@ -254,6 +243,21 @@ fn below(r2: f64) -> u64 {
 
 fn unkey(key: u64) -> Neighbour {
     Neighbour { index: key as u32, dist2: f32::from_bits((key >> 32) as u32) }
+}
+
+/// The indexable points' indices, their box's low corner and extents; `None` if there is
+/// no such point.
+fn indexable_box(points: &[[f32; 3]]) -> Option<(Vec<u32>, [f64; 3], [f64; 3])> {
+    let live: Vec<u32> = (0..points.len() as u32).filter(|&i| indexable(points[i as usize])).collect();
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for &i in &live {
+        for d in 0..3 {
+            let c = f64::from(points[i as usize][d]);
+            lo[d] = lo[d].min(c);
+            hi[d] = hi[d].max(c);
+        }
+    }
+    (!live.is_empty()).then(|| (live, lo, std::array::from_fn(|d| hi[d] - lo[d])))
 }
 
 /// The cell of coordinate `x` on an axis of `dims` cells from `lo`, clamped to the grid.

@@ -280,32 +280,46 @@ pub fn pyramid(xyz: &[[f32; 3]], cfg: &NetConfig) -> Vec<SampleLevel> {
     let sizes = level_sizes(xyz.len(), cfg);
     let span = cfg.max_span();
     // Every point's `span` nearest (91 with dilation 6) by a grid, which answers such
-    // large-k queries ~3× faster than the kd-tree (same answers); the kd-trees serve the
-    // nearest-point lookups of the upsampling.
+    // large-k queries ~3× faster than the kd-tree (same answers).
     let per_cell = (span as f64 / 11.0).max(1.0);
-    // `coarser[l]`: the kd-tree of level l + 1.
-    let coarser: Vec<KdTree> = sizes[1..].iter().map(|&n| KdTree::new(&xyz[..n])).collect();
     (0..sizes.len())
         .map(|l| {
             let n = sizes[l];
             let pts = &xyz[..n];
-            let knn = if l < cfg.stages() {
-                // A row without any neighbour (a non-finite point) points at itself.
-                let t = Grid::new(pts, per_cell).knn_table(pts, span);
-                t.indices
-                    .iter()
-                    .enumerate()
-                    .map(|(j, &i)| if i == tjy_cloud::KnnTable::MISSING { (j / span) as u32 } else { i })
-                    .collect()
-            } else {
-                Vec::new()
-            };
-            let up = if l < cfg.stages() {
-                pts.iter().map(|&q| coarser[l].nearest(q).map_or(0, |nb| nb.index)).collect()
-            } else {
-                Vec::new()
-            };
+            if l >= cfg.stages() {
+                return SampleLevel { n, span, knn: Vec::new(), up: Vec::new() };
+            }
+            let table = Grid::new(pts, per_cell).knn_table(pts, span);
+            // A row without any neighbour (a non-finite point) points at itself.
+            let knn: Vec<u32> = table
+                .indices
+                .iter()
+                .enumerate()
+                .map(|(j, &i)| if i == tjy_cloud::KnnTable::MISSING { (j / span) as u32 } else { i })
+                .collect();
+            let up = upsampling(pts, &knn, span, &xyz[..sizes[l + 1]]);
             SampleLevel { n, span, knn, up }
+        })
+        .collect()
+}
+
+/// Each point's nearest point of the next level (`next`, the first points of the same
+/// permutation); 0 for a non-finite point. A point's sorted neighbour row already lists
+/// every point closer than its last entry, so the first entry below `next.len()` is that
+/// nearest point, exactly as the kd-tree would answer, ties included. Only a row holding
+/// no such point (odds 0.75^91 for random sampling by 4) asks a kd-tree.
+fn upsampling(pts: &[[f32; 3]], knn: &[u32], span: usize, next: &[[f32; 3]]) -> Vec<u32> {
+    let m = next.len() as u32;
+    let mut tree: Option<KdTree> = None;
+    (0..pts.len())
+        .map(|i| {
+            if !tjy_cloud::kdtree::indexable(pts[i]) {
+                return 0;
+            }
+            match knn[i * span..(i + 1) * span].iter().find(|&&j| j < m) {
+                Some(&j) => j,
+                None => tree.get_or_insert_with(|| KdTree::new(next)).nearest(pts[i]).map_or(0, |nb| nb.index),
+            }
         })
         .collect()
 }
@@ -461,5 +475,34 @@ impl BalancedSampler {
         }
         let pts = present[rng.random_range(0..present.len())];
         Some(p.xyz[pts[rng.random_range(0..pts.len())] as usize])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn upsampling_rows_equal_the_kd_trees_nearest() {
+        let cfg = NetConfig::laser(7);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut xyz: Vec<[f32; 3]> = (0..2048)
+            .map(|_| [rng.random_range(-3.0..3.0), rng.random_range(-3.0..3.0), rng.random_range(0.0..0.3)])
+            .collect();
+        // Duplicates (ties at distance 0) and non-finite points.
+        for i in 0..40 {
+            xyz[1000 + i] = xyz[i];
+        }
+        xyz[5] = [f32::NAN, 0.0, 0.0];
+        xyz[700] = [0.0, f32::INFINITY, 0.0];
+        let levels = pyramid(&xyz, &cfg);
+        let sizes = level_sizes(xyz.len(), &cfg);
+        for l in 0..cfg.stages() {
+            let tree = KdTree::new(&xyz[..sizes[l + 1]]);
+            for (i, &u) in levels[l].up.iter().enumerate() {
+                let want = tree.nearest(xyz[i]).map_or(0, |nb| nb.index);
+                assert_eq!(u, want, "level {l}, point {i}");
+            }
+        }
     }
 }
