@@ -50,11 +50,12 @@ nodes:
   - node: tjy_segmenter
     name: tjy_segmenter
     params:
-      # The drive makes ~25 k points/s; on 2 cores the default settings label ~14 k/s.
-      # The laser stream comes first and is served first; the UAV survey (flown before
-      # the drive) is labelled in the gaps between laser tiles. The laser model sees one
-      # point per 10 cm voxel in cells of 0.85 x 4,096 points: ~28 k points/s, OA 0.878
-      # instead of 0.894 on the held-out world (BENCHMARKS.md).
+      # The drive makes ~25 k points/s. The laser stream comes first and is served
+      # first; the UAV survey (flown before the drive) is labelled in the gaps between
+      # laser tiles. The laser model sees one point per 10 cm voxel in cells of
+      # 0.85 x 4,096 points. Chosen when the default settings labelled ~14 k points/s on
+      # 2 cores and these ~28 k/s. Since session 21, offline on the held-out world
+      # (`tjy segment infer`, BENCHMARKS.md): ~50 k/s at the defaults, ~57 k/s at these.
       schedule: priority
       streams:
         - { input: /lidar/cloud, output: /lidar/cloud_labeled, model: laser, voxel: 0.1, leaf: 0.85 }
