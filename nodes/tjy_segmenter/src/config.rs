@@ -130,8 +130,7 @@ impl NetConfig {
     /// Every neighbourhood the data must provide per level, sorted, first the plain `k`.
     pub fn neighbourhoods(&self) -> Vec<Neighbourhood> {
         let mut v = vec![Neighbourhood { k: self.k, dilation: 1 }];
-        v.extend(self.rce_scales().into_iter().map(|k| Neighbourhood { k, dilation: 1 }));
-        v.extend(self.last_neighbourhoods());
+        v.extend(self.rce_neighbourhoods());
         v.sort();
         v.dedup();
         v

@@ -195,6 +195,14 @@ pub struct SampleLevel {
     pub up: Vec<u32>,
 }
 
+impl SampleLevel {
+    /// Point `i`'s `j`-th neighbour in neighbourhood `nb`: entry `j · dilation` of its
+    /// sorted row (the last one where the row is shorter).
+    fn neighbour(&self, i: usize, j: usize, nb: Neighbourhood) -> u32 {
+        self.knn[i * self.span + (j * nb.dilation).min(self.span - 1)]
+    }
+}
+
 /// Point counts per level for a crop of `n` points.
 pub fn level_sizes(n: usize, cfg: &NetConfig) -> Vec<usize> {
     let mut v = vec![n];
@@ -411,9 +419,8 @@ fn neighbours(
         let lv = &s.levels[l];
         for i in 0..n {
             let (pi, ni) = (s.xyz[i], s.normals[i]);
-            let row = &lv.knn[i * lv.span..(i + 1) * lv.span];
             for j in 0..nb.k {
-                let pj = s.xyz[row[(j * nb.dilation).min(lv.span - 1)] as usize];
+                let pj = s.xyz[lv.neighbour(i, j, nb) as usize];
                 let d = [pi[0] - pj[0], pi[1] - pj[1], pi[2] - pj[2]];
                 let dist = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + 1e-12).sqrt();
                 offsets.extend_from_slice(&[d[0], d[1], d[2], dist]);
@@ -439,9 +446,8 @@ fn neighbour_rows(samples: &[Sample], l: usize, rows: usize, nb: Neighbourhood) 
         let lv = &s.levels[l];
         let off = (si * lv.n) as i64;
         for i in 0..rows {
-            let row = &lv.knn[i * lv.span..(i + 1) * lv.span];
             for j in 0..nb.k {
-                v.push(off + i64::from(row[(j * nb.dilation).min(lv.span - 1)]));
+                v.push(off + i64::from(lv.neighbour(i, j, nb)));
             }
         }
     }

@@ -183,20 +183,17 @@ impl SharedMlp {
             _ => (w, bias),
         };
         let single = parts.len() == 1;
-        let mut bias = bias;
-        let mut start = 0;
-        let mut y: Option<Tensor<2>> = None;
-        for x in parts {
-            let c = x.dims()[D - 1];
-            let wx = if single { w.clone() } else { w.clone().slice([start..start + c]) };
-            let t = linear(x.reshape([rows, c]), wx, bias.take());
-            start += c;
-            y = Some(match y {
-                Some(y) => y + t,
-                None => t,
-            });
-        }
-        let Some(mut y) = y else { panic!("a shared MLP needs an input") };
+        let (mut bias, mut start) = (bias, 0);
+        let mut y = parts
+            .into_iter()
+            .map(|x| {
+                let c = x.dims()[D - 1];
+                let wx = if single { w.clone() } else { w.clone().slice([start..start + c]) };
+                start += c;
+                linear(x.reshape([rows, c]), wx, bias.take())
+            })
+            .reduce(|a, b| a + b)
+            .unwrap_or_else(|| panic!("a shared MLP needs an input"));
         if trains {
             if let Some(bn) = &self.bn {
                 y = bn.forward(y);
@@ -352,8 +349,9 @@ impl Cau {
         let ws = self.score.weight.val();
         let score = linear_rows(enc.clone(), ws.clone().slice([0..ce]), self.score.bias.as_ref().map(|b| b.val()))
             + linear_rows(neigh.clone(), ws.slice([ce..c]), None);
-        let w = softmax(score.reshape([b * n, k, h]).swap_dims(1, 2), 2); // [B·n, H, k]
-                                                                          // Each head's weighed sum times that head's value columns: [H, B·n, c_x] × [H, c_x, c/H].
+        // [B·n, H, k]
+        let w = softmax(score.reshape([b * n, k, h]).swap_dims(1, 2), 2);
+        // Each head's weighed sum times that head's value columns: [H, B·n, c_x] × [H, c_x, c/H].
         let v = self.value.weight.val().reshape([c, h, c / h]).swap_dims(0, 1);
         let part = |x: Tensor<4>, cols: std::ops::Range<usize>| {
             let u = w.clone().matmul(x.reshape([b * n, k, cols.len()])); // [B·n, H, c_x]
