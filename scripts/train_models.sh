@@ -62,7 +62,7 @@ fi
 if [ "$what" = image ] || [ "$what" = all ]; then
     /usr/bin/time -v "$TJY" segment train --variant image \
         --data "$WORK"/w1{1,2,3}/image.ply --val "$WORK/w14/image.ply" --out "$WORK/image" \
-        --points 4096 --batch 4 --epochs 20 --steps 50 --val-crops 16 --seed 1 2> "$WORK/image.time"
+        --points 4096 --batch 4 --epochs 40 --steps 50 --val-crops 16 --seed 1 2> "$WORK/image.time"
     ship "$WORK/image" image
 fi
 if [ "$what" = kitti ] || [ "$what" = all ]; then

@@ -24,7 +24,7 @@
 
 use std::f64::consts::PI;
 
-use crate::kdtree::{indexable, par_map_spatial, Neighbour, Neighbourhood};
+use crate::kdtree::{indexable, par_collect_spatial, par_map_spatial, Neighbour, Neighbourhood};
 use crate::{GeomError, KdTree};
 
 /// Bins per descriptor (3 features × 11).
@@ -64,7 +64,7 @@ pub fn pair_features(p1: [f64; 3], n1: [f64; 3], p2: [f64; 3], n2: [f64; 3]) -> 
     }
     let angle1 = dot(n1, d) / len;
     let angle2 = dot(n2, d) / len;
-    let (u, n2, phi) = if angle1.abs().acos() > angle2.abs().acos() {
+    let (u, n2, phi) = if source_is_second(angle1.abs(), angle2.abs()) {
         d = d.map(|c| -c);
         (n2, n1, -angle2)
     } else {
@@ -78,6 +78,23 @@ pub fn pair_features(p1: [f64; 3], n1: [f64; 3], p2: [f64; 3], n2: [f64; 3]) -> 
     let v = v.map(|c| c / v_norm);
     let w = cross(u, v);
     Some([dot(w, n2).atan2(dot(u, n2)), dot(v, n2), phi, len])
+}
+
+/// Open3D's source test `acos(c1) > acos(c2)` on the cosines `c1 = |n1·d̂|`, `c2 = |n2·d̂|`,
+/// with the same outcome and without the two `acos` in all but near ties. `acos` falls
+/// with slope at least 1 on `[0, 1]`, so cosines more than `1e-9` apart give arcs more
+/// than `1e-9` apart, far beyond the library's 1-ulp error (2.2e-16 near π/2): the arcs
+/// compare as the cosines do, reversed. Near ties, and a cosine rounded above 1 (whose
+/// `acos` is NaN, which compares false), are decided by `acos` itself, so that two
+/// cosines rounding to the same arc (both below ~1e-16, as on every coplanar pair) do not
+/// swap: comparing the cosines there would swap on rounding noise.
+#[inline]
+fn source_is_second(c1: f64, c2: f64) -> bool {
+    if c1 <= 1.0 && c2 <= 1.0 && (c1 - c2).abs() > 1e-9 {
+        c1 < c2
+    } else {
+        c1.acos() > c2.acos()
+    }
 }
 
 /// The three bin indices (0..=10 each, not yet offset by sub-histogram) of pair features.
@@ -104,38 +121,64 @@ pub fn compute_fpfh(tree: &KdTree, normals: &[[f32; 3]], opts: FpfhOptions) -> R
             buf.retain(|n| n.index as usize != i);
         }
     };
+    // Both passes use the same neighbourhoods: searched once and kept when they are
+    // bounded in size and fit the budget, else searched again in the second pass.
+    let kept: Option<Vec<Vec<Neighbour>>> = match opts.neighbours {
+        Neighbourhood::Knn(k) | Neighbourhood::Hybrid { max_nn: k, .. }
+            if points.len().saturating_mul(k) <= KEPT_NEIGHBOURS_MAX =>
+        {
+            Some(par_collect_spatial(points, |i| {
+                let mut buf = Vec::new();
+                neighbours_of(i, &mut buf);
+                buf
+            }))
+        }
+        _ => None,
+    };
+    let with_neighbours = |buf: &mut Vec<Neighbour>, i: usize, f: &dyn Fn(&[Neighbour]) -> Fpfh| match &kept {
+        Some(lists) => f(&lists[i]),
+        None => {
+            neighbours_of(i, buf);
+            f(buf)
+        }
+    };
     let spfh: Vec<Fpfh> = par_map_spatial(points, Vec::new, |buf, i| {
-        neighbours_of(i, buf);
-        spfh_of(points, normals, i, buf, opts.variant)
+        with_neighbours(buf, i, &|nb| spfh_of(points, normals, i, nb, opts.variant))
     });
-    let fpfh = par_map_spatial(points, Vec::new, |buf, i| {
-        neighbours_of(i, buf);
-        let mut out = [0.0f32; FPFH_BINS];
-        if buf.is_empty() {
-            return out;
-        }
-        let mut acc = [0.0f64; FPFH_BINS];
-        let mut sum = [0.0f64; 3];
-        for n in buf.iter().filter(|n| n.dist2 > 0.0) {
-            let w = 1.0 / f64::from(n.dist2);
-            for (b, &h) in spfh[n.index as usize].iter().enumerate() {
-                let v = f64::from(h) * w;
-                sum[b / SUB] += v;
-                acc[b] += v;
-            }
-        }
-        let scale = sum.map(|s| if s != 0.0 { 100.0 / s } else { 0.0 });
-        let own = opts.variant == FpfhVariant::Open3d;
-        for b in 0..FPFH_BINS {
-            let mut v = acc[b] * scale[b / SUB];
-            if own {
-                v += f64::from(spfh[i][b]);
-            }
-            out[b] = v as f32;
-        }
-        out
-    });
+    let fpfh =
+        par_map_spatial(points, Vec::new, |buf, i| with_neighbours(buf, i, &|nb| fpfh_of(&spfh, i, nb, opts.variant)));
     Ok(fpfh)
+}
+
+/// Neighbours kept between the two passes at most (8 bytes each: 256 MB).
+const KEPT_NEIGHBOURS_MAX: usize = 32 << 20;
+
+/// The FPFH of point `i` from its neighbours' SPFH (see the module docs).
+fn fpfh_of(spfh: &[Fpfh], i: usize, buf: &[Neighbour], variant: FpfhVariant) -> Fpfh {
+    let mut out = [0.0f32; FPFH_BINS];
+    if buf.is_empty() {
+        return out;
+    }
+    let mut acc = [0.0f64; FPFH_BINS];
+    let mut sum = [0.0f64; 3];
+    for n in buf.iter().filter(|n| n.dist2 > 0.0) {
+        let w = 1.0 / f64::from(n.dist2);
+        for (b, &h) in spfh[n.index as usize].iter().enumerate() {
+            let v = f64::from(h) * w;
+            sum[b / SUB] += v;
+            acc[b] += v;
+        }
+    }
+    let scale = sum.map(|s| if s != 0.0 { 100.0 / s } else { 0.0 });
+    let own = variant == FpfhVariant::Open3d;
+    for b in 0..FPFH_BINS {
+        let mut v = acc[b] * scale[b / SUB];
+        if own {
+            v += f64::from(spfh[i][b]);
+        }
+        out[b] = v as f32;
+    }
+    out
 }
 
 /// The SPFH of point `i` over its neighbours `nb` (itself already excluded).
@@ -190,5 +233,20 @@ mod tests {
         // Extremes clamp into the last bin.
         assert_eq!(pair_bins([PI, 1.0, 1.0, 1.0]), [10, 10, 10]);
         assert_eq!(pair_bins([-PI, -1.0, -1.0, 1.0]), [0, 0, 0]);
+    }
+
+    #[test]
+    fn source_test_agrees_with_the_arc_comparison() {
+        // Every pair from a grid dense near 0 and 1, near ties, and cosines rounded above 1.
+        let mut c: Vec<f64> = (0..=2000).map(|i| f64::from(i) / 2000.0).collect();
+        for e in [1e-18, 1e-17, 5e-17, 1e-16, 3e-16, 1e-12, 1e-10, 1e-9, 2e-9, 1e-8] {
+            c.extend([e, 1.0 - e, 0.5 + e, 0.5 - e, 1.0 + e]);
+        }
+        c.extend([0.0, 1.0, 1.0 + f64::EPSILON, 0.3 + 1e-9, 0.3 + 1.0000001e-9, 0.3 - 1e-9]);
+        for &a in &c {
+            for &b in &c {
+                assert_eq!(source_is_second(a, b), a.acos() > b.acos(), "cosines {a:e} and {b:e}");
+            }
+        }
     }
 }

@@ -139,6 +139,25 @@ where
     rank.par_iter().map(|&r| scheduled[r as usize]).collect()
 }
 
+/// [`par_map_spatial`] for results that are not `Copy` (moved, not copied, into place).
+pub(crate) fn par_collect_spatial<T, F>(queries: &[[f32; 3]], f: F) -> Vec<T>
+where
+    T: Send,
+    F: Fn(usize) -> T + Sync + Send,
+{
+    if queries.len() < SPATIAL_ORDER_MIN {
+        return (0..queries.len()).into_par_iter().map(f).collect();
+    }
+    let order = spatial_order(queries);
+    let scheduled: Vec<(u32, T)> = order.par_iter().map(|&i| (i, f(i as usize))).collect();
+    let mut slots: Vec<Option<T>> = std::iter::repeat_with(|| None).take(queries.len()).collect();
+    for (i, v) in scheduled {
+        slots[i as usize] = Some(v);
+    }
+    // Every index appears once in `order`, so every slot is filled.
+    slots.into_iter().flatten().collect()
+}
+
 /// One neighbour of a query: the point's index in the slice the tree was built from and its
 /// squared distance (m²) to the query.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -466,6 +485,27 @@ impl KdTree {
             self.neighbour(q, best.item)
         };
         (pick.dist2 <= r2).then_some(pick)
+    }
+
+    /// [`KdTree::nearest_within`], given a point `near` (an index) that is probably close
+    /// to the answer, such as a query's partner in the previous iteration of an ICP: the
+    /// nearest point is no farther than `near`, so the search is bounded by the distance
+    /// to it (a little widened for rounding) where that is below `r`. The same answer as
+    /// `nearest_within(q, r)` for any `near`; a point far inside `r` costs the few cells
+    /// around it instead of a search of the whole ball.
+    pub fn nearest_within_from(&self, q: [f32; 3], r: f32, near: u32) -> Option<Neighbour> {
+        if r.is_nan() || r < 0.0 {
+            return None;
+        }
+        let bound = match self.points.get(near as usize) {
+            Some(&p) if indexable(p) => {
+                let d = squared_distance(q, p).sqrt();
+                // NaN (a non-finite query) keeps `r`; nearest_within then finds nothing.
+                (d * (1.0 + 1e-4) + 1e-6).min(r)
+            }
+            _ => r,
+        };
+        self.nearest_within(q, bound)
     }
 
     /// [`KdTree::knn`] for every query, in parallel; see [`KnnTable`] for the row layout and

@@ -107,6 +107,14 @@ fn check_radius(pts: &[[f32; 3]], queries: &[[f32; 3]], radii: &[f32]) {
             let want = brute_radius(pts, q, r);
             assert_eq!(tree.radius(q, r), want, "query {qi} {q:?} r={r}");
             assert_eq!(tree.nearest_within(q, r), want.first().copied(), "nearest_within: query {qi} {q:?} r={r}");
+            let nearest = brute_all(pts, q).first().map_or(0, |n| n.index);
+            for near in [0, (qi * 7919) as u32 % pts.len().max(1) as u32, nearest, u32::MAX] {
+                assert_eq!(
+                    tree.nearest_within_from(q, r, near),
+                    want.first().copied(),
+                    "nearest_within_from: query {qi} {q:?} r={r} near={near}"
+                );
+            }
             for k in [1, 3, 30] {
                 let hybrid: Vec<Neighbour> = brute_knn(pts, q, k).into_iter().filter(|n| n.dist2 <= r * r).collect();
                 assert_eq!(tree.knn_within(q, k, r), hybrid, "knn_within: query {qi} {q:?} k={k} r={r}");

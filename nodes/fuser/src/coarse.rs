@@ -42,7 +42,12 @@
 //!    polishes each by a few point-to-plane ICP iterations on the downsampled clouds
 //!    (`refine_iterations`), and scores each by its overlap with the whole target: `Σ max(0, 1 − d²/τ²)` over all
 //!    downsampled source points, `d` the distance to the nearest target point and `τ` the
-//!    inlier threshold (a truncated quadratic, as MSAC);
+//!    inlier threshold (a truncated quadratic, as MSAC). Modes are verified in order, and a
+//!    mode whose polish enters the basin of one verified before it (it moves no source point
+//!    by more than `τ/2` from where that one puts it: `Scene::same_basin`) stops there
+//!    and is merged into it: both have found the same answer, and polishing it to the end
+//!    would only repeat the work (on the 3DMatch pair all six modes end in one, 2–3
+//!    iterations after they start; on a road scene, whose modes are distinct, nothing merges);
 //! 3. reports the runner-up mode (its score, and its rotation and translation difference to
 //!    the winner) and marks the result **ambiguous** when the runner-up scores at least
 //!    `ambiguity_ratio` of the winner: the caller then says `degenerate: true` instead of
@@ -59,7 +64,7 @@ use rayon::prelude::*;
 use tjy_cloud::KdTree;
 
 use crate::features::{compute_features, match_features, FeatureCloud, FeatureOptions, MatchOptions};
-use crate::icp::{icp, IcpOptions, IcpTarget, Method};
+use crate::icp::{icp_until, IcpOptions, IcpTarget, Method};
 use crate::transform::{rigid_from_pairs, rotation_difference_rad};
 use crate::{CloudRole, FuseError};
 
@@ -260,6 +265,8 @@ struct Scene<'a> {
     target_tree: KdTree,
     icp_target: Option<IcpTarget>,
     centroid: Vector3<f64>,
+    /// RMS distance of the downsampled source points from `centroid`.
+    radius: f64,
     tau2: f64,
     opts: &'a CoarseOptions,
 }
@@ -288,6 +295,14 @@ impl Scene<'_> {
     fn distinct(&self, a: &Isometry3<f64>, b: &Isometry3<f64>) -> bool {
         rotation_difference_rad(a, b) > self.opts.distinct_rotation_rad
             || self.centroid_shift(a, b) > self.opts.distinct_translation_m
+    }
+
+    /// `a` and `b` place the source alike: the centroid within `τ/2` and the rotation
+    /// between them moving a point at the source's RMS radius by at most `τ/2`, so that
+    /// ICP from either sees almost the same pairs and ends in the same optimum.
+    fn same_basin(&self, a: &Isometry3<f64>, b: &Isometry3<f64>) -> bool {
+        let half = 0.5 * self.tau2.sqrt();
+        self.centroid_shift(a, b) <= half && rotation_difference_rad(a, b) * self.radius <= half
     }
 
     /// Within the prior and the tilt bound.
@@ -379,8 +394,10 @@ impl Scene<'_> {
         modes.truncate(MAX_MODES);
     }
 
-    /// Refit on inliers, then score against the whole target.
-    fn verify(&self, mut t: Isometry3<f64>) -> Candidate {
+    /// Refit on inliers, polish, then score against the whole target; `None` when the
+    /// candidate reaches the basin of one in `verified` (see the module docs).
+    fn verify(&self, mut t: Isometry3<f64>, verified: &[Candidate]) -> Option<Candidate> {
+        let merged = |t: &Isometry3<f64>| verified.iter().any(|c| self.same_basin(t, &c.target_from_source));
         for _ in 0..REFIT_PASSES {
             let inl: Vec<usize> = (0..self.pairs.len()).filter(|&k| self.residual2(&t, k) < self.tau2).collect();
             match rigid_from_pairs(inl.iter().map(|&k| self.pair(k)).collect::<Vec<_>>()) {
@@ -396,14 +413,20 @@ impl Scene<'_> {
                 neighbours: REFINE_NEIGHBOURS,
                 ..IcpOptions::default()
             };
-            if let Ok(r) = icp(&self.src.points, target, &t, &opts) {
+            if merged(&t) {
+                return None;
+            }
+            if let Ok((r, stopped)) = icp_until(&self.src.points, target, &t, &opts, merged) {
+                if stopped {
+                    return None;
+                }
                 if r.fitness > 0.0 && self.within_bounds(&r.target_from_source) {
                     t = r.target_from_source;
                 }
             }
         }
         let (score, fitness) = overlap(&self.src.points, &self.target_tree, &t, self.tau2);
-        Candidate { target_from_source: t, inliers: self.count_inliers(&t), score, fitness }
+        Some(Candidate { target_from_source: t, inliers: self.count_inliers(&t), score, fitness })
     }
 }
 
@@ -464,6 +487,9 @@ fn ransac(
     opts: &CoarseOptions,
 ) -> Result<CoarseResult, FuseError> {
     let centroid = src.points.iter().map(|p| Vector3::from(*p)).sum::<Vector3<f64>>() / src.points.len() as f64;
+    let radius = (src.points.iter().map(|p| (Vector3::from(*p) - centroid).norm_squared()).sum::<f64>()
+        / src.points.len() as f64)
+        .sqrt();
     let scene = Scene {
         src,
         tgt,
@@ -471,6 +497,7 @@ fn ransac(
         target_tree: KdTree::from_f64(&tgt.points),
         icp_target: if opts.refine_iterations > 0 { IcpTarget::new(&tgt.points, REFINE_NEIGHBOURS).ok() } else { None },
         centroid,
+        radius,
         tau2: opts.inlier_threshold_m * opts.inlier_threshold_m,
         opts,
     };
@@ -498,7 +525,12 @@ fn ransac(
     if let Some(p) = &opts.prior {
         starts.push(p.target_from_source);
     }
-    let mut candidates: Vec<Candidate> = starts.into_iter().map(|t| scene.verify(t)).collect();
+    let mut candidates: Vec<Candidate> = Vec::with_capacity(starts.len());
+    for t in starts {
+        if let Some(c) = scene.verify(t, &candidates) {
+            candidates.push(c);
+        }
+    }
     candidates.sort_by(|a, b| b.score.total_cmp(&a.score).then(b.inliers.cmp(&a.inliers)));
     let result = |best: Candidate, runner_up: Option<RunnerUp>, degenerate: Option<String>| CoarseResult {
         best,

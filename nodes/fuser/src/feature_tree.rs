@@ -145,6 +145,23 @@ impl<'a, const D: usize> FeatureTree<'a, D> {
         TwoNearest { first: some(best.a), second: some(best.b) }
     }
 
+    /// Whether `(index, dist2)` is the nearest indexed feature of `q` (see the module docs
+    /// for ties), given that `dist2` is `q`'s distance to feature `index` as
+    /// [`feature_distance2`] computes it. The same answer as comparing
+    /// [`FeatureTree::two_nearest`]'s first with it, but the search is bounded by `dist2`
+    /// from the start, so it visits only the cells that could hold a closer feature: the
+    /// cheap half of a mutual (cross-checked) match.
+    pub fn is_nearest(&self, q: &[f32; D], index: u32, dist2: f32) -> bool {
+        let Some(root) = self.root else { return false };
+        if !q.iter().all(|v| v.is_finite()) {
+            return false;
+        }
+        let mut best = Best2 { a: (index, dist2), b: (index, dist2) };
+        let mut offsets = [0.0f32; D];
+        self.search(root, q, 0.0, &mut offsets, &mut best);
+        best.a == (index, dist2)
+    }
+
     /// [`FeatureTree::two_nearest`] for every query, in parallel, in query order.
     pub fn two_nearest_batch(&self, queries: &[[f32; D]]) -> Vec<TwoNearest> {
         queries.par_iter().map(|q| self.two_nearest(q)).collect()
@@ -281,6 +298,23 @@ mod tests {
         for (q, g) in queries.iter().zip(&got) {
             assert_eq!(*g, brute(&f, q));
         }
+    }
+
+    #[test]
+    fn the_bounded_check_agrees_with_the_nearest() {
+        let mut s = 11u64;
+        // Quantised values: many exact ties in distance, decided by index.
+        let f: Vec<[f32; 8]> = (0..2000).map(|_| std::array::from_fn(|_| (lcg(&mut s) * 4.0).round())).collect();
+        let tree = FeatureTree::new(&f);
+        for qi in 0..300 {
+            let q: [f32; 8] = std::array::from_fn(|_| (lcg(&mut s) * 4.0).round());
+            let nn = tree.two_nearest(&q).first.map(|(i, _)| i);
+            for i in [(qi * 13) % f.len(), nn.unwrap_or(0) as usize] {
+                let d = feature_distance2(&q, &f[i]);
+                assert_eq!(tree.is_nearest(&q, i as u32, d), nn == Some(i as u32), "query {qi}, feature {i}");
+            }
+        }
+        assert!(!tree.is_nearest(&[f32::NAN; 8], 0, 0.0));
     }
 
     #[test]

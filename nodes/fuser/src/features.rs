@@ -15,6 +15,7 @@
 //! Invariant: everything is a pure function of the points and the options (exact searches,
 //! index order, no thread-count dependence).
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use tjy_cloud::fpfh::{compute_fpfh, Fpfh, FpfhOptions, FpfhVariant};
 use tjy_cloud::kdtree::Neighbourhood;
@@ -135,29 +136,25 @@ pub fn match_features(source: &[Fpfh], target: &[Fpfh], opts: MatchOptions) -> V
     let (source, target) = (mask(source), mask(target));
     let target_tree = FeatureTree::new(&target);
     let forward = target_tree.two_nearest_batch(&source);
-    let backward = opts.mutual.then(|| {
-        let source_tree = FeatureTree::new(&source);
-        source_tree.two_nearest_batch(&target)
-    });
     let ratio2 = opts.ratio * opts.ratio;
-    let mut pairs = Vec::new();
-    for (s, nn) in forward.iter().enumerate() {
-        let Some((t, d1)) = nn.first else { continue };
-        if opts.ratio < 1.0 {
-            if let Some((_, d2)) = nn.second {
-                if d1 > ratio2 * d2 {
-                    continue;
-                }
-            }
-        }
-        if let Some(back) = &backward {
-            if back[t as usize].first.map(|(i, _)| i) != Some(s as u32) {
-                continue;
-            }
-        }
-        pairs.push((s as u32, t));
+    let candidates: Vec<(u32, u32, f32)> = forward
+        .iter()
+        .enumerate()
+        .filter_map(|(s, nn)| {
+            let (t, d1) = nn.first?;
+            let ambiguous = opts.ratio < 1.0 && nn.second.is_some_and(|(_, d2)| d1 > ratio2 * d2);
+            (!ambiguous).then_some((s as u32, t, d1))
+        })
+        .collect();
+    if !opts.mutual {
+        return candidates.into_iter().map(|(s, t, _)| (s, t)).collect();
     }
-    pairs
+    // The cross check: `s` must be the nearest source descriptor of `t`. Distances are
+    // symmetric to the bit (`feature_distance2`), so `d1` bounds that search from the start.
+    let source_tree = FeatureTree::new(&source);
+    let keep: Vec<bool> =
+        candidates.par_iter().map(|&(s, t, d1)| source_tree.is_nearest(&target[t as usize], s, d1)).collect();
+    candidates.into_iter().zip(keep).filter(|(_, k)| *k).map(|((s, t, _), _)| (s, t)).collect()
 }
 
 #[cfg(test)]

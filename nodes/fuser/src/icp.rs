@@ -35,7 +35,9 @@
 //! the transform comes back to within those bounds of one of the last [`CYCLE_WINDOW`]
 //! transforms: the pairs are discrete, so ICP can cycle through a few pair sets for ever
 //! (seen on the 3DMatch pair with 10-neighbour planes: the RMSE repeating to 0.01 mm for
-//! 64 iterations); the loop has then converged as far as it can.
+//! 64 iterations); the loop has then converged as far as it can. [`icp_until`] also stops
+//! after an update that its caller's test accepts (the coarse verification: a candidate that
+//! has reached the basin of one verified before it).
 //!
 //! **Report.** `curve_m[k]` is the RMSE (Euclidean pair distance) of the pairs under the
 //! transform after `k` updates, so it has `iterations + 1` entries and its last entry is
@@ -68,6 +70,9 @@ pub const GICP_EPSILON: f64 = 1e-3;
 
 /// Fewest pairs for an update (six unknowns).
 const MIN_PAIRS: usize = 6;
+
+/// A source point without a partner in the last pass.
+const NO_PARTNER: u32 = u32::MAX;
 
 /// The ICP variant (see the module docs).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema)]
@@ -316,6 +321,23 @@ pub fn icp(
     init: &Isometry3<f64>,
     opts: &IcpOptions,
 ) -> Result<IcpResult, FuseError> {
+    icp_until(source, target, init, opts, |_| false).map(|(r, _)| r)
+}
+
+/// [`icp`] that also stops right after an update whose transform satisfies `stop`; the flag
+/// says whether it did. The result's transform is then that update's, and its curve,
+/// fitness and pairs are those of the transform before it (the pairs of the new one are
+/// never searched: the caller stops because it needs no more).
+///
+/// # Errors
+/// As [`icp`].
+pub fn icp_until(
+    source: &[[f64; 3]],
+    target: &IcpTarget,
+    init: &Isometry3<f64>,
+    opts: &IcpOptions,
+    mut stop: impl FnMut(&Isometry3<f64>) -> bool,
+) -> Result<(IcpResult, bool), FuseError> {
     opts.check()?;
     let source = finite(source);
     if source.len() < 3 {
@@ -338,22 +360,32 @@ pub fn icp(
 
     let max_d2 = opts.max_correspondence_m * opts.max_correspondence_m;
     let search_r = (opts.max_correspondence_m * (1.0 + 1e-4) + 1e-6) as f32;
-    let accumulate = |t: &Isometry3<f64>| -> Sums {
+    // Each source point's partner in the last pass (`NO_PARTNER`: none): the next pass's
+    // search starts from it (`KdTree::nearest_within_from`, the same answer).
+    let mut partners = vec![NO_PARTNER; source.len()];
+    let accumulate = |t: &Isometry3<f64>, partners: &mut [u32]| -> Sums {
         let pivot = (t * Point3::from(centroid)).coords;
         let rotation = t.rotation.to_rotation_matrix().into_inner();
         let chunks: Vec<Sums> = source
             .par_chunks(CHUNK)
+            .zip(partners.par_chunks_mut(CHUNK))
             .enumerate()
-            .map(|(c, chunk)| {
+            .map(|(c, (chunk, partner))| {
                 let mut s = Sums::zero();
                 for (j, p) in chunk.iter().enumerate() {
                     let pt = t * Point3::from(*p);
                     // Bounded search (a little wider than the f64 test below, for the f32
                     // local frame): a point without a partner costs a few tree nodes.
-                    let Some(nb) = target.tree.nearest_within(target.tree.to_local([pt.x, pt.y, pt.z]), search_r)
-                    else {
+                    let q = target.tree.to_local([pt.x, pt.y, pt.z]);
+                    let found = match partner[j] {
+                        NO_PARTNER => target.tree.nearest_within(q, search_r),
+                        near => target.tree.nearest_within_from(q, search_r, near),
+                    };
+                    let Some(nb) = found else {
+                        partner[j] = NO_PARTNER;
                         continue;
                     };
+                    partner[j] = nb.index;
                     let q = Vector3::from(target.points[nb.index as usize]);
                     let d = q - pt.coords;
                     let d2 = d.norm_squared();
@@ -416,7 +448,8 @@ pub fn icp(
     let mut converged = false;
     let mut unconstrained = 0;
     let mut history: std::collections::VecDeque<Isometry3<f64>> = std::collections::VecDeque::new();
-    let mut sums = accumulate(&t);
+    let mut sums = accumulate(&t, &mut partners);
+    let mut stopped = false;
     loop {
         curve.push(rmse(&sums));
         if iterations >= opts.max_iterations || converged || sums.pairs < MIN_PAIRS {
@@ -435,15 +468,19 @@ pub fn icp(
         }
         t = about_pivot * t;
         iterations += 1;
+        if stop(&t) {
+            stopped = true;
+            break;
+        }
         let close = |a: &Isometry3<f64>| {
             let d = a.inverse() * t;
             d.rotation.angle() < opts.rotation_eps_rad && d.translation.vector.norm() < opts.translation_eps_m
         };
         converged =
             (omega.norm() < opts.rotation_eps_rad && v.norm() < opts.translation_eps_m) || history.iter().any(close);
-        sums = accumulate(&t);
+        sums = accumulate(&t, &mut partners);
     }
-    Ok(IcpResult {
+    let result = IcpResult {
         target_from_source: t,
         iterations,
         converged,
@@ -454,7 +491,8 @@ pub fn icp(
         unconstrained,
         source_points: source.len(),
         target_points: target.len(),
-    })
+    };
+    Ok((result, stopped))
 }
 
 fn rmse(s: &Sums) -> f64 {
