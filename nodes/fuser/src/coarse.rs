@@ -43,8 +43,9 @@
 //!    (`refine_iterations`), and scores each by its overlap with the whole target: `Σ max(0, 1 − d²/τ²)` over all
 //!    downsampled source points, `d` the distance to the nearest target point and `τ` the
 //!    inlier threshold (a truncated quadratic, as MSAC). Modes are verified in order, and a
-//!    mode whose polish enters the basin of one verified before it (it moves no source point
-//!    by more than `τ/2` from where that one puts it: `Scene::same_basin`) stops there
+//!    mode whose polish enters the basin of one verified before it (the source centroid
+//!    within `τ/2` of where that one puts it, and the rotation between them moving a point
+//!    at the source's RMS radius by at most `τ/2`: `Scene::same_basin`) stops there
 //!    and is merged into it: both have found the same answer, and polishing it to the end
 //!    would only repeat the work (on the 3DMatch pair all six modes end in one, 2–3
 //!    iterations after they start; on a road scene, whose modes are distinct, nothing merges);
@@ -579,6 +580,57 @@ fn ransac(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// An L of two walls on a floor, sampled every 10 cm: no symmetry.
+    fn corner() -> Vec<[f64; 3]> {
+        let mut p = Vec::new();
+        for i in 0..40 {
+            for j in 0..30 {
+                let (a, b) = (f64::from(i) * 0.1, f64::from(j) * 0.1);
+                p.push([a, b, 0.0]);
+                if j < 20 {
+                    p.push([a, 0.0, b]);
+                }
+                if i < 30 {
+                    p.push([0.0, b, f64::from(i) * 0.1]);
+                }
+            }
+        }
+        p
+    }
+
+    #[test]
+    fn a_candidate_in_a_verified_basin_merges_and_a_distinct_one_does_not() {
+        let pts = corner();
+        let cloud = FeatureCloud { points: pts.clone(), fpfh: Vec::new() };
+        let opts = CoarseOptions::for_voxel(0.1);
+        let centroid = pts.iter().map(|p| Vector3::from(*p)).sum::<Vector3<f64>>() / pts.len() as f64;
+        let radius =
+            (pts.iter().map(|p| (Vector3::from(*p) - centroid).norm_squared()).sum::<f64>() / pts.len() as f64).sqrt();
+        let scene = Scene {
+            src: &cloud,
+            tgt: &cloud,
+            pairs: &[],
+            target_tree: KdTree::from_f64(&pts),
+            icp_target: IcpTarget::new(&pts, REFINE_NEIGHBOURS).ok(),
+            centroid,
+            radius,
+            tau2: opts.inlier_threshold_m.powi(2),
+            opts: &opts,
+        };
+        let near = |deg: f64, dx: f64| {
+            Isometry3::from_parts(
+                Translation3::new(dx, 0.02, 0.0),
+                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), deg.to_radians()),
+            )
+        };
+        let first = scene.verify(near(2.0, 0.03), &[]).expect("nothing verified yet: a candidate");
+        assert!(rotation_difference_rad(&first.target_from_source, &Isometry3::identity()) < 1e-3);
+        // A second start near the same answer polishes into its basin and merges ...
+        assert_eq!(scene.verify(near(-3.0, -0.04), &[first]), None);
+        // ... one far from it is verified on its own.
+        assert!(scene.verify(near(90.0, 0.0), &[first]).is_some());
+    }
 
     #[test]
     fn iteration_count_follows_the_inlier_ratio() {
