@@ -71,7 +71,8 @@ pub const GICP_EPSILON: f64 = 1e-3;
 /// Fewest pairs for an update (six unknowns).
 const MIN_PAIRS: usize = 6;
 
-/// A source point without a partner in the last pass.
+/// A source point without a partner in the last pass (no point of the target: the search
+/// is bounded by the correspondence distance alone).
 const NO_PARTNER: u32 = u32::MAX;
 
 /// The ICP variant (see the module docs).
@@ -376,12 +377,8 @@ pub fn icp_until(
                     let pt = t * Point3::from(*p);
                     // Bounded search (a little wider than the f64 test below, for the f32
                     // local frame): a point without a partner costs a few tree nodes.
-                    let q = target.tree.to_local([pt.x, pt.y, pt.z]);
-                    let found = match partner[j] {
-                        NO_PARTNER => target.tree.nearest_within(q, search_r),
-                        near => target.tree.nearest_within_from(q, search_r, near),
-                    };
-                    let Some(nb) = found else {
+                    let local = target.tree.to_local([pt.x, pt.y, pt.z]);
+                    let Some(nb) = target.tree.nearest_within_from(local, search_r, partner[j]) else {
                         partner[j] = NO_PARTNER;
                         continue;
                     };
