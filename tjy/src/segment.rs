@@ -52,6 +52,10 @@ pub struct Common {
     /// Validation crops per epoch.
     #[arg(long, default_value_t = 16)]
     pub val_crops: usize,
+    /// Validate on every point of the --val clouds (whole-scene inference) instead of
+    /// --val-crops crops: slower, and the epoch kept is the one inference does best with.
+    #[arg(long)]
+    pub val_whole: bool,
     /// Continue from OUT/checkpoint.
     #[arg(long)]
     pub resume: bool,
@@ -199,6 +203,7 @@ fn options(c: &Common, net: NetConfig, lr: f64, trainable: Trainable) -> TrainOp
         seed: c.seed,
         augment: AugmentOptions::default(),
         val_crops: if c.val.is_empty() { 0 } else { c.val_crops },
+        val_whole: c.val_whole,
         trainable,
         class_names: CLASS_NAMES.iter().map(|s| (*s).to_string()).collect(),
         replicas: c.replicas,

@@ -22,6 +22,7 @@
 
 use crate::config::NetConfig;
 use crate::data::{collate, make_sample, Augment, BalancedSampler, Prepared, IGNORE};
+use crate::infer::{infer, InferOptions};
 use crate::io::{load_model, save_model, ModelError};
 use crate::metrics::{Confusion, Scores};
 use crate::model::{Head, TjyRoadNet, HEAD_HIDDEN};
@@ -63,6 +64,12 @@ pub struct TrainOptions {
     pub augment: AugmentOptions,
     /// Validation crops per epoch (fixed across epochs).
     pub val_crops: usize,
+    /// Validate on every point of the validation clouds instead (whole-scene inference as
+    /// `tjy segment infer` runs it, crops of `points`): slower (a 380 k-point scene takes
+    /// ~8 s on 2 cores), but the epoch kept is chosen by what inference will do, not by a
+    /// few crops, whose mIoU swings by ±0.05 between neighbouring epochs.
+    #[serde(default)]
+    pub val_whole: bool,
     pub trainable: Trainable,
     pub class_names: Vec<String>,
     /// Forward and backward passes run at once, each on a share of the batch on a thread
@@ -409,7 +416,25 @@ pub fn train(
     let train_s: Vec<(&Prepared, BalancedSampler)> = train.iter().map(|p| (p, BalancedSampler::new(p, c))).collect();
     // Validation crops, made once.
     let val_owned: Vec<(&Prepared, BalancedSampler)> = val.iter().map(|p| (p, BalancedSampler::new(p, c))).collect();
-    let val_crops = crops(&val_owned, opts.val_crops, opts, Augment::NONE, opts.seed ^ 0xABCD_EF01);
+    let val_crops = if opts.val_whole {
+        Vec::new()
+    } else {
+        crops(&val_owned, opts.val_crops, opts, Augment::NONE, opts.seed ^ 0xABCD_EF01)
+    };
+    let validated = if opts.val_whole { !val.is_empty() } else { !val_crops.is_empty() };
+    let whole = InferOptions { points: opts.points, batch: opts.batch, ..InferOptions::default() };
+    let validate = |valid: &TjyRoadNet| -> Confusion {
+        let inner = device.clone().inner();
+        if opts.val_whole {
+            let mut conf = Confusion::new(c);
+            for p in val {
+                conf.add(&p.labels, &infer(valid, &opts.net, p, &whole, &inner).labels);
+            }
+            conf
+        } else {
+            evaluate_samples(valid, &opts.net, &val_crops, opts.batch, &inner)
+        }
+    };
 
     let ckpt = out.join("checkpoint");
     let state_path = ckpt.join("state.json");
@@ -467,7 +492,7 @@ pub fn train(
             }
             let train_scores = conf.scores(&CLASS_NAMES);
             let valid = model.valid();
-            let vconf = evaluate_samples(&valid, &opts.net, &val_crops, opts.batch, &device.clone().inner());
+            let vconf = validate(&valid);
             let vs = vconf.scores(&CLASS_NAMES);
             let log = EpochLog {
                 epoch: epoch + 1,
@@ -489,7 +514,7 @@ pub fn train(
                 log.seconds
             );
             write_csv_row(&mut csv, &log, out)?;
-            let better = val_crops.is_empty() || log.val_miou > state.best_miou;
+            let better = !validated || log.val_miou > state.best_miou;
             if better {
                 state.best_miou = log.val_miou;
                 save_model(&valid, &opts.net, &out.join("model"))?;

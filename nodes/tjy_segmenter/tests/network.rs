@@ -9,7 +9,8 @@ use std::path::PathBuf;
 use tjy_cloud::Cloud;
 use tjy_segmenter::config::NetConfig;
 use tjy_segmenter::data::{collate, make_sample, Augment, Prepared};
-use tjy_segmenter::train::{train, AugmentOptions, TrainOptions, Trainable};
+use tjy_segmenter::metrics::Confusion;
+use tjy_segmenter::train::{train, AugmentOptions, TrainOptions, Trainable, CLASS_NAMES};
 use tjy_segmenter::{infer, load_model, save_model, InferOptions, ModelError, TjyRoadNet};
 
 /// A ground plane (class 1) with boxes standing on it (class 6) and thin poles (class 4).
@@ -76,6 +77,45 @@ fn forward_shapes_for_every_variant() {
 }
 
 #[test]
+fn whole_scene_validation_scores_every_point_as_inference_does() {
+    let cfg = tiny();
+    let train_cloud = Prepared::new(&scene(1, 6_000), cfg.num_classes);
+    let val_cloud = Prepared::new(&scene(2, 3_000), cfg.num_classes);
+    let out = tmp("val_whole");
+    let opts = TrainOptions {
+        net: cfg.clone(),
+        points: 1024,
+        batch: 2,
+        steps_per_epoch: 2,
+        epochs: 1,
+        lr: 0.01,
+        lr_decay: 0.95,
+        seed: 3,
+        augment: AugmentOptions::default(),
+        val_crops: 0,
+        val_whole: true,
+        trainable: Trainable::All,
+        class_names: vec![],
+        replicas: 1,
+    };
+    let device = Device::flex();
+    device.seed(1);
+    let model = TjyRoadNet::new(&cfg, &device);
+    let log =
+        train(model, &opts, std::slice::from_ref(&train_cloud), std::slice::from_ref(&val_cloud), &out, false).unwrap();
+    // The epoch's validation figures are those of inferring the whole validation cloud
+    // with the saved model.
+    let (m, c) = load_model(&out.join("model"), &device).unwrap();
+    let pred = infer(&m, &c, &val_cloud, &InferOptions { points: 1024, batch: 2, ..Default::default() }, &device);
+    assert_eq!(pred.labels.len(), val_cloud.len());
+    let mut conf = Confusion::new(cfg.num_classes);
+    conf.add(&val_cloud.labels, &pred.labels);
+    let s = conf.scores(&CLASS_NAMES);
+    assert_eq!((log[0].val_oa, log[0].val_miou), (s.oa, s.miou));
+    assert!(s.oa > 0.0);
+}
+
+#[test]
 fn learns_save_load_identical_and_named_errors() {
     let cfg = tiny();
     let train_cloud = Prepared::new(&scene(1, 20_000), cfg.num_classes);
@@ -92,6 +132,7 @@ fn learns_save_load_identical_and_named_errors() {
         seed: 7,
         augment: AugmentOptions::default(),
         val_crops: 4,
+        val_whole: false,
         trainable: Trainable::All,
         class_names: vec![],
         replicas: 2,
@@ -155,6 +196,7 @@ fn training_is_deterministic_and_resumes_exactly() {
         seed: 5,
         augment: AugmentOptions::default(),
         val_crops: 0,
+        val_whole: false,
         trainable: Trainable::All,
         class_names: vec![],
         replicas: 2,
