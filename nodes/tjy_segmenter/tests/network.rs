@@ -76,6 +76,27 @@ fn forward_shapes_for_every_variant() {
     }
 }
 
+/// The tests' training options: 1,024-point crops, batch 2, lr 0.01 falling 5 % an epoch,
+/// two shares; each test sets its own steps, epochs, seed and validation.
+fn train_options(cfg: &NetConfig) -> TrainOptions {
+    TrainOptions {
+        net: cfg.clone(),
+        points: 1024,
+        batch: 2,
+        steps_per_epoch: 1,
+        epochs: 1,
+        lr: 0.01,
+        lr_decay: 0.95,
+        seed: 0,
+        augment: AugmentOptions::default(),
+        val_crops: 0,
+        val_whole: false,
+        trainable: Trainable::All,
+        class_names: vec![],
+        replicas: 2,
+    }
+}
+
 #[test]
 fn whole_scene_validation_scores_every_point_as_inference_does() {
     let cfg = tiny();
@@ -83,20 +104,13 @@ fn whole_scene_validation_scores_every_point_as_inference_does() {
     let val_cloud = Prepared::new(&scene(2, 3_000), cfg.num_classes);
     let out = tmp("val_whole");
     let opts = TrainOptions {
-        net: cfg.clone(),
-        points: 1024,
-        batch: 2,
         steps_per_epoch: 2,
         epochs: 1,
-        lr: 0.01,
-        lr_decay: 0.95,
         seed: 3,
-        augment: AugmentOptions::default(),
         val_crops: 0,
         val_whole: true,
-        trainable: Trainable::All,
-        class_names: vec![],
         replicas: 1,
+        ..train_options(&cfg)
     };
     let device = Device::flex();
     device.seed(1);
@@ -121,22 +135,7 @@ fn learns_save_load_identical_and_named_errors() {
     let train_cloud = Prepared::new(&scene(1, 20_000), cfg.num_classes);
     let val_cloud = Prepared::new(&scene(2, 8_000), cfg.num_classes);
     let out = tmp("train");
-    let opts = TrainOptions {
-        net: cfg.clone(),
-        points: 1024,
-        batch: 2,
-        steps_per_epoch: 8,
-        epochs: 3,
-        lr: 0.01,
-        lr_decay: 0.95,
-        seed: 7,
-        augment: AugmentOptions::default(),
-        val_crops: 4,
-        val_whole: false,
-        trainable: Trainable::All,
-        class_names: vec![],
-        replicas: 2,
-    };
+    let opts = TrainOptions { steps_per_epoch: 8, epochs: 3, seed: 7, val_crops: 4, ..train_options(&cfg) };
     let device = Device::flex();
     device.seed(1);
     let model = TjyRoadNet::new(&cfg, &device);
@@ -186,20 +185,13 @@ fn training_is_deterministic_and_resumes_exactly() {
     let cfg = tiny();
     let cloud = Prepared::new(&scene(3, 6_000), cfg.num_classes);
     let opts = |epochs| TrainOptions {
-        net: cfg.clone(),
         points: 512,
-        batch: 2,
         steps_per_epoch: 3,
         epochs,
-        lr: 0.01,
         lr_decay: 0.9,
         seed: 5,
-        augment: AugmentOptions::default(),
         val_crops: 0,
-        val_whole: false,
-        trainable: Trainable::All,
-        class_names: vec![],
-        replicas: 2,
+        ..train_options(&cfg)
     };
     let device = Device::flex();
     let iopts = InferOptions { points: 512, batch: 2, min_votes: 1, seed: 0, ..Default::default() };
