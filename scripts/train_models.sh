@@ -3,7 +3,7 @@
 # this machine (2 cores: each training run is sized to finish within ~45 minutes; the
 # issue allows 60).
 #
-#   scripts/train_models.sh [worlds|laser|image|kitti|kitti_scratch|eval|all]   (default: all)
+#   scripts/train_models.sh [worlds|laser|image|calibrate|kitti|kitti_scratch|eval|all]   (default: all)
 #
 # Data: test-world scenes of the `small` preset, seeds 11-13 for training, 14 for
 # validation (best-epoch selection); seed 99 is the held-out test scene and is never
@@ -16,7 +16,10 @@
 # random weights with the same budget (15 x 20 steps), evaluated on 000750 beside it
 # (out/train/kitti_scratch, not shipped). Both run each batch as one share (--replicas 1),
 # one trainer for the pair: on these short runs the two-share trainer gave the opposite
-# order (BENCHMARKS.md). `worlds` only generates the training scenes.
+# order (BENCHMARKS.md). `worlds` only generates the training scenes. After training,
+# the laser and image models are calibrated on the validation world 14 (`tjy segment
+# calibrate`: per-class decision offsets that undo the prior class-balanced training
+# leaves; `calibrate` re-runs only that step).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/tjyroad/target}"
@@ -53,17 +56,28 @@ ship() { # run dir → models/NAME
     cp "$1/metrics.csv" "models/$2.metrics.csv"
 }
 
+calibrate() { # models/NAME, fitted on world 14's NAME cloud, in place
+    "$TJY" segment calibrate --model "models/$1" --val "$WORK/w14/$1.ply" --out "models/$1" \
+        --points 4096 --json > "$WORK/$1.calibrate.json"
+}
+
 if [ "$what" = laser ] || [ "$what" = all ]; then
     /usr/bin/time -v "$TJY" segment train --variant laser \
         --data "$WORK"/w1{1,2,3}/laser.ply --val "$WORK/w14/laser.ply" --out "$WORK/laser" \
         --points 4096 --batch 4 --epochs 40 --steps 50 --val-crops 16 --seed 1 2> "$WORK/laser.time"
     ship "$WORK/laser" laser
+    calibrate laser
 fi
 if [ "$what" = image ] || [ "$what" = all ]; then
     /usr/bin/time -v "$TJY" segment train --variant image \
         --data "$WORK"/w1{1,2,3}/image.ply --val "$WORK/w14/image.ply" --out "$WORK/image" \
         --points 4096 --batch 4 --epochs 40 --steps 50 --val-crops 16 --seed 1 2> "$WORK/image.time"
     ship "$WORK/image" image
+    calibrate image
+fi
+if [ "$what" = calibrate ]; then
+    calibrate laser
+    calibrate image
 fi
 if [ "$what" = kitti ] || [ "$what" = all ]; then
     "$TJY" segment finetune --model models/laser --classes 7 --all-layers --lr 0.01 \

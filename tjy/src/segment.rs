@@ -21,6 +21,9 @@ pub enum SegmentCommand {
     Eval(EvalArgs),
     /// Label every point of a cloud.
     Infer(InferArgs),
+    /// Fit per-class decision offsets on labelled validation clouds (undoes the class
+    /// prior that balanced training leaves) and write the calibrated model.
+    Calibrate(CalibrateArgs),
 }
 
 #[derive(Args, Debug)]
@@ -130,7 +133,17 @@ pub struct InferArgs {
     /// (float32). An input `label` is kept as `label_in`.
     #[arg(long)]
     pub out: PathBuf,
-    /// Points per crop (default: the model's training crop size, else 8192).
+    #[command(flatten)]
+    pub cover: CoverArgs,
+    /// Print a JSON summary.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// How inference covers a scene (`tjy segment infer` and `calibrate`).
+#[derive(Args, Debug)]
+pub struct CoverArgs {
+    /// Points per crop (default 8192; the shipped models were trained on 4,096-point crops).
     #[arg(long)]
     pub points: Option<usize>,
     #[arg(long, default_value_t = 4)]
@@ -153,6 +166,38 @@ pub struct InferArgs {
     pub forwards: usize,
     #[arg(long)]
     pub threads: Option<usize>,
+}
+
+impl CoverArgs {
+    fn options(&self) -> Result<InferOptions> {
+        let opts = InferOptions {
+            points: self.points.unwrap_or(8192),
+            batch: self.batch,
+            min_votes: self.votes,
+            seed: self.seed,
+            leaf: self.leaf,
+            voxel: self.voxel,
+            forwards: self.forwards,
+        };
+        opts.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+        Ok(opts)
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct CalibrateArgs {
+    /// laser, image, kitti or a path: the model to calibrate.
+    #[arg(long)]
+    pub model: String,
+    /// Labelled validation clouds (not the clouds it will be evaluated on).
+    #[arg(long, required = true, num_args = 1..)]
+    pub val: Vec<PathBuf>,
+    /// Where the calibrated model goes (BASE: BASE.json + BASE.bpk; may be the model itself).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Cover the validation clouds as the model will be used.
+    #[command(flatten)]
+    pub cover: CoverArgs,
     /// Print a JSON summary.
     #[arg(long)]
     pub json: bool,
@@ -164,6 +209,7 @@ pub fn run(c: SegmentCommand) -> Result<()> {
         SegmentCommand::Finetune(a) => run_finetune(a),
         SegmentCommand::Eval(a) => run_eval(a),
         SegmentCommand::Infer(a) => run_infer(a),
+        SegmentCommand::Calibrate(a) => run_calibrate(a),
     }
 }
 
@@ -317,23 +363,14 @@ fn run_eval(a: EvalArgs) -> Result<()> {
 }
 
 fn run_infer(a: InferArgs) -> Result<()> {
-    set_threads(a.threads);
+    set_threads(a.cover.threads);
     let device = Device::flex();
     let path = tjy_segmenter::io::resolve_model(&a.model);
     let (model, cfg) = load_model(&path, &device)?;
     let mut cloud: Cloud = tjy_cloud::read(&a.input)?;
     let t0 = std::time::Instant::now();
     let prep = Prepared::new(&cloud, cfg.num_classes);
-    let opts = InferOptions {
-        points: a.points.unwrap_or(8192),
-        batch: a.batch,
-        min_votes: a.votes,
-        seed: a.seed,
-        leaf: a.leaf,
-        voxel: a.voxel,
-        forwards: a.forwards,
-    };
-    opts.validate().map_err(|e| anyhow::anyhow!("tjy segment infer: {e}"))?;
+    let opts = a.cover.options().context("tjy segment infer")?;
     let pred = infer(&model, &cfg, &prep, &opts, &device);
     let secs = t0.elapsed().as_secs_f64();
     if let Some(old) = cloud.label.take() {
@@ -359,6 +396,52 @@ fn run_infer(a: InferArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
         eprintln!("labelled {} points in {secs:.1} s ({} crops) → {}", cloud.len(), pred.crops, a.out.display());
+    }
+    Ok(())
+}
+
+fn run_calibrate(a: CalibrateArgs) -> Result<()> {
+    set_threads(a.cover.threads);
+    let device = Device::flex();
+    let path = tjy_segmenter::io::resolve_model(&a.model);
+    let (model, mut cfg) = load_model(&path, &device)?;
+    let opts = a.cover.options().context("tjy segment calibrate")?;
+    let c = cfg.num_classes;
+    let (mut probs, mut truth) = (Vec::new(), Vec::new());
+    for (p, prep) in a.val.iter().zip(read_labelled(&a.val, c)?) {
+        let pred = infer(&model, &cfg, &prep, &opts, &device);
+        if pred.probs.len() != prep.len() * c {
+            bail!("{}: inference gave {} scores for {} points", p.display(), pred.probs.len(), prep.len());
+        }
+        probs.extend_from_slice(&pred.probs);
+        truth.extend_from_slice(&prep.labels);
+    }
+    let names: Vec<&str> = CLASS_NAMES.iter().copied().chain(std::iter::repeat("class")).take(c).collect();
+    let cal = tjy_segmenter::calibrate::fit_class_bias(&probs, &truth, c, &names);
+    cfg.class_bias = cal.bias.clone();
+    tjy_segmenter::io::save_description(&path, &cfg, burn::module::Module::num_params(&model), &a.out)?;
+    let iou = |s: &tjy_segmenter::Scores| -> serde_json::Map<String, serde_json::Value> {
+        s.iou.iter().map(|(n, v)| (n.clone(), json!(v))).collect()
+    };
+    let summary = json!({
+        "model": path.display().to_string(), "out": a.out.display().to_string(),
+        "class_bias": cal.bias, "sweeps": cal.sweeps, "points": cal.after.points,
+        "before": {"oa": cal.before.oa, "miou": cal.before.miou, "iou": iou(&cal.before)},
+        "after": {"oa": cal.after.oa, "miou": cal.after.miou, "iou": iou(&cal.after)},
+    });
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        eprintln!(
+            "validation mIoU {:.4} → {:.4}, OA {:.4} → {:.4} ({} points); offsets {:?} → {}",
+            cal.before.miou,
+            cal.after.miou,
+            cal.before.oa,
+            cal.after.oa,
+            cal.after.points,
+            cal.bias,
+            a.out.display()
+        );
     }
     Ok(())
 }

@@ -116,6 +116,34 @@ fn train_infer_eval_finetune() {
     assert!(absent.contains(&"car".to_string()), "classes without truth are listed: {absent:?}");
     assert_eq!(e["iou"].as_object().unwrap().len(), 3);
 
+    // Calibrate: offsets fitted on the validation cloud, the weights file copied as it is,
+    // and the calibrated model's labels score what calibrate reported.
+    let cal = dir.join("cal");
+    let s = ok(tjy()
+        .args(["segment", "calibrate", "--model"])
+        .arg(run.join("model"))
+        .arg("--val")
+        .arg(&val)
+        .arg("--out")
+        .arg(&cal)
+        .args(["--points", "512", "--json"]));
+    let c: serde_json::Value = serde_json::from_str(&s).unwrap();
+    assert_eq!(c["class_bias"].as_array().unwrap().len(), 7, "{c}");
+    assert!(c["after"]["miou"].as_f64().unwrap() >= c["before"]["miou"].as_f64().unwrap(), "{c}");
+    assert_eq!(std::fs::read(cal.with_extension("bpk")).unwrap(), std::fs::read(run.join("model.bpk")).unwrap());
+    let cal_pred = dir.join("cal_pred.ply");
+    ok(tjy()
+        .args(["segment", "infer", "--model"])
+        .arg(&cal)
+        .arg("--in")
+        .arg(&val)
+        .arg("--out")
+        .arg(&cal_pred)
+        .args(["--points", "512"]));
+    let s = ok(tjy().args(["segment", "eval", "--pred"]).arg(&cal_pred).arg("--truth").arg(&val).arg("--json"));
+    let e: serde_json::Value = serde_json::from_str(&s).unwrap();
+    assert_eq!(e["miou"], c["after"]["miou"], "{e}");
+
     // Fine-tune: new head, decoder layer 4 only.
     let ft = dir.join("ft");
     ok(tjy()

@@ -52,6 +52,12 @@ pub struct NetConfig {
     pub dilations: Vec<usize>,
     /// Dropout before the last head layer.
     pub dropout: f64,
+    /// Per-class offsets added to the log of each point's mean predicted probability
+    /// before the argmax (empty: none). Class-balanced training shifts the network's
+    /// priors towards the rare classes; `tjy segment calibrate` fits these offsets on
+    /// validation clouds to undo that shift ([`crate::calibrate`]).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub class_bias: Vec<f64>,
 }
 
 impl NetConfig {
@@ -71,6 +77,7 @@ impl NetConfig {
             dilation: true,
             dilations: vec![2, 4, 6],
             dropout: 0.5,
+            class_bias: Vec::new(),
         }
     }
 
@@ -177,6 +184,12 @@ impl NetConfig {
         }
         if !(0.0..1.0).contains(&self.dropout) {
             return Err(format!("dropout {} not in [0, 1)", self.dropout));
+        }
+        if !self.class_bias.is_empty() && self.class_bias.len() != self.num_classes {
+            return Err(format!("class_bias has {} values for {} classes", self.class_bias.len(), self.num_classes));
+        }
+        if let Some(b) = self.class_bias.iter().find(|b| !b.is_finite()) {
+            return Err(format!("class_bias holds {b}: every offset must be finite"));
         }
         Ok(())
     }

@@ -8,7 +8,8 @@
 //! the cell point closest to its centroid, which holds the cell and a margin of context
 //! around it. Points that no cell crop reached (corners of elongated cells) then get crops
 //! centred on them in a seeded random order, until every point has `min_votes`
-//! predictions. With `leaf` 0 only that random cover runs; it places each new crop next
+//! predictions. The label is the argmax after the model's calibration offsets, if it has
+//! any ([`crate::calibrate`]). With `leaf` 0 only that random cover runs; it places each new crop next
 //! to covered ground and so covers the scene ~2.4 times over, against ~1.6 for cells of
 //! 0.7 N (the same accuracy on the test world; `BENCHMARKS.md`).
 //!
@@ -89,6 +90,9 @@ impl InferOptions {
 pub struct Prediction {
     pub labels: Vec<u8>,
     pub confidence: Vec<f32>,
+    /// Each point's mean predicted probability per class (`labels.len() × classes`,
+    /// row-major; all zero for a point no crop held): what calibration fits on.
+    pub probs: Vec<f32>,
     /// Crops inferred.
     pub crops: usize,
     /// Points the network saw (after `voxel`).
@@ -118,7 +122,14 @@ fn spread(p: &Prepared, sub: &Prepared, pred: Prediction) -> Prediction {
     let nearest: Vec<Option<u32>> = p.xyz.par_iter().map(|&q| sub.tree.nearest(q).map(|nb| nb.index)).collect();
     let labels = nearest.iter().map(|n| n.map_or(crate::data::IGNORE, |i| pred.labels[i as usize])).collect();
     let confidence = nearest.iter().map(|n| n.map_or(0.0, |i| pred.confidence[i as usize])).collect();
-    Prediction { labels, confidence, ..pred }
+    let c = if sub.is_empty() { 0 } else { pred.probs.len() / sub.len() };
+    let mut probs = vec![0f32; p.len() * c];
+    for (row, n) in probs.chunks_mut(c.max(1)).zip(&nearest) {
+        if let Some(i) = n {
+            row.copy_from_slice(&pred.probs[*i as usize * c..(*i as usize + 1) * c]);
+        }
+    }
+    Prediction { labels, confidence, probs, ..pred }
 }
 
 /// Balanced kd partition of the finite points of `xyz` into cells of at most `leaf`
@@ -256,6 +267,7 @@ fn infer_all(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOpti
     let none = Prediction {
         labels: Vec::new(),
         confidence: Vec::new(),
+        probs: Vec::new(),
         crops: 0,
         inferred_points: n,
         crop_s: 0.0,
@@ -301,21 +313,15 @@ fn infer_all(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOpti
             }
         }
     });
-    let mut labels = Vec::with_capacity(n);
-    let mut confidence = Vec::with_capacity(n);
-    for row in scores.chunks(c) {
+    // Summed votes → mean probabilities, which calibration fits on and the labels follow.
+    for row in scores.chunks_mut(c) {
         let total: f32 = row.iter().sum();
-        let mut best = 0;
-        for (j, &v) in row.iter().enumerate() {
-            if v > row[best] {
-                best = j;
-            }
+        if total > 0.0 {
+            row.iter_mut().for_each(|v| *v /= total);
         }
-        // No vote (a non-finite point): unlabelled.
-        labels.push(if total > 0.0 { best as u8 } else { crate::data::IGNORE });
-        confidence.push(if total > 0.0 { row[best] / total } else { 0.0 });
     }
-    Prediction { labels, confidence, crops, crop_s, network_s, ..none }
+    let (labels, confidence) = crate::calibrate::decide(&scores, c, &cfg.class_bias);
+    Prediction { labels, confidence, probs: scores, crops, crop_s, network_s, ..none }
 }
 
 #[cfg(test)]

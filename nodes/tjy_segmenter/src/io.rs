@@ -55,17 +55,45 @@ pub fn model_paths(base: &Path) -> (PathBuf, PathBuf) {
 /// [`ModelError::Io`] / [`ModelError::Record`] naming the file.
 pub fn save_model(model: &TjyRoadNet, net: &NetConfig, base: &Path) -> Result<(), ModelError> {
     let (json, bpk) = model_paths(base);
-    if let Some(dir) = json.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|source| ModelError::Io { path: dir.to_path_buf(), source })?;
-    }
-    let meta = ModelMeta { format: FORMAT.into(), net: net.clone(), parameters: model.num_params() };
-    let text = serde_json::to_string_pretty(&meta)
-        .map_err(|e| ModelError::Meta { path: json.clone(), message: e.to_string() })?;
+    make_parent(&json)?;
     // Weights first, description last: a description means the weights beside it are whole.
     let tmp = with_ext(&bpk, ".tmp");
     model.clone().save_file(&tmp).map_err(|e| ModelError::Record { path: tmp.clone(), message: e.to_string() })?;
     std::fs::rename(&tmp, &bpk).map_err(|source| ModelError::Io { path: bpk.clone(), source })?;
-    std::fs::write(&json, text).map_err(|source| ModelError::Io { path: json, source })
+    write_description(net, model.num_params(), &json)
+}
+
+/// Writes model `from`'s weights file unchanged under `base` (nothing to copy when it is
+/// the same file), then `BASE.json` describing it as `net`: a new description of the same
+/// weights (e.g. calibration offsets), with no rewrite of the weights' bytes.
+///
+/// # Errors
+/// [`ModelError::Io`] naming the file.
+pub fn save_description(from: &Path, net: &NetConfig, parameters: usize, base: &Path) -> Result<(), ModelError> {
+    let (_, src) = model_paths(from);
+    let (json, bpk) = model_paths(base);
+    make_parent(&json)?;
+    let same = matches!((src.canonicalize(), bpk.canonicalize()), (Ok(a), Ok(b)) if a == b);
+    if !same {
+        let tmp = with_ext(&bpk, ".tmp");
+        std::fs::copy(&src, &tmp).map_err(|source| ModelError::Io { path: src.clone(), source })?;
+        std::fs::rename(&tmp, &bpk).map_err(|source| ModelError::Io { path: bpk.clone(), source })?;
+    }
+    write_description(net, parameters, &json)
+}
+
+fn make_parent(path: &Path) -> Result<(), ModelError> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|source| ModelError::Io { path: dir.to_path_buf(), source })?;
+    }
+    Ok(())
+}
+
+fn write_description(net: &NetConfig, parameters: usize, json: &Path) -> Result<(), ModelError> {
+    let meta = ModelMeta { format: FORMAT.into(), net: net.clone(), parameters };
+    let text = serde_json::to_string_pretty(&meta)
+        .map_err(|e| ModelError::Meta { path: json.to_path_buf(), message: e.to_string() })?;
+    std::fs::write(json, text).map_err(|source| ModelError::Io { path: json.to_path_buf(), source })
 }
 
 /// Reads the description of model `base`.

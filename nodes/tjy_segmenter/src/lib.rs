@@ -8,12 +8,14 @@
 //!   the random-sampling pyramid;
 //! - [`train`]: seeded, resumable training and fine-tuning with per-epoch metrics;
 //! - [`infer`]: whole-scene inference with overlapping crops and votes;
+//! - [`calibrate`]: per-class decision offsets fitted on validation clouds;
 //! - [`metrics`]: OA, IoU, mIoU; [`io`]: model files;
 //! - [`node`]: the `tjy_segmenter` node.
 
 // Unit tests may unwrap: a failed unwrap there is a failed test.
 #![cfg_attr(test, allow(clippy::unwrap_used))]
 
+pub mod calibrate;
 pub mod config;
 pub mod data;
 pub mod infer;

@@ -349,7 +349,8 @@ pub fn with_new_head(
     device: &Device,
 ) -> (TjyRoadNet, NetConfig) {
     device.seed(seed);
-    let cfg = NetConfig { num_classes, ..src_cfg.clone() };
+    // The source's calibration belongs to its own head.
+    let cfg = NetConfig { num_classes, class_bias: Vec::new(), ..src_cfg.clone() };
     source.head = Head::new(2 * cfg.dims[0], num_classes, cfg.dropout, device);
     (source, cfg)
 }

@@ -7,6 +7,7 @@
 use burn::tensor::Device;
 use std::path::PathBuf;
 use tjy_cloud::Cloud;
+use tjy_segmenter::calibrate::fit_class_bias;
 use tjy_segmenter::config::NetConfig;
 use tjy_segmenter::data::{collate, make_sample, Augment, Prepared};
 use tjy_segmenter::metrics::Confusion;
@@ -154,6 +155,31 @@ fn learns_save_load_identical_and_named_errors() {
     let b = infer(&m2, &c2, &val_cloud, &iopts, &device);
     assert_eq!((&a.labels, &a.confidence, a.crops), (&b.labels, &b.confidence, b.crops));
     assert_eq!(a.labels.len(), val_cloud.len());
+
+    // Calibration: offsets fitted on the validation cloud's probabilities never lower its
+    // mIoU, travel with the model, and the loaded model's labels score what the fit said.
+    let cal = fit_class_bias(&a.probs, &val_cloud.labels, c1.num_classes, &CLASS_NAMES);
+    assert!(cal.after.miou >= cal.before.miou);
+    let mut before = Confusion::new(c1.num_classes);
+    before.add(&val_cloud.labels, &a.labels);
+    assert_eq!(before.scores(&CLASS_NAMES), cal.before);
+    let calibrated = NetConfig { class_bias: cal.bias.clone(), ..c1.clone() };
+    save_model(&m1, &calibrated, &out.join("calibrated")).unwrap();
+    let (m3, c3) = load_model(&out.join("calibrated"), &device).unwrap();
+    assert_eq!(c3.class_bias, cal.bias);
+    let d = infer(&m3, &c3, &val_cloud, &iopts, &device);
+    let mut after = Confusion::new(c1.num_classes);
+    after.add(&val_cloud.labels, &d.labels);
+    assert_eq!(after.scores(&CLASS_NAMES), cal.after);
+    // Offsets of the wrong count: a named error.
+    let text = std::fs::read_to_string(out.join("calibrated.json")).unwrap();
+    let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    v["net"]["class_bias"] = serde_json::json!([0.5, 0.0]);
+    std::fs::write(out.join("calibrated.json"), v.to_string()).unwrap();
+    match load_model(&out.join("calibrated"), &device) {
+        Err(ModelError::Meta { message, .. }) => assert!(message.contains("class_bias"), "{message}"),
+        other => panic!("expected a description error, got {other:?}"),
+    }
 
     // Weights of another shape: a named error.
     let other = NetConfig { dims: vec![8, 16, 32, 64], ..cfg.clone() };
