@@ -19,7 +19,8 @@
 # order (BENCHMARKS.md). `worlds` only generates the training scenes. After training,
 # the laser and image models are calibrated on the validation world 14 (`tjy segment
 # calibrate`: per-class decision offsets that undo the prior class-balanced training
-# leaves; `calibrate` re-runs only that step).
+# leaves; `calibrate` re-runs only that step), with every point taking two centre-weighed
+# votes, as `eval` then infers the held-out world 99.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/tjyroad/target}"
@@ -58,7 +59,7 @@ ship() { # run dir → models/NAME
 
 calibrate() { # models/NAME, fitted on world 14's NAME cloud, in place
     "$TJY" segment calibrate --model "models/$1" --val "$WORK/w14/$1.ply" --out "models/$1" \
-        --points 4096 --json > "$WORK/$1.calibrate.json"
+        --points 4096 --votes 2 --json > "$WORK/$1.calibrate.json"
 }
 
 if [ "$what" = laser ] || [ "$what" = all ]; then
@@ -98,7 +99,8 @@ if [ "$what" = kitti_scratch ] || [ "$what" = all ]; then
 fi
 if [ "$what" = eval ] || [ "$what" = all ]; then
     for m in laser image; do
-        "$TJY" segment infer --model "models/$m" --in "$WORK/w99/$m.ply" --out "$WORK/w99_$m.pred.ply" --points 4096
+        # Two centre-weighed votes per point, as the models are calibrated.
+        "$TJY" segment infer --model "models/$m" --in "$WORK/w99/$m.ply" --out "$WORK/w99_$m.pred.ply" --points 4096 --votes 2
         "$TJY" segment eval --pred "$WORK/w99_$m.pred.ply" --truth "$WORK/w99/$m.ply" --json > "models/$m.eval_w99.json"
     done
     kitti_truth

@@ -164,6 +164,10 @@ pub struct CoverArgs {
     /// Forward passes at once, each on a share of the batch.
     #[arg(long, default_value_t = InferOptions::default().forwards)]
     pub forwards: usize,
+    /// Where crops overlap, a vote weighs exp(-FALLOFF·d²/r²) by the point's distance d
+    /// from the crop's centre (r: the crop's radius); 0: equal votes.
+    #[arg(long, default_value_t = InferOptions::default().falloff)]
+    pub falloff: f32,
     #[arg(long)]
     pub threads: Option<usize>,
 }
@@ -178,6 +182,7 @@ impl CoverArgs {
             leaf: self.leaf,
             voxel: self.voxel,
             forwards: self.forwards,
+            falloff: self.falloff,
         };
         opts.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
         Ok(opts)

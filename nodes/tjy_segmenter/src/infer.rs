@@ -8,7 +8,10 @@
 //! the cell point closest to its centroid, which holds the cell and a margin of context
 //! around it. Points that no cell crop reached (corners of elongated cells) then get crops
 //! centred on them in a seeded random order, until every point has `min_votes`
-//! predictions. The label is the argmax after the model's calibration offsets, if it has
+//! predictions. Overlapping votes are weighed by how central the point is in each crop
+//! (`falloff`): points near a crop's rim lack context on one side, and on the test world
+//! every point taking a second vote, centre-weighed, lifts the laser model's mIoU by
+//! 0.05 (`BENCHMARKS.md`). The label is the argmax after the model's calibration offsets, if it has
 //! any ([`crate::calibrate`]). With `leaf` 0 only that random cover runs; it places each new crop next
 //! to covered ground and so covers the scene ~2.4 times over, against ~1.6 for cells of
 //! 0.7 N (the same accuracy on the test world; `BENCHMARKS.md`).
@@ -52,11 +55,16 @@ pub struct InferOptions {
     /// crop): most of the network's operators run on one thread, so a second pass uses a
     /// second core (1.5× on 2 cores, the same bytes out).
     pub forwards: usize,
+    /// A crop's vote for a point weighs `exp(-falloff · d² / r²)`, `d` the point's distance
+    /// from the crop's centroid and `r` the crop's radius: where crops overlap, the one
+    /// that holds the point nearer its centre (with context all round) counts most. 0:
+    /// equal votes. Matters only where points have several votes (`min_votes` > 1).
+    pub falloff: f32,
 }
 
 impl Default for InferOptions {
     fn default() -> Self {
-        Self { points: 8192, batch: 4, min_votes: 1, seed: 0, leaf: 0.7, voxel: 0.0, forwards: 2 }
+        Self { points: 8192, batch: 4, min_votes: 1, seed: 0, leaf: 0.7, voxel: 0.0, forwards: 2, falloff: 2.0 }
     }
 }
 
@@ -80,6 +88,9 @@ impl InferOptions {
         }
         if !(self.voxel.is_finite() && self.voxel >= 0.0) {
             return Err(format!("voxel {} is not a finite size ≥ 0", self.voxel));
+        }
+        if !(self.falloff.is_finite() && self.falloff >= 0.0) {
+            return Err(format!("falloff {} is not a finite weight ≥ 0", self.falloff));
         }
         Ok(())
     }
@@ -277,6 +288,7 @@ fn infer_all(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOpti
         return none;
     }
     let mut scores = vec![0f32; n * c];
+    let falloff = opts.falloff;
     let (mut crops, mut crop_s, mut network_s) = (0usize, 0.0, 0.0);
     std::thread::scope(|s| {
         // One batch gathered ahead of the network.
@@ -303,10 +315,13 @@ fn infer_all(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOpti
             for (part, (prob, m)) in b.samples.chunks(share.max(1)).zip(&probs) {
                 let m = *m;
                 for (k, sample) in part.iter().enumerate() {
+                    let d2 = |q: &[f32; 3]| q[0] * q[0] + q[1] * q[1] + q[2] * q[2];
+                    let r2 = sample.xyz.iter().map(d2).fold(0f32, f32::max).max(1e-12);
                     for (j, &pt) in sample.points.iter().enumerate() {
                         let Some(row) = prob.get((k * m + j) * c..(k * m + j + 1) * c) else { continue };
+                        let w = if falloff > 0.0 { (-falloff * d2(&sample.xyz[j]) / r2).exp() } else { 1.0 };
                         for (acc, v) in scores[pt as usize * c..(pt as usize + 1) * c].iter_mut().zip(row) {
-                            *acc += v;
+                            *acc += v * w;
                         }
                     }
                 }
@@ -348,6 +363,8 @@ mod tests {
         assert!(bad.validate().unwrap_err().contains("leaf"));
         let bad = InferOptions { voxel: f64::NAN, ..Default::default() };
         assert!(bad.validate().unwrap_err().contains("voxel"));
+        let bad = InferOptions { falloff: -1.0, ..Default::default() };
+        assert!(bad.validate().unwrap_err().contains("falloff"));
         InferOptions::default().validate().unwrap();
     }
 }

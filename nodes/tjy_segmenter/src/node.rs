@@ -82,6 +82,9 @@ fn forwards() -> usize {
 fn leaf() -> f64 {
     InferOptions::default().leaf
 }
+fn falloff() -> f32 {
+    InferOptions::default().falloff
+}
 
 /// Params of the `tjy_segmenter` node.
 #[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
@@ -109,6 +112,10 @@ pub struct SegmenterParams {
     /// Forward passes at once, each on a share of the batch (≥ 1).
     #[serde(default = "forwards")]
     pub forwards: usize,
+    /// Where crops overlap (`votes` > 1), a vote weighs `exp(-falloff · d² / r²)` by the
+    /// point's distance from the crop's centre; 0: equal votes.
+    #[serde(default = "falloff")]
+    pub falloff: f32,
     #[serde(default)]
     pub schedule: Schedule,
 }
@@ -130,6 +137,7 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
         leaf: p.leaf,
         voxel: p.voxel,
         forwards: p.forwards,
+        falloff: p.falloff,
     };
     base.validate().map_err(|e| format!("{name}: {e}"))?;
     let device = Device::flex();
