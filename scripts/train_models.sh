@@ -6,8 +6,8 @@
 #   scripts/train_models.sh [worlds|laser|image|calibrate|kitti|kitti_scratch|eval|all]   (default: all)
 #
 # Data: test-world scenes of the `small` preset, seeds 11-13 for training, 14 for
-# validation (best-epoch selection); seed 99 is the held-out test scene and is never
-# seen in training. Laser clouds are the drive bags georeferenced by lidar_ingest's core,
+# validation (best-epoch selection), 14-16 for calibration; seeds 99 and 98 are the
+# held-out test scenes and are never seen in training or calibration. Laser clouds are the drive bags georeferenced by lidar_ingest's core,
 # labelled from the per-ray truth (`tjy ingest --drive --truth`); image clouds are the
 # photogrammetry-like UAV clouds with their truth labels. kitti fine-tunes the laser
 # model on SemanticKITTI 000700 (a new head, every layer trained at lr 0.01, which beat the
@@ -16,11 +16,11 @@
 # random weights with the same budget (15 x 20 steps), evaluated on 000750 beside it
 # (out/train/kitti_scratch, not shipped). Both run each batch as one share (--replicas 1),
 # one trainer for the pair: on these short runs the two-share trainer gave the opposite
-# order (BENCHMARKS.md). `worlds` only generates the training scenes. After training,
-# the laser and image models are calibrated on the validation world 14 (`tjy segment
+# order (BENCHMARKS.md). `worlds` only generates the scenes. After training, the laser
+# and image models are calibrated on the validation worlds 14-16 (`tjy segment
 # calibrate`: per-class decision offsets that undo the prior class-balanced training
 # leaves; `calibrate` re-runs only that step), with every point taking two centre-weighed
-# votes, as `eval` then infers the held-out world 99.
+# votes, as `eval` then infers the held-out worlds 99 and 98.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/tjyroad/target}"
@@ -45,7 +45,7 @@ world() { # seed → $WORK/wSEED with laser and image clouds
         cp "$d/truth/uav_cloud.ply" "$d/image.ply"
     fi
 }
-for s in 11 12 13 14 99; do world "$s"; done
+for s in 11 12 13 14 15 16 99 98; do world "$s"; done
 
 kitti_truth() { # SemanticKITTI 000750 with its labels, as PLY, once
     [ -f "$WORK/k750.truth.ply" ] || "$TJY" ingest "$DATA/semantickitti/points/000750.npy" --out "$WORK/k750.truth.ply"
@@ -57,8 +57,8 @@ ship() { # run dir → models/NAME
     cp "$1/metrics.csv" "models/$2.metrics.csv"
 }
 
-calibrate() { # models/NAME, fitted on world 14's NAME cloud, in place
-    "$TJY" segment calibrate --model "models/$1" --val "$WORK/w14/$1.ply" --out "models/$1" \
+calibrate() { # models/NAME, fitted on the NAME clouds of worlds 14-16, in place
+    "$TJY" segment calibrate --model "models/$1" --val "$WORK"/w1{4,5,6}/"$1.ply" --out "models/$1" \
         --points 4096 --votes 2 --json > "$WORK/$1.calibrate.json"
 }
 
@@ -100,8 +100,10 @@ fi
 if [ "$what" = eval ] || [ "$what" = all ]; then
     for m in laser image; do
         # Two centre-weighed votes per point, as the models are calibrated.
-        "$TJY" segment infer --model "models/$m" --in "$WORK/w99/$m.ply" --out "$WORK/w99_$m.pred.ply" --points 4096 --votes 2
-        "$TJY" segment eval --pred "$WORK/w99_$m.pred.ply" --truth "$WORK/w99/$m.ply" --json > "models/$m.eval_w99.json"
+        for w in 99 98; do
+            "$TJY" segment infer --model "models/$m" --in "$WORK/w$w/$m.ply" --out "$WORK/w${w}_$m.pred.ply" --points 4096 --votes 2
+            "$TJY" segment eval --pred "$WORK/w${w}_$m.pred.ply" --truth "$WORK/w$w/$m.ply" --json > "models/$m.eval_w$w.json"
+        done
     done
     kitti_truth
     # The fine-tuned model, and its source without fine-tuning, on the unseen scan.

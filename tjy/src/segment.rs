@@ -168,6 +168,10 @@ pub struct CoverArgs {
     /// from the crop's centre (r: the crop's radius); 0: equal votes.
     #[arg(long, default_value_t = InferOptions::default().falloff)]
     pub falloff: f32,
+    /// Turn each crop about z by its own seeded random angle, as training does, so a
+    /// point's votes see it from different headings.
+    #[arg(long, default_value_t = InferOptions::default().rotate, action = clap::ArgAction::Set)]
+    pub rotate: bool,
     #[arg(long)]
     pub threads: Option<usize>,
 }
@@ -183,6 +187,7 @@ impl CoverArgs {
             voxel: self.voxel,
             forwards: self.forwards,
             falloff: self.falloff,
+            rotate: self.rotate,
         };
         opts.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
         Ok(opts)

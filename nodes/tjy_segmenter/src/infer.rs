@@ -11,7 +11,8 @@
 //! predictions. Overlapping votes are weighed by how central the point is in each crop
 //! (`falloff`): points near a crop's rim lack context on one side, and on the test world
 //! every point taking a second vote, centre-weighed, lifts the laser model's mIoU by
-//! 0.05 (`BENCHMARKS.md`). The label is the argmax after the model's calibration offsets, if it has
+//! 0.05, and turning each crop by its own seeded angle about z (`rotate`) lifts it by
+//! 0.01 more (`BENCHMARKS.md`). The label is the argmax after the model's calibration offsets, if it has
 //! any ([`crate::calibrate`]). With `leaf` 0 only that random cover runs; it places each new crop next
 //! to covered ground and so covers the scene ~2.4 times over, against ~1.6 for cells of
 //! 0.7 N (the same accuracy on the test world; `BENCHMARKS.md`).
@@ -60,11 +61,24 @@ pub struct InferOptions {
     /// that holds the point nearer its centre (with context all round) counts most. 0:
     /// equal votes. Matters only where points have several votes (`min_votes` > 1).
     pub falloff: f32,
+    /// Each crop is turned about z by its own seeded random angle before the network sees
+    /// it, as training turns them, so that a point's votes see it from different headings.
+    pub rotate: bool,
 }
 
 impl Default for InferOptions {
     fn default() -> Self {
-        Self { points: 8192, batch: 4, min_votes: 1, seed: 0, leaf: 0.7, voxel: 0.0, forwards: 2, falloff: 2.0 }
+        Self {
+            points: 8192,
+            batch: 4,
+            min_votes: 1,
+            seed: 0,
+            leaf: 0.7,
+            voxel: 0.0,
+            forwards: 2,
+            falloff: 2.0,
+            rotate: true,
+        }
     }
 }
 
@@ -262,7 +276,8 @@ fn gather(cfg: &NetConfig, p: &Prepared, opts: &InferOptions, tx: std::sync::mps
             .into_par_iter()
             .map(|(members, k)| {
                 let seed = opts.seed ^ (k as u64).wrapping_mul(0x2545_F491_4F6C_DD1D);
-                make_sample_from(p, members, opts.points, cfg, Augment::NONE, seed)
+                let aug = Augment { rotate: opts.rotate, ..Augment::NONE };
+                make_sample_from(p, members, opts.points, cfg, aug, seed)
             })
             .collect();
         if tx.send(Batch { samples, crop_s: t0.elapsed().as_secs_f64() }).is_err() {

@@ -85,6 +85,9 @@ fn leaf() -> f64 {
 fn falloff() -> f32 {
     InferOptions::default().falloff
 }
+fn rotate() -> bool {
+    InferOptions::default().rotate
+}
 
 /// Params of the `tjy_segmenter` node.
 #[derive(Debug, Clone, Serialize, Deserialize, JsonSchema)]
@@ -116,6 +119,10 @@ pub struct SegmenterParams {
     /// point's distance from the crop's centre; 0: equal votes.
     #[serde(default = "falloff")]
     pub falloff: f32,
+    /// Turn each crop about z by its own seeded angle (as training does), so that a
+    /// point's votes see it from different headings.
+    #[serde(default = "rotate")]
+    pub rotate: bool,
     #[serde(default)]
     pub schedule: Schedule,
 }
@@ -138,6 +145,7 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
         voxel: p.voxel,
         forwards: p.forwards,
         falloff: p.falloff,
+        rotate: p.rotate,
     };
     base.validate().map_err(|e| format!("{name}: {e}"))?;
     let device = Device::flex();
