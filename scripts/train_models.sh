@@ -65,7 +65,8 @@ calibrate() { # models/NAME, fitted on the NAME clouds of worlds 14-16, in place
 if [ "$what" = laser ] || [ "$what" = all ]; then
     /usr/bin/time -v "$TJY" segment train --variant laser \
         --data "$WORK"/w1{1,2,3}/laser.ply --val "$WORK/w14/laser.ply" --out "$WORK/laser" \
-        --points 4096 --batch 4 --epochs 40 --steps 50 --val-crops 16 --seed 1 2> "$WORK/laser.time"
+        --points 4096 --batch 4 --epochs 40 --steps 50 --val-crops 16 --val-whole --lr-decay 0.97 \
+        --seed 1 2> "$WORK/laser.time"
     ship "$WORK/laser" laser
     calibrate laser
 fi

@@ -91,6 +91,13 @@ fn main() {
     // Every subcommand moves multi-megabyte buffers (clouds, tensors): keep them in the heap.
     tjy_graph::alloc::tune_for_large_messages();
     let cli = Cli::parse();
+    if !matches!(cli.command, Command::Launch(_) | Command::Node(_) | Command::Topic(_) | Command::Bag(_)) {
+        // A report printed into a closed pipe (`tjy segment eval … | head -1`) ends the
+        // process quietly, as Unix tools do, instead of a panic in `println!`. The graph
+        // commands keep Rust's default (EPIPE as an error) for their sockets and pipes.
+        // SAFETY: setting a signal disposition before any thread is started.
+        unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
+    }
     let result = match cli.command {
         Command::Topic(c) => topic::run(c),
         Command::Bench(c) => bench::run(c),

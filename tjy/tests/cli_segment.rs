@@ -87,16 +87,20 @@ fn train_infer_eval_finetune() {
     assert_eq!(csv.lines().count(), 3, "{csv}");
     assert!(csv.starts_with("epoch,lr,loss,train_oa,val_oa,val_miou,iou_road_marking"));
 
+    // `tjy segment infer|calibrate --model M --in|--val V --out O --points 512 --json`.
+    let on_val = |what: &str, input: &str, model: &Path, out: &Path| {
+        ok(tjy()
+            .args(["segment", what, "--model"])
+            .arg(model)
+            .arg(input)
+            .arg(&val)
+            .arg("--out")
+            .arg(out)
+            .args(["--points", "512", "--json"]))
+    };
     // Infer: every input point, label + confidence, input label kept as label_in.
     let pred = dir.join("pred.ply");
-    let s = ok(tjy()
-        .args(["segment", "infer", "--model"])
-        .arg(run.join("model"))
-        .arg("--in")
-        .arg(&val)
-        .arg("--out")
-        .arg(&pred)
-        .args(["--points", "512", "--json"]));
+    let s = on_val("infer", "--in", &run.join("model"), &pred);
     let summary: serde_json::Value = serde_json::from_str(&s).unwrap();
     assert_eq!(summary["points"], 3000);
     let out = tjy_cloud::read(&pred).unwrap();
@@ -119,27 +123,13 @@ fn train_infer_eval_finetune() {
     // Calibrate: offsets fitted on the validation cloud, the weights file copied as it is,
     // and the calibrated model's labels score what calibrate reported.
     let cal = dir.join("cal");
-    let s = ok(tjy()
-        .args(["segment", "calibrate", "--model"])
-        .arg(run.join("model"))
-        .arg("--val")
-        .arg(&val)
-        .arg("--out")
-        .arg(&cal)
-        .args(["--points", "512", "--json"]));
+    let s = on_val("calibrate", "--val", &run.join("model"), &cal);
     let c: serde_json::Value = serde_json::from_str(&s).unwrap();
     assert_eq!(c["class_bias"].as_array().unwrap().len(), 7, "{c}");
     assert!(c["after"]["miou"].as_f64().unwrap() >= c["before"]["miou"].as_f64().unwrap(), "{c}");
     assert_eq!(std::fs::read(cal.with_extension("bpk")).unwrap(), std::fs::read(run.join("model.bpk")).unwrap());
     let cal_pred = dir.join("cal_pred.ply");
-    ok(tjy()
-        .args(["segment", "infer", "--model"])
-        .arg(&cal)
-        .arg("--in")
-        .arg(&val)
-        .arg("--out")
-        .arg(&cal_pred)
-        .args(["--points", "512"]));
+    on_val("infer", "--in", &cal, &cal_pred);
     let s = ok(tjy().args(["segment", "eval", "--pred"]).arg(&cal_pred).arg("--truth").arg(&val).arg("--json"));
     let e: serde_json::Value = serde_json::from_str(&s).unwrap();
     assert_eq!(e["miou"], c["after"]["miou"], "{e}");
