@@ -98,26 +98,39 @@ fn train_options(cfg: &NetConfig) -> TrainOptions {
     }
 }
 
+/// Trains the tiny network from seed 1 on a synthetic scene of `train_points` points,
+/// validating on another of `val_points`, into a fresh folder `name`.
+fn train_tiny(
+    name: &str,
+    train_points: usize,
+    val_points: usize,
+    opts: impl FnOnce(&NetConfig) -> TrainOptions,
+) -> (Vec<tjy_segmenter::train::EpochLog>, Prepared, PathBuf, Device) {
+    let cfg = tiny();
+    let train_cloud = Prepared::new(&scene(1, train_points), cfg.num_classes);
+    let val_cloud = Prepared::new(&scene(2, val_points), cfg.num_classes);
+    let out = tmp(name);
+    let opts = opts(&cfg);
+    let device = Device::flex();
+    device.seed(1);
+    let model = TjyRoadNet::new(&cfg, &device);
+    let log =
+        train(model, &opts, std::slice::from_ref(&train_cloud), std::slice::from_ref(&val_cloud), &out, false).unwrap();
+    (log, val_cloud, out, device)
+}
+
 #[test]
 fn whole_scene_validation_scores_every_point_as_inference_does() {
     let cfg = tiny();
-    let train_cloud = Prepared::new(&scene(1, 6_000), cfg.num_classes);
-    let val_cloud = Prepared::new(&scene(2, 3_000), cfg.num_classes);
-    let out = tmp("val_whole");
-    let opts = TrainOptions {
+    let (log, val_cloud, out, device) = train_tiny("val_whole", 6_000, 3_000, |cfg| TrainOptions {
         steps_per_epoch: 2,
         epochs: 1,
         seed: 3,
         val_crops: 0,
         val_whole: true,
         replicas: 1,
-        ..train_options(&cfg)
-    };
-    let device = Device::flex();
-    device.seed(1);
-    let model = TjyRoadNet::new(&cfg, &device);
-    let log =
-        train(model, &opts, std::slice::from_ref(&train_cloud), std::slice::from_ref(&val_cloud), &out, false).unwrap();
+        ..train_options(cfg)
+    });
     // The epoch's validation figures are those of inferring the whole validation cloud
     // with the saved model.
     let (m, c) = load_model(&out.join("model"), &device).unwrap();
@@ -133,15 +146,13 @@ fn whole_scene_validation_scores_every_point_as_inference_does() {
 #[test]
 fn learns_save_load_identical_and_named_errors() {
     let cfg = tiny();
-    let train_cloud = Prepared::new(&scene(1, 20_000), cfg.num_classes);
-    let val_cloud = Prepared::new(&scene(2, 8_000), cfg.num_classes);
-    let out = tmp("train");
-    let opts = TrainOptions { steps_per_epoch: 8, epochs: 3, seed: 7, val_crops: 4, ..train_options(&cfg) };
-    let device = Device::flex();
-    device.seed(1);
-    let model = TjyRoadNet::new(&cfg, &device);
-    let log =
-        train(model, &opts, std::slice::from_ref(&train_cloud), std::slice::from_ref(&val_cloud), &out, false).unwrap();
+    let (log, val_cloud, out, device) = train_tiny("train", 20_000, 8_000, |cfg| TrainOptions {
+        steps_per_epoch: 8,
+        epochs: 3,
+        seed: 7,
+        val_crops: 4,
+        ..train_options(cfg)
+    });
     assert_eq!(log.len(), 3);
     assert!(log[2].loss < log[0].loss, "loss did not fall: {:?}", log.iter().map(|l| l.loss).collect::<Vec<_>>());
     assert!(out.join("metrics.csv").exists());
