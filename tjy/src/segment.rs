@@ -335,6 +335,11 @@ fn run_finetune(a: FinetuneArgs) -> Result<()> {
     Ok(())
 }
 
+/// Per-class IoU as a JSON object, class name → value.
+fn iou_map(s: &tjy_segmenter::Scores) -> serde_json::Map<String, serde_json::Value> {
+    s.iou.iter().map(|(n, v)| (n.clone(), json!(v))).collect()
+}
+
 fn run_eval(a: EvalArgs) -> Result<()> {
     let pred = tjy_cloud::read(&a.pred)?;
     let truth = tjy_cloud::read(&a.truth)?;
@@ -352,9 +357,8 @@ fn run_eval(a: EvalArgs) -> Result<()> {
     let mut conf = Confusion::new(a.classes);
     conf.add(tl, pl);
     let s = conf.scores(&CLASS_NAMES);
-    let iou: serde_json::Map<String, serde_json::Value> = s.iou.iter().map(|(n, v)| (n.clone(), json!(v))).collect();
     let out = json!({
-        "oa": s.oa, "miou": s.miou, "iou": iou, "confusion": conf.m,
+        "oa": s.oa, "miou": s.miou, "iou": iou_map(&s), "confusion": conf.m,
         "absent_from_truth": s.absent, "points": s.points,
         "note": "classes without truth points are left out of miou (absent_from_truth)",
     });
@@ -418,26 +422,18 @@ fn run_calibrate(a: CalibrateArgs) -> Result<()> {
     let opts = a.cover.options().context("tjy segment calibrate")?;
     let c = cfg.num_classes;
     let (mut probs, mut truth) = (Vec::new(), Vec::new());
-    for (p, prep) in a.val.iter().zip(read_labelled(&a.val, c)?) {
-        let pred = infer(&model, &cfg, &prep, &opts, &device);
-        if pred.probs.len() != prep.len() * c {
-            bail!("{}: inference gave {} scores for {} points", p.display(), pred.probs.len(), prep.len());
-        }
-        probs.extend_from_slice(&pred.probs);
+    for prep in read_labelled(&a.val, c)? {
+        probs.extend(infer(&model, &cfg, &prep, &opts, &device).probs);
         truth.extend_from_slice(&prep.labels);
     }
-    let names: Vec<&str> = CLASS_NAMES.iter().copied().chain(std::iter::repeat("class")).take(c).collect();
-    let cal = tjy_segmenter::calibrate::fit_class_bias(&probs, &truth, c, &names);
+    let cal = tjy_segmenter::calibrate::fit_class_bias(&probs, &truth, c, &CLASS_NAMES);
     cfg.class_bias = cal.bias.clone();
     tjy_segmenter::io::save_description(&path, &cfg, burn::module::Module::num_params(&model), &a.out)?;
-    let iou = |s: &tjy_segmenter::Scores| -> serde_json::Map<String, serde_json::Value> {
-        s.iou.iter().map(|(n, v)| (n.clone(), json!(v))).collect()
-    };
     let summary = json!({
         "model": path.display().to_string(), "out": a.out.display().to_string(),
         "class_bias": cal.bias, "sweeps": cal.sweeps, "points": cal.after.points,
-        "before": {"oa": cal.before.oa, "miou": cal.before.miou, "iou": iou(&cal.before)},
-        "after": {"oa": cal.after.oa, "miou": cal.after.miou, "iou": iou(&cal.after)},
+        "before": {"oa": cal.before.oa, "miou": cal.before.miou, "iou": iou_map(&cal.before)},
+        "after": {"oa": cal.after.oa, "miou": cal.after.miou, "iou": iou_map(&cal.after)},
     });
     if a.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);

@@ -1,7 +1,7 @@
 //! Whole-scene inference without splitting the scene into blocks: crops of N nearest
-//! points cover the scene, overlapping crops each vote (softmax scores summed), and a
-//! point's label is the argmax of its summed scores, its confidence the mean winning
-//! probability.
+//! points cover the scene, overlapping crops each vote (softmax scores, weighed and
+//! summed), and a point's label is the argmax of its mean scores, its confidence the mean
+//! winning probability.
 //!
 //! **Cover.** A balanced kd partition (median splits of the longest side) cuts the scene
 //! into cells of at most `leaf · N` points; each cell gets one crop, the N points nearest
@@ -9,13 +9,14 @@
 //! around it. Points that no cell crop reached (corners of elongated cells) then get crops
 //! centred on them in a seeded random order, until every point has `min_votes`
 //! predictions. Overlapping votes are weighed by how central the point is in each crop
-//! (`falloff`): points near a crop's rim lack context on one side, and on the test world
-//! every point taking a second vote, centre-weighed, lifts the laser model's mIoU by
-//! 0.05, and turning each crop by its own seeded angle about z (`rotate`) lifts it by
-//! 0.01 more (`BENCHMARKS.md`). The label is the argmax after the model's calibration offsets, if it has
-//! any ([`crate::calibrate`]). With `leaf` 0 only that random cover runs; it places each new crop next
-//! to covered ground and so covers the scene ~2.4 times over, against ~1.6 for cells of
-//! 0.7 N (the same accuracy on the test world; `BENCHMARKS.md`).
+//! (`falloff`): points near a crop's rim lack context on one side. On the test world,
+//! every point taking a second, centre-weighed vote lifts the laser model's mIoU by 0.05,
+//! and turning each crop by its own seeded angle about z (`rotate`) by 0.01 more
+//! (`BENCHMARKS.md`). The label is the argmax after the model's calibration offsets, if
+//! it has any ([`crate::calibrate`]). With `leaf` 0 only that random cover runs; it
+//! places each new crop next to covered ground and so covers the scene ~2.4 times over,
+//! against ~1.6 for cells of 0.7 N (the same accuracy on the test world;
+//! `BENCHMARKS.md`).
 //!
 //! **Density.** With `voxel` > 0 the network sees one point per voxel of that side (the
 //! one nearest the voxel's centroid) and every other point takes the label and
@@ -303,7 +304,6 @@ fn infer_all(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOpti
         return none;
     }
     let mut scores = vec![0f32; n * c];
-    let falloff = opts.falloff;
     let (mut crops, mut crop_s, mut network_s) = (0usize, 0.0, 0.0);
     std::thread::scope(|s| {
         // One batch gathered ahead of the network.
@@ -334,7 +334,7 @@ fn infer_all(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOpti
                     let r2 = sample.xyz.iter().map(d2).fold(0f32, f32::max).max(1e-12);
                     for (j, &pt) in sample.points.iter().enumerate() {
                         let Some(row) = prob.get((k * m + j) * c..(k * m + j + 1) * c) else { continue };
-                        let w = if falloff > 0.0 { (-falloff * d2(&sample.xyz[j]) / r2).exp() } else { 1.0 };
+                        let w = if opts.falloff > 0.0 { (-opts.falloff * d2(&sample.xyz[j]) / r2).exp() } else { 1.0 };
                         for (acc, v) in scores[pt as usize * c..(pt as usize + 1) * c].iter_mut().zip(row) {
                             *acc += v * w;
                         }
