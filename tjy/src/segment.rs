@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use tjy_cloud::cloud::Scalar;
 use tjy_cloud::{Cloud, Encoding};
 use tjy_segmenter::config::NetConfig;
+use tjy_segmenter::infer::Network;
 use tjy_segmenter::train::{self, AugmentOptions, TrainOptions, Trainable, CLASS_NAMES};
 use tjy_segmenter::{infer, load_model, Confusion, InferOptions, Prepared, TjyRoadNet};
 
@@ -172,6 +173,10 @@ pub struct CoverArgs {
     /// point's votes see it from different headings.
     #[arg(long, default_value_t = InferOptions::default().rotate, action = clap::ArgAction::Set)]
     pub rotate: bool,
+    /// The forward pass: fused (the CPU engine) or burn (burn's tensor pass: the same
+    /// function, slower; for comparison).
+    #[arg(long, value_enum, default_value_t = NetworkArg::Fused)]
+    pub network: NetworkArg,
     #[arg(long)]
     pub threads: Option<usize>,
 }
@@ -188,10 +193,21 @@ impl CoverArgs {
             forwards: self.forwards,
             falloff: self.falloff,
             rotate: self.rotate,
+            network: match self.network {
+                NetworkArg::Fused => Network::Fused,
+                NetworkArg::Burn => Network::Burn,
+            },
         };
         opts.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
         Ok(opts)
     }
+}
+
+/// `--network`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum NetworkArg {
+    Fused,
+    Burn,
 }
 
 #[derive(Args, Debug)]
@@ -403,6 +419,7 @@ fn run_infer(a: InferArgs) -> Result<()> {
     let summary = json!({
         "points": cloud.len(), "inferred_points": pred.inferred_points, "crops": pred.crops, "seconds": secs,
         "crop_seconds": pred.crop_s, "network_seconds": pred.network_s,
+        "network": match opts.network { Network::Fused => "fused", Network::Burn => "burn" },
         "points_per_s": cloud.len() as f64 / secs.max(1e-9),
         "class_counts": counts, "model": path.display().to_string(),
     });

@@ -108,6 +108,23 @@ fn train_infer_eval_finetune() {
     assert!(out.extra("confidence").is_some() && out.extra("label_in").is_some());
     let input = tjy_cloud::read(&val).unwrap();
     assert_eq!(out.xyz, input.xyz);
+    assert_eq!(summary["network"], "fused");
+    // burn's tensor forward pass (`--network burn`) computes the same function: the same
+    // labels, confidences equal to float rounding.
+    let burn_pred = dir.join("pred_burn.ply");
+    ok(tjy()
+        .args(["segment", "infer", "--model"])
+        .arg(run.join("model"))
+        .arg("--in")
+        .arg(&val)
+        .arg("--out")
+        .arg(&burn_pred)
+        .args(["--points", "512", "--network", "burn"]));
+    let burn = tjy_cloud::read(&burn_pred).unwrap();
+    assert_eq!(burn.label, out.label);
+    let (a, b) = (&out.extra("confidence").unwrap().values, &burn.extra("confidence").unwrap().values);
+    let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f64, f64::max);
+    assert!(worst < 1e-4, "confidences differ by {worst}");
 
     // Eval JSON.
     let s = ok(tjy().args(["segment", "eval", "--pred"]).arg(&pred).arg("--truth").arg(&val).arg("--json"));

@@ -198,7 +198,8 @@ pub struct SampleLevel {
 impl SampleLevel {
     /// Point `i`'s `j`-th neighbour in neighbourhood `nb`: entry `j · dilation` of its
     /// sorted row (the last one where the row is shorter).
-    fn neighbour(&self, i: usize, j: usize, nb: Neighbourhood) -> u32 {
+    #[inline]
+    pub(crate) fn neighbour(&self, i: usize, j: usize, nb: Neighbourhood) -> u32 {
         self.knn[i * self.span + (j * nb.dilation).min(self.span - 1)]
     }
 }

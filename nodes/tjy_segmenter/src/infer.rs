@@ -23,11 +23,14 @@
 //! confidence of its nearest seen point, as RandLA-Net infers on grid-subsampled clouds.
 //!
 //! **Overlap of work.** Crops for the next batch are gathered on a second thread while
-//! the network runs the current one, split into `forwards` passes run at once. The
-//! output does not depend on either (same bytes).
+//! the network runs the current one. The network is the fused engine ([`crate::fast`],
+//! one crop per thread; the default) or burn's forward pass (`network`), split into
+//! `forwards` passes run at once. The output does not depend on the threads (same bytes);
+//! the two networks agree to float rounding.
 
 use crate::config::NetConfig;
 use crate::data::{collate, make_sample_from, Augment, Prepared, Sample};
+use crate::fast::Engine;
 use crate::model::TjyRoadNet;
 use burn::tensor::activation::softmax;
 use burn::tensor::Device;
@@ -36,6 +39,17 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use std::time::Instant;
+
+/// Which forward pass inference runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Network {
+    /// The fused CPU engine ([`crate::fast`]): the same function, several times faster.
+    #[default]
+    Fused,
+    /// burn's tensor forward pass ([`TjyRoadNet::forward`]), as training runs it.
+    Burn,
+}
 
 /// How to cover the scene.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -65,6 +79,8 @@ pub struct InferOptions {
     /// Each crop is turned about z by its own seeded random angle before the network sees
     /// it, as training turns them, so that a point's votes see it from different headings.
     pub rotate: bool,
+    /// The forward pass: the fused engine or burn's.
+    pub network: Network,
 }
 
 impl Default for InferOptions {
@@ -79,6 +95,7 @@ impl Default for InferOptions {
             forwards: 2,
             falloff: 2.0,
             rotate: true,
+            network: Network::Fused,
         }
     }
 }
@@ -303,6 +320,16 @@ fn infer_all(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOpti
     if n == 0 {
         return none;
     }
+    let engine = match opts.network {
+        Network::Fused => match Engine::new(model, cfg) {
+            Ok(e) => Some(e),
+            Err(e) => {
+                tracing::warn!("fused inference unavailable ({e}); burn's forward pass runs instead");
+                None
+            }
+        },
+        Network::Burn => None,
+    };
     let mut scores = vec![0f32; n * c];
     let (mut crops, mut crop_s, mut network_s) = (0usize, 0.0, 0.0);
     std::thread::scope(|s| {
@@ -313,11 +340,15 @@ fn infer_all(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOpti
             crops += b.samples.len();
             crop_s += b.crop_s;
             let t1 = Instant::now();
-            let share = b.samples.len().div_ceil(opts.forwards.max(1));
+            // The fused engine runs one crop per thread; burn's pass takes shares of the batch.
+            let share = if engine.is_some() { 1 } else { b.samples.len().div_ceil(opts.forwards.max(1)) };
             let probs: Vec<(Vec<f32>, usize)> = b
                 .samples
                 .par_chunks(share.max(1))
                 .map(|part| {
+                    if let Some(e) = &engine {
+                        return (e.probabilities(&part[0]), part[0].xyz.len());
+                    }
                     let input = collate(part, cfg, device);
                     let logits = model.forward(&input);
                     let [bs, m, _] = logits.dims();

@@ -8,6 +8,8 @@
 //!   the random-sampling pyramid;
 //! - [`train`]: seeded, resumable training and fine-tuning with per-epoch metrics;
 //! - [`infer`]: whole-scene inference with overlapping crops and votes;
+//! - [`fast`]: the fused CPU forward pass inference runs (the burn path's function, without
+//!   tensors);
 //! - [`calibrate`]: per-class decision offsets fitted on validation clouds;
 //! - [`metrics`]: OA, IoU, mIoU; [`io`]: model files;
 //! - [`node`]: the `tjy_segmenter` node.
@@ -18,6 +20,7 @@
 pub mod calibrate;
 pub mod config;
 pub mod data;
+pub mod fast;
 pub mod infer;
 pub mod io;
 pub mod metrics;

@@ -124,7 +124,7 @@ fn bn_trains<const D: usize>(bn: &BatchNorm, x: &Tensor<D>) -> bool {
 ///
 /// # Shapes
 /// - `w`: `[d_in, d_out]`, `b`: `[d_out]` → (`[d_in, d_out]`, `[d_out]`)
-fn fold_bn(w: Tensor<2>, b: Option<Tensor<1>>, bn: &BatchNorm) -> (Tensor<2>, Tensor<1>) {
+pub(crate) fn fold_bn(w: Tensor<2>, b: Option<Tensor<1>>, bn: &BatchNorm) -> (Tensor<2>, Tensor<1>) {
     let device = w.device();
     let mean = bn.running_mean.value().to_device(&device);
     let var = bn.running_var.value().to_device(&device);
@@ -139,10 +139,10 @@ fn fold_bn(w: Tensor<2>, b: Option<Tensor<1>>, bn: &BatchNorm) -> (Tensor<2>, Te
 /// Linear + batch norm + leaky ReLU over the last axis ("shared MLP", a 1×1 convolution).
 #[derive(Module, Debug)]
 pub struct SharedMlp {
-    linear: Linear,
-    bn: Option<BatchNorm>,
-    act: bool,
-    d_out: usize,
+    pub(crate) linear: Linear,
+    pub(crate) bn: Option<BatchNorm>,
+    pub(crate) act: bool,
+    pub(crate) d_out: usize,
 }
 
 impl SharedMlp {
@@ -218,13 +218,13 @@ impl SharedMlp {
 /// `P_i` and `N_i`); the function class is exactly eq. 4's.
 #[derive(Module, Debug)]
 pub struct Rce {
-    point: Linear,
-    pair: Linear,
-    bn: BatchNorm,
+    pub(crate) point: Linear,
+    pub(crate) pair: Linear,
+    pub(crate) bn: BatchNorm,
     /// DWM's `f`: (distance[, cos angle]) → score.
-    dwm: Option<(SharedMlp, SharedMlp)>,
-    normals: bool,
-    d_out: usize,
+    pub(crate) dwm: Option<(SharedMlp, SharedMlp)>,
+    pub(crate) normals: bool,
+    pub(crate) d_out: usize,
 }
 
 impl Rce {
@@ -285,8 +285,8 @@ impl Rce {
 /// RandLA-Net's attentive pooling: per-channel softmax scores over the neighbours.
 #[derive(Module, Debug)]
 pub struct AttPool {
-    score: Linear,
-    mlp: SharedMlp,
+    pub(crate) score: Linear,
+    pub(crate) mlp: SharedMlp,
 }
 
 impl AttPool {
@@ -312,11 +312,11 @@ impl AttPool {
 /// (global attention), and the weighted heads, concatenated, are projected.
 #[derive(Module, Debug)]
 pub struct Cau {
-    score: Linear,
-    value: Linear,
-    head_score: Linear,
-    mlp: SharedMlp,
-    heads: usize,
+    pub(crate) score: Linear,
+    pub(crate) value: Linear,
+    pub(crate) head_score: Linear,
+    pub(crate) mlp: SharedMlp,
+    pub(crate) heads: usize,
 }
 
 impl Cau {
@@ -368,8 +368,8 @@ impl Cau {
 /// CAU or, when CAU is switched off, attentive pooling.
 #[derive(Module, Debug)]
 pub struct Aggregate {
-    cau: Option<Cau>,
-    att: Option<AttPool>,
+    pub(crate) cau: Option<Cau>,
+    pub(crate) att: Option<AttPool>,
 }
 
 impl Aggregate {
@@ -396,11 +396,11 @@ impl Aggregate {
 /// rates), their outputs fused by a shared MLP when there are several.
 #[derive(Module, Debug)]
 pub struct Unit {
-    rce: Vec<Rce>,
-    agg: Vec<Aggregate>,
-    fuse: Option<SharedMlp>,
-    ks: Vec<usize>,
-    dilations: Vec<usize>,
+    pub(crate) rce: Vec<Rce>,
+    pub(crate) agg: Vec<Aggregate>,
+    pub(crate) fuse: Option<SharedMlp>,
+    pub(crate) ks: Vec<usize>,
+    pub(crate) dilations: Vec<usize>,
 }
 
 impl Unit {
@@ -444,11 +444,11 @@ impl Unit {
 /// dilated neighbourhoods → shared MLP, merged with a projected shortcut of the input.
 #[derive(Module, Debug)]
 pub struct Heb {
-    mlp_in: SharedMlp,
-    unit1: Unit,
-    unit2: Unit,
-    mlp_out: SharedMlp,
-    shortcut: SharedMlp,
+    pub(crate) mlp_in: SharedMlp,
+    pub(crate) unit1: Unit,
+    pub(crate) unit2: Unit,
+    pub(crate) mlp_out: SharedMlp,
+    pub(crate) shortcut: SharedMlp,
 }
 
 impl Heb {
@@ -476,13 +476,13 @@ impl Heb {
 /// TJYRoad-Net.
 #[derive(Module, Debug)]
 pub struct TjyRoadNet {
-    fc0: SharedMlp,
+    pub(crate) fc0: SharedMlp,
     pub encoder: Vec<Heb>,
-    dec0: SharedMlp,
+    pub(crate) dec0: SharedMlp,
     /// Decoder layers 1..=stages, the last nearest the output.
     pub decoder: Vec<SharedMlp>,
     pub head: Head,
-    k: usize,
+    pub(crate) k: usize,
 }
 
 /// Width of the head's last hidden layer (where its dropout applies).
@@ -491,10 +491,10 @@ pub const HEAD_HIDDEN: usize = 32;
 /// 3 FC layers with dropout before the last.
 #[derive(Module, Debug)]
 pub struct Head {
-    fc1: SharedMlp,
-    fc2: SharedMlp,
-    dropout: Dropout,
-    fc3: Linear,
+    pub(crate) fc1: SharedMlp,
+    pub(crate) fc2: SharedMlp,
+    pub(crate) dropout: Dropout,
+    pub(crate) fc3: Linear,
 }
 
 impl Head {

@@ -123,6 +123,10 @@ pub struct SegmenterParams {
     /// point's votes see it from different headings.
     #[serde(default = "rotate")]
     pub rotate: bool,
+    /// The forward pass: `fused` (the default: the CPU engine) or `burn` (burn's tensor
+    /// pass; the same function, slower).
+    #[serde(default)]
+    pub network: crate::infer::Network,
     #[serde(default)]
     pub schedule: Schedule,
 }
@@ -146,6 +150,7 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
         forwards: p.forwards,
         falloff: p.falloff,
         rotate: p.rotate,
+        network: p.network,
     };
     base.validate().map_err(|e| format!("{name}: {e}"))?;
     let device = Device::flex();
