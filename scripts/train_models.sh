@@ -23,15 +23,8 @@
 # votes, as `eval` then infers the held-out worlds 99 and 98.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
-export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/tjyroad/target}"
-# TJY_BIN: a tjy binary already built from this tree (e.g. the `ci` profile's, the same
-# code without link-time optimisation); otherwise the release build.
-if [ -n "${TJY_BIN:-}" ]; then
-    TJY="$TJY_BIN"
-else
-    cargo build --release -p tjy
-    TJY="$CARGO_TARGET_DIR/release/tjy"
-fi
+# TJY_BIN: a tjy binary built from this tree; otherwise the release build.
+source scripts/tjy_bin.sh
 WORK="${TJY_TRAIN_DIR:-out/train}"
 DATA="${TJY_DATA:-../shared/data}"
 what="${1:-all}"

@@ -162,7 +162,8 @@ pub struct CoverArgs {
     /// inferred point's label (0: every point).
     #[arg(long, default_value_t = 0.0)]
     pub voxel: f64,
-    /// Forward passes at once, each on a share of the batch.
+    /// With --network burn: forward passes at once, each on a share of the batch (the fused
+    /// engine runs one crop per thread).
     #[arg(long, default_value_t = InferOptions::default().forwards)]
     pub forwards: usize,
     /// Where crops overlap, a vote weighs exp(-FALLOFF·d²/r²) by the point's distance d
@@ -400,6 +401,7 @@ fn run_infer(a: InferArgs) -> Result<()> {
     let mut cloud: Cloud = tjy_cloud::read(&a.input)?;
     let t0 = std::time::Instant::now();
     let prep = Prepared::new(&cloud, cfg.num_classes);
+    let prepare_s = t0.elapsed().as_secs_f64();
     let opts = a.cover.options().context("tjy segment infer")?;
     let pred = infer(&model, &cfg, &prep, &opts, &device);
     let secs = t0.elapsed().as_secs_f64();
@@ -418,7 +420,7 @@ fn run_infer(a: InferArgs) -> Result<()> {
     }
     let summary = json!({
         "points": cloud.len(), "inferred_points": pred.inferred_points, "crops": pred.crops, "seconds": secs,
-        "crop_seconds": pred.crop_s, "network_seconds": pred.network_s,
+        "prepare_seconds": prepare_s, "crop_seconds": pred.crop_s, "network_seconds": pred.network_s,
         "network": match opts.network { Network::Fused => "fused", Network::Burn => "burn" },
         "points_per_s": cloud.len() as f64 / secs.max(1e-9),
         "class_counts": counts, "model": path.display().to_string(),

@@ -88,7 +88,7 @@ fn train_infer_eval_finetune() {
     assert!(csv.starts_with("epoch,lr,loss,train_oa,val_oa,val_miou,iou_road_marking"));
 
     // `tjy segment infer|calibrate --model M --in|--val V --out O --points 512 --json`.
-    let on_val = |what: &str, input: &str, model: &Path, out: &Path| {
+    let on_val_with = |what: &str, input: &str, model: &Path, out: &Path, extra: &[&str]| {
         ok(tjy()
             .args(["segment", what, "--model"])
             .arg(model)
@@ -96,8 +96,10 @@ fn train_infer_eval_finetune() {
             .arg(&val)
             .arg("--out")
             .arg(out)
-            .args(["--points", "512", "--json"]))
+            .args(["--points", "512", "--json"])
+            .args(extra))
     };
+    let on_val = |what: &str, input: &str, model: &Path, out: &Path| on_val_with(what, input, model, out, &[]);
     // Infer: every input point, label + confidence, input label kept as label_in.
     let pred = dir.join("pred.ply");
     let s = on_val("infer", "--in", &run.join("model"), &pred);
@@ -112,14 +114,8 @@ fn train_infer_eval_finetune() {
     // burn's tensor forward pass (`--network burn`) computes the same function: the same
     // labels, confidences equal to float rounding.
     let burn_pred = dir.join("pred_burn.ply");
-    ok(tjy()
-        .args(["segment", "infer", "--model"])
-        .arg(run.join("model"))
-        .arg("--in")
-        .arg(&val)
-        .arg("--out")
-        .arg(&burn_pred)
-        .args(["--points", "512", "--network", "burn"]));
+    let s = on_val_with("infer", "--in", &run.join("model"), &burn_pred, &["--network", "burn"]);
+    assert_eq!(serde_json::from_str::<serde_json::Value>(&s).unwrap()["network"], "burn");
     let burn = tjy_cloud::read(&burn_pred).unwrap();
     assert_eq!(burn.label, out.label);
     let (a, b) = (&out.extra("confidence").unwrap().values, &burn.extra("confidence").unwrap().values);

@@ -133,10 +133,13 @@ pub fn exp(x: f32) -> f32 {
     const ROUND: f32 = 12_582_912.0;
     let under = x < -87.0;
     let x = x.clamp(-87.0, 88.0);
-    let n = (x * LOG2E + ROUND) - ROUND;
+    let t = x * LOG2E + ROUND;
+    let n = t - ROUND;
     let r = x - n * LN2_HI - n * LN2_LO;
     let p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    // `t` lies in [2²³, 2²⁴), where its bits count in units of 1: they hold `n` over
+    // ROUND's bits (no float-to-integer conversion, which does not vectorise cheaply).
+    let scale = f32::from_bits(t.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127) << 23);
     if under {
         0.0
     } else {
@@ -531,7 +534,8 @@ impl Engine {
                 matmul(&mut gv, c, feat, cf, &v[ce * c..], c, n, cf, c, false);
                 let mut u = vec![0f32; n * h * ce];
                 let mut att = vec![0f32; n * c];
-                cau_points(&ctx, &ws[..ce * h], &sn, &gv, h, &mut u, &mut att);
+                let inputs = CauIn { ws_enc: &ws[..ce * h], sn: &sn, gv: &gv, heads: h };
+                cau_points(&ctx, &inputs, &mut u, &mut att);
                 // Each head's weighed encodings through that head's value columns.
                 for hd in 0..h {
                     matmul(&mut att[hd * ch..], c, &u[hd * ce..], h * ce, &v[hd * ch..], c, n, ce, ch, true);
@@ -707,17 +711,29 @@ fn softmax_in_place(v: &mut [f32]) {
 /// The widest encoding and head the fixed-width CAU kernels hold on the stack.
 const MAX_ROW: usize = 256;
 
+/// CAU's per-point inputs: the encoding's rows of the score map (`[ce, H]`), and the
+/// feature part of the scores (`sn`, `[n, H]`, bias included) and of the values (`gv`,
+/// `[n, c]`), once per point.
+#[derive(Clone, Copy)]
+struct CauIn<'a> {
+    ws_enc: &'a [f32],
+    sn: &'a [f32],
+    gv: &'a [f32],
+    heads: usize,
+}
+
 /// CAU's local attention for every point: per head the softmax over the `k` pairs of
 /// `enc_ij · Ws_enc + sn_j`, then the weighed sums of the encodings (`u`, `[n, H, ce]`)
 /// and of the neighbours' value rows (`att`, `[n, c]`, head-major). The widths of the
 /// shipped networks (4 heads, `ce` = 8 … 256) run kernels compiled for their width.
-fn cau_points(p: &Pairs<'_>, ws_enc: &[f32], sn: &[f32], gv: &[f32], h: usize, u: &mut [f32], att: &mut [f32]) {
+fn cau_points(p: &Pairs<'_>, a: &CauIn<'_>, u: &mut [f32], att: &mut [f32]) {
+    let h = a.heads;
     let ch = att.len() / p.g.n.max(1) / h.max(1);
     macro_rules! fixed {
         ($($ce:literal),*) => {
             match (h, p.r.ce, ch) {
-                $((4, $ce, ch) if ch == $ce / 2 => cau_points_at::<$ce, { $ce / 2 }>(p, ws_enc, sn, gv, h, u, att),)*
-                _ => cau_points_at::<0, 0>(p, ws_enc, sn, gv, h, u, att),
+                $((4, $ce, ch) if ch == $ce / 2 => cau_points_at::<$ce, { $ce / 2 }>(p, a, u, att),)*
+                _ => cau_points_at::<0, 0>(p, a, u, att),
             }
         };
     }
@@ -726,47 +742,24 @@ fn cau_points(p: &Pairs<'_>, ws_enc: &[f32], sn: &[f32], gv: &[f32], h: usize, u
 
 /// [`cau_points`] for encodings of `CE` and heads of `CH` columns with 4 heads (0, 0:
 /// any widths, read from the arguments), for AVX2 + FMA where the CPU has them.
-fn cau_points_at<const CE: usize, const CH: usize>(
-    p: &Pairs<'_>,
-    ws_enc: &[f32],
-    sn: &[f32],
-    gv: &[f32],
-    h: usize,
-    u: &mut [f32],
-    att: &mut [f32],
-) {
+fn cau_points_at<const CE: usize, const CH: usize>(p: &Pairs<'_>, a: &CauIn<'_>, u: &mut [f32], att: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx2,fma")]
-        fn avx2<const CE: usize, const CH: usize>(
-            p: &Pairs<'_>,
-            ws_enc: &[f32],
-            sn: &[f32],
-            gv: &[f32],
-            h: usize,
-            u: &mut [f32],
-            att: &mut [f32],
-        ) {
-            cau_points_imp::<CE, CH>(p, ws_enc, sn, gv, h, u, att)
+        fn avx2<const CE: usize, const CH: usize>(p: &Pairs<'_>, a: &CauIn<'_>, u: &mut [f32], att: &mut [f32]) {
+            cau_points_imp::<CE, CH>(p, a, u, att)
         }
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
             // SAFETY: the CPU has AVX2 and FMA, checked just above.
-            return unsafe { avx2::<CE, CH>(p, ws_enc, sn, gv, h, u, att) };
+            return unsafe { avx2::<CE, CH>(p, a, u, att) };
         }
     }
-    cau_points_imp::<CE, CH>(p, ws_enc, sn, gv, h, u, att)
+    cau_points_imp::<CE, CH>(p, a, u, att)
 }
 
 #[inline(always)]
-fn cau_points_imp<const CE: usize, const CH: usize>(
-    p: &Pairs<'_>,
-    ws_enc: &[f32],
-    sn: &[f32],
-    gv: &[f32],
-    h: usize,
-    u: &mut [f32],
-    att: &mut [f32],
-) {
+fn cau_points_imp<const CE: usize, const CH: usize>(p: &Pairs<'_>, a: &CauIn<'_>, u: &mut [f32], att: &mut [f32]) {
+    let CauIn { ws_enc, sn, gv, heads: h } = *a;
     // Constants where the widths are fixed, so that every row loop below has a known
     // length (unrolled, in registers).
     let fixed = CE > 0;
@@ -953,13 +946,7 @@ mod tests {
     /// A crop of `n` scattered points (a tilted slab with clumps) with unit normals and
     /// features in the ranges real crops have.
     fn crop(n: usize, cfg: &NetConfig, seed: u64) -> Sample {
-        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        let mut next = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 40) as f32 / (1u64 << 24) as f32 - 0.5
-        };
+        let mut next = crate::test_util::uniform(seed);
         let xyz: Vec<[f32; 3]> = (0..n)
             .map(|i| {
                 let (x, y) = (12.0 * next(), 12.0 * next());

@@ -67,9 +67,10 @@ pub struct InferOptions {
     /// Infer on one point per voxel of this side (m) and give every other point its
     /// nearest inferred point's label; 0: every point.
     pub voxel: f64,
-    /// Forward passes run at once, each on a share of the batch (≥ 1; at most one per
-    /// crop): most of the network's operators run on one thread, so a second pass uses a
-    /// second core (1.5× on 2 cores, the same bytes out).
+    /// burn's forward pass only ([`Network::Burn`]): passes run at once, each on a share of
+    /// the batch (≥ 1; at most one per crop): most of burn's operators run on one thread,
+    /// so a second pass uses a second core (1.5× on 2 cores, the same bytes out). The
+    /// fused engine runs one crop per thread of the pool.
     pub forwards: usize,
     /// A crop's vote for a point weighs `exp(-falloff · d² / r²)`, `d` the point's distance
     /// from the crop's centroid and `r` the crop's radius: where crops overlap, the one

@@ -28,6 +28,20 @@ pub mod model;
 pub mod node;
 pub mod train;
 
+#[cfg(test)]
+pub(crate) mod test_util {
+    /// A seeded xorshift stream of floats in `[-0.5, 0.5)`, for test clouds.
+    pub fn uniform(seed: u64) -> impl FnMut() -> f32 {
+        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        }
+    }
+}
+
 pub use config::NetConfig;
 pub use data::Prepared;
 pub use infer::{infer, InferOptions, Prediction};

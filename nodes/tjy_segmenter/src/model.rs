@@ -625,13 +625,7 @@ mod tests {
 
     /// A crop of `n` scattered points with unit normals, its pyramid built for `cfg`.
     fn sample(n: usize, cfg: &NetConfig, seed: u64) -> Sample {
-        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        let mut next = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 40) as f32 / (1u64 << 24) as f32 - 0.5
-        };
+        let mut next = crate::test_util::uniform(seed);
         let xyz: Vec<[f32; 3]> = (0..n).map(|_| [4.0 * next(), 4.0 * next(), next()]).collect();
         let normals = (0..n)
             .map(|_| {
