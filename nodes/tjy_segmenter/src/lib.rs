@@ -28,6 +28,13 @@ pub mod model;
 pub mod node;
 pub mod train;
 
+pub use config::NetConfig;
+pub use data::Prepared;
+pub use infer::{infer, InferOptions, Prediction};
+pub use io::{load_model, save_model, ModelError};
+pub use metrics::{Confusion, Scores};
+pub use model::TjyRoadNet;
+
 #[cfg(test)]
 pub(crate) mod test_util {
     /// A seeded xorshift stream of floats in `[-0.5, 0.5)`, for test clouds.
@@ -41,10 +48,3 @@ pub(crate) mod test_util {
         }
     }
 }
-
-pub use config::NetConfig;
-pub use data::Prepared;
-pub use infer::{infer, InferOptions, Prediction};
-pub use io::{load_model, save_model, ModelError};
-pub use metrics::{Confusion, Scores};
-pub use model::TjyRoadNet;
