@@ -602,8 +602,8 @@ impl Scratch {
 /// RCE's encodings of point `i`'s `k` pairs into `s.enc` (`[k, ce]`), the neighbours'
 /// indices into `s.who`.
 #[inline(always)]
-fn encode(p: &Pairs<'_>, i: usize, s: &mut Scratch, ce: usize) {
-    let (r, g, k) = (p.r, p.g, p.nb.k);
+fn encode(p: &Pairs<'_>, i: usize, s: &mut Scratch, ce: usize, k: usize) {
+    let (r, g) = (p.r, p.g);
     let (pi, ni) = (g.xyz[i], g.normals[i]);
     for j in 0..k {
         let q = g.lv.neighbour(i, j, p.nb) as usize;
@@ -617,13 +617,13 @@ fn encode(p: &Pairs<'_>, i: usize, s: &mut Scratch, ce: usize) {
     }
     if let Some(Dwm { w1, b1, w2, b2 }) = &r.dwm {
         // f = 8-wide hidden layer → score, one hidden unit at a time over all pairs.
-        s.wd.fill(*b2);
+        s.wd[..k].fill(*b2);
         for u in 0..8 {
             let (wa, wb) = (w1[u], if r.normals { w1[8 + u] } else { 0.0 });
-            for ((h, d), c) in s.hidden.iter_mut().zip(&s.dist).zip(&s.cos) {
+            for ((h, d), c) in s.hidden[..k].iter_mut().zip(&s.dist[..k]).zip(&s.cos[..k]) {
                 *h = leaky(b1[u] + d * wa + c * wb);
             }
-            axpy(&mut s.wd, w2[u], &s.hidden);
+            axpy(&mut s.wd[..k], w2[u], &s.hidden[..k]);
         }
         softmax_in_place(&mut s.wd[..k]);
     }
@@ -638,9 +638,9 @@ fn encode(p: &Pairs<'_>, i: usize, s: &mut Scratch, ce: usize) {
         let (w3, rest) = rest.split_at(ce);
         // Without DWM there is no fifth row; its weight is then 0.
         let w5 = if r.dwm.is_some() { &rest[..ce] } else { w3 };
-        for (t, e) in e.iter_mut().enumerate().take(ce) {
-            let v = base[t] + o[0] * w0[t] + o[1] * w1[t] + o[2] * w2[t] + o[3] * w3[t] + w4 * w5[t];
-            *e = leaky(v);
+        let rows = w0.iter().zip(&w1[..ce]).zip(&w2[..ce]).zip(&w3[..ce]).zip(&w5[..ce]);
+        for ((e, b), ((((a0, a1), a2), a3), a5)) in e.iter_mut().zip(&base[..ce]).zip(rows) {
+            *e = leaky(b + o[0] * a0 + o[1] * a1 + o[2] * a2 + o[3] * a3 + w4 * a5);
         }
     }
 }
@@ -730,40 +730,71 @@ fn cau_points(p: &Pairs<'_>, a: &CauIn<'_>, u: &mut [f32], att: &mut [f32]) {
     let h = a.heads;
     let ch = att.len() / p.g.n.max(1) / h.max(1);
     macro_rules! fixed {
-        ($($ce:literal),*) => {
-            match (h, p.r.ce, ch) {
-                $((4, $ce, ch) if ch == $ce / 2 => cau_points_at::<$ce, { $ce / 2 }>(p, a, u, att),)*
-                _ => cau_points_at::<0, 0>(p, a, u, att),
+        ($(($k:literal, $ce:literal)),*) => {
+            match (h, p.nb.k, p.r.ce, ch) {
+                $((4, $k, $ce, ch) if ch == $ce / 2 => cau_points_at::<$k, $ce, { $ce / 2 }>(p, a, u, att),)*
+                _ => cau_points_at::<0, 0, 0>(p, a, u, att),
             }
         };
     }
-    fixed!(8, 16, 32, 64, 128, 256)
+    fixed!(
+        (8, 8),
+        (16, 8),
+        (8, 16),
+        (16, 16),
+        (8, 32),
+        (16, 32),
+        (8, 64),
+        (16, 64),
+        (8, 128),
+        (16, 128),
+        (8, 256),
+        (16, 256)
+    )
 }
 
-/// [`cau_points`] for encodings of `CE` and heads of `CH` columns with 4 heads (0, 0:
-/// any widths, read from the arguments), for AVX2 + FMA where the CPU has them.
-fn cau_points_at<const CE: usize, const CH: usize>(p: &Pairs<'_>, a: &CauIn<'_>, u: &mut [f32], att: &mut [f32]) {
+/// [`cau_points`] for `K` neighbours, encodings of `CE` and heads of `CH` columns with 4
+/// heads (0, 0, 0: any sizes, read from the arguments), for AVX2 + FMA where the CPU has
+/// them. Loops of 8 or 16 of unknown length run scalar (the vectoriser wants 32); known,
+/// they are one or two vector operations.
+fn cau_points_at<const K: usize, const CE: usize, const CH: usize>(
+    p: &Pairs<'_>,
+    a: &CauIn<'_>,
+    u: &mut [f32],
+    att: &mut [f32],
+) {
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx2,fma")]
-        fn avx2<const CE: usize, const CH: usize>(p: &Pairs<'_>, a: &CauIn<'_>, u: &mut [f32], att: &mut [f32]) {
-            cau_points_imp::<CE, CH>(p, a, u, att)
+        fn avx2<const K: usize, const CE: usize, const CH: usize>(
+            p: &Pairs<'_>,
+            a: &CauIn<'_>,
+            u: &mut [f32],
+            att: &mut [f32],
+        ) {
+            cau_points_imp::<K, CE, CH>(p, a, u, att)
         }
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
             // SAFETY: the CPU has AVX2 and FMA, checked just above.
-            return unsafe { avx2::<CE, CH>(p, a, u, att) };
+            return unsafe { avx2::<K, CE, CH>(p, a, u, att) };
         }
     }
-    cau_points_imp::<CE, CH>(p, a, u, att)
+    cau_points_imp::<K, CE, CH>(p, a, u, att)
 }
 
 #[inline(always)]
-fn cau_points_imp<const CE: usize, const CH: usize>(p: &Pairs<'_>, a: &CauIn<'_>, u: &mut [f32], att: &mut [f32]) {
+fn cau_points_imp<const K: usize, const CE: usize, const CH: usize>(
+    p: &Pairs<'_>,
+    a: &CauIn<'_>,
+    u: &mut [f32],
+    att: &mut [f32],
+) {
     let CauIn { ws_enc, sn, gv, heads: h } = *a;
     // Constants where the widths are fixed, so that every row loop below has a known
     // length (unrolled, in registers).
     let fixed = CE > 0;
-    let (k, n) = (p.nb.k, p.g.n);
+    let n = p.g.n;
+    let k = if fixed { K } else { p.nb.k };
     let h = if fixed { 4 } else { h };
     let ce = if fixed { CE } else { p.r.ce };
     let ch = if fixed { CH } else { att.len() / n.max(1) / h.max(1) };
@@ -780,7 +811,7 @@ fn cau_points_imp<const CE: usize, const CH: usize>(p: &Pairs<'_>, a: &CauIn<'_>
     let mut sc = vec![0f32; h * k];
     let mut acc = [0f32; MAX_ROW];
     for i in 0..n {
-        encode(p, i, &mut scratch, ce);
+        encode(p, i, &mut scratch, ce, k);
         let (enc, who) = (&scratch.enc, &scratch.who);
         if h == 4 {
             // Four heads: each pair's scores in one register, no horizontal sums.
@@ -880,7 +911,7 @@ multiversion! {
         let mut m = vec![0f32; c];
         let mut total = vec![0f32; c];
         for i in 0..n {
-            encode(p, i, &mut scratch, ce);
+            encode(p, i, &mut scratch, ce, k);
             let (enc, who) = (&scratch.enc, &scratch.who);
             for j in 0..k {
                 let s = &mut sc[j * c..(j + 1) * c];
