@@ -15,7 +15,7 @@
 //! - one rayon task per point, results stored by index: identical for any thread count.
 
 use crate::kdtree::{par_map_spatial, Neighbour, Neighbourhood};
-use crate::{GeomError, KdTree};
+use crate::{GeomError, Grid, KdTree};
 use nalgebra::{Matrix3, SymmetricEigen};
 
 /// How to choose each normal's sign (PCA leaves it arbitrary).
@@ -62,9 +62,19 @@ pub fn estimate_normals(points: &[[f32; 3]], tree: &KdTree, opts: NormalOptions)
             return Err(GeomError::InvalidParameter { name: "viewpoint", value: f64::from(c), expected: "finite" });
         }
     }
+    // k nearest: a grid over the tree's points answers them as the tree does (sorted by
+    // (dist², index), ties included), faster (382 k points, k = 16: 0.52 s against 0.82 s
+    // for the tree, the grid's build included; cells of ~k/2.5 points did best).
+    let grid = match opts.neighbours {
+        Neighbourhood::Knn(k) => Some((Grid::new(tree.points(), (k as f64 / 2.5).max(1.0)), k)),
+        _ => None,
+    };
     let per_point: Vec<([f32; 3], f32, bool)> = par_map_spatial(points, Vec::new, |buf, i| {
         let q = points[i];
-        tree.neighbourhood_into(q, opts.neighbours, buf);
+        match &grid {
+            Some((g, k)) => g.knn_into(q, *k, buf),
+            None => tree.neighbourhood_into(q, opts.neighbours, buf),
+        }
         let (n, c, degenerate) = match pca_normal(tree.points(), buf) {
             Some((n, c)) => (n, c, false),
             None => (FALLBACK_NORMAL, 0.0, true),
