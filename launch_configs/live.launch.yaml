@@ -52,13 +52,14 @@ nodes:
     params:
       # The drive makes ~25 k points/s. The laser stream comes first and is served
       # first; the UAV survey (flown before the drive) is labelled in the gaps between
-      # laser tiles. The laser model sees one point per 10 cm voxel in cells of
-      # 0.85 x 4,096 points. Chosen when the default settings labelled ~14 k points/s on
-      # 2 cores and these ~28 k/s. Since session 21, offline on the held-out world
-      # (`tjy segment infer`, BENCHMARKS.md): ~50 k/s at the defaults, ~57 k/s at these.
+      # laser tiles. Every laser point is inferred at the default cover: with the fused
+      # engine (session 24) that runs ~100 k points/s on 2 cores, and each tile is
+      # labelled 0.8-1.5 s after it arrives, over 3 laps too (BENCHMARKS.md). Before it,
+      # the laser model saw one point per 10 cm voxel in cells of 0.85 x 4,096 points
+      # (voxel: 0.1, leaf: 0.85) to keep up, at a cost in thin classes (markings).
       schedule: priority
       streams:
-        - { input: /lidar/cloud, output: /lidar/cloud_labeled, model: laser, voxel: 0.1, leaf: 0.85 }
+        - { input: /lidar/cloud, output: /lidar/cloud_labeled, model: laser }
         - { input: /uav/cloud, output: /uav/cloud_labeled, model: image }
   - node: fuser
     name: fuser
