@@ -799,11 +799,14 @@ fn cau_points_imp<const K: usize, const CE: usize, const CH: usize>(
     let ce = if fixed { CE } else { p.r.ce };
     let ch = if fixed { CH } else { att.len() / n.max(1) / h.max(1) };
     let c = h * ch;
-    // The encoding's score columns as rows, head by head: [H, ce].
-    let mut wst = vec![0f32; h * ce];
-    for e in 0..ce {
-        for hd in 0..h {
-            wst[hd * ce + e] = ws_enc[e * h + hd];
+    // Other than 4 heads: the encoding's score columns as rows, head by head ([H, ce]).
+    let mut wst = Vec::new();
+    if h != 4 {
+        wst = vec![0f32; h * ce];
+        for e in 0..ce {
+            for hd in 0..h {
+                wst[hd * ce + e] = ws_enc[e * h + hd];
+            }
         }
     }
     let mut scratch = Scratch::new(k, ce);

@@ -149,16 +149,44 @@ pub struct Prediction {
 
 /// Segments every point of `p`.
 pub fn infer(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOptions, device: &Device) -> Prediction {
+    infer_with(model, engine_for(model, cfg, opts.network).as_ref(), cfg, p, opts, device)
+}
+
+/// The fused engine for `model` when `network` asks for it (`None`: burn's pass runs). A
+/// model the engine cannot take is logged and falls back to burn's pass.
+pub fn engine_for(model: &TjyRoadNet, cfg: &NetConfig, network: Network) -> Option<Engine> {
+    match network {
+        Network::Fused => match Engine::new(model, cfg) {
+            Ok(e) => Some(e),
+            Err(e) => {
+                tracing::warn!("fused inference unavailable ({e}); burn's forward pass runs instead");
+                None
+            }
+        },
+        Network::Burn => None,
+    }
+}
+
+/// [`infer`] with the engine made once ([`engine_for`]) for many clouds, as the node
+/// infers tile after tile; `None`: burn's pass.
+pub fn infer_with(
+    model: &TjyRoadNet,
+    engine: Option<&Engine>,
+    cfg: &NetConfig,
+    p: &Prepared,
+    opts: &InferOptions,
+    device: &Device,
+) -> Prediction {
     if opts.voxel > 0.0 && !p.is_empty() {
         if let Ok(keep) = tjy_cloud::voxel::voxel_nearest_indices(&p.xyz, opts.voxel) {
             if keep.len() < p.len() {
                 let sub = p.subset(&keep);
-                let pred = infer_all(model, cfg, &sub, opts, device);
+                let pred = infer_all(model, engine, cfg, &sub, opts, device);
                 return spread(p, &sub, pred);
             }
         }
     }
-    infer_all(model, cfg, p, opts, device)
+    infer_all(model, engine, cfg, p, opts, device)
 }
 
 /// Every point of `p` takes the prediction of its nearest point of `sub`.
@@ -306,7 +334,14 @@ fn gather(cfg: &NetConfig, p: &Prepared, opts: &InferOptions, tx: std::sync::mps
 }
 
 /// Segments every point of `p` (no voxel step).
-fn infer_all(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOptions, device: &Device) -> Prediction {
+fn infer_all(
+    model: &TjyRoadNet,
+    engine: Option<&Engine>,
+    cfg: &NetConfig,
+    p: &Prepared,
+    opts: &InferOptions,
+    device: &Device,
+) -> Prediction {
     let n = p.len();
     let c = cfg.num_classes;
     let none = Prediction {
@@ -321,16 +356,6 @@ fn infer_all(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOpti
     if n == 0 {
         return none;
     }
-    let engine = match opts.network {
-        Network::Fused => match Engine::new(model, cfg) {
-            Ok(e) => Some(e),
-            Err(e) => {
-                tracing::warn!("fused inference unavailable ({e}); burn's forward pass runs instead");
-                None
-            }
-        },
-        Network::Burn => None,
-    };
     let mut scores = vec![0f32; n * c];
     let (mut crops, mut crop_s, mut network_s) = (0usize, 0.0, 0.0);
     std::thread::scope(|s| {
@@ -347,7 +372,7 @@ fn infer_all(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOpti
                 .samples
                 .par_chunks(share.max(1))
                 .map(|part| {
-                    if let Some(e) = &engine {
+                    if let Some(e) = engine {
                         return (e.probabilities(&part[0]), part[0].xyz.len());
                     }
                     let input = collate(part, cfg, device);

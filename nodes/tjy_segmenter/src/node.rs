@@ -8,7 +8,7 @@
 //! counted, logged (first 5, then every 100th) and skipped; the node keeps running.
 
 use crate::data::Prepared;
-use crate::infer::{infer, InferOptions};
+use crate::infer::{engine_for, infer_with, InferOptions};
 use crate::io::{load_model, resolve_model};
 use burn::tensor::Device;
 use schemars::JsonSchema;
@@ -162,12 +162,14 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
         let (model, cfg) = load_model(&path, &device).map_err(|e| format!("{name}: stream {}: {e}", s.input))?;
         let sub = node.subscriber::<PointCloud2>(&s.input, Qos::reliable(16))?;
         let publ = node.publisher::<PointCloud2>(&s.output, Qos::reliable(16))?;
-        pipes.push((s.clone(), opts, model, cfg, sub, publ, 0u64, 0u64));
+        // The fused engine's weights, read once per stream (not per tile).
+        let engine = engine_for(&model, &cfg, opts.network);
+        pipes.push((s.clone(), opts, model, engine, cfg, sub, publ, 0u64, 0u64));
     }
     tracing::info!(parent: node.span(), streams = pipes.len(), schedule = ?p.schedule, "segmenting");
     while !stop.is_stopped() {
         let mut busy = false;
-        for (s, opts, model, cfg, sub, publ, done, bad) in &mut pipes {
+        for (s, opts, model, engine, cfg, sub, publ, done, bad) in &mut pipes {
             if busy && p.schedule == Schedule::Priority {
                 // A stream before this one had a tile: look at the first again.
                 break;
@@ -190,7 +192,7 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
                 Some(tjy_msgs::PointField::FLOAT32) => XyzType::F32,
                 _ => XyzType::F64,
             };
-            let pred = infer(model, cfg, &Prepared::new(&cloud, cfg.num_classes), opts, &device);
+            let pred = infer_with(model, engine.as_ref(), cfg, &Prepared::new(&cloud, cfg.num_classes), opts, &device);
             if let Some(old) = cloud.label.take() {
                 cloud.set_extra("label_in", Scalar::U8, old.into_iter().map(f64::from).collect());
             }
@@ -201,7 +203,7 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
             tracing::debug!(parent: node.span(), topic = %s.output, points = cloud.len(), ms = t0.elapsed().as_millis() as u64, "tile labelled");
         }
     }
-    for (s, _, _, _, sub, _, done, bad) in &pipes {
+    for (s, _, _, _, _, sub, _, done, bad) in &pipes {
         tracing::info!(parent: node.span(), topic = %s.input, labelled = done, skipped = bad, malformed = sub.stats().malformed, "stopped");
     }
     Ok(())
