@@ -149,7 +149,8 @@ pub struct Prediction {
 
 /// Segments every point of `p`.
 pub fn infer(model: &TjyRoadNet, cfg: &NetConfig, p: &Prepared, opts: &InferOptions, device: &Device) -> Prediction {
-    infer_with(model, engine_for(model, cfg, opts.network).as_ref(), cfg, p, opts, device)
+    let engine = engine_for(model, cfg, opts.network);
+    infer_with(&Net { model, engine: engine.as_ref(), cfg, device }, p, opts)
 }
 
 /// The fused engine for `model` when `network` asks for it (`None`: burn's pass runs). A
@@ -167,26 +168,29 @@ pub fn engine_for(model: &TjyRoadNet, cfg: &NetConfig, network: Network) -> Opti
     }
 }
 
+/// What runs the network for [`infer_with`]: the model, its config, its fused engine
+/// (`None`: burn's pass) and burn's device.
+#[derive(Debug, Clone, Copy)]
+pub struct Net<'a> {
+    pub model: &'a TjyRoadNet,
+    pub engine: Option<&'a Engine>,
+    pub cfg: &'a NetConfig,
+    pub device: &'a Device,
+}
+
 /// [`infer`] with the engine made once ([`engine_for`]) for many clouds, as the node
-/// infers tile after tile; `None`: burn's pass.
-pub fn infer_with(
-    model: &TjyRoadNet,
-    engine: Option<&Engine>,
-    cfg: &NetConfig,
-    p: &Prepared,
-    opts: &InferOptions,
-    device: &Device,
-) -> Prediction {
+/// infers tile after tile.
+pub fn infer_with(net: &Net<'_>, p: &Prepared, opts: &InferOptions) -> Prediction {
     if opts.voxel > 0.0 && !p.is_empty() {
         if let Ok(keep) = tjy_cloud::voxel::voxel_nearest_indices(&p.xyz, opts.voxel) {
             if keep.len() < p.len() {
                 let sub = p.subset(&keep);
-                let pred = infer_all(model, engine, cfg, &sub, opts, device);
+                let pred = infer_all(net, &sub, opts);
                 return spread(p, &sub, pred);
             }
         }
     }
-    infer_all(model, engine, cfg, p, opts, device)
+    infer_all(net, p, opts)
 }
 
 /// Every point of `p` takes the prediction of its nearest point of `sub`.
@@ -334,14 +338,8 @@ fn gather(cfg: &NetConfig, p: &Prepared, opts: &InferOptions, tx: std::sync::mps
 }
 
 /// Segments every point of `p` (no voxel step).
-fn infer_all(
-    model: &TjyRoadNet,
-    engine: Option<&Engine>,
-    cfg: &NetConfig,
-    p: &Prepared,
-    opts: &InferOptions,
-    device: &Device,
-) -> Prediction {
+fn infer_all(net: &Net<'_>, p: &Prepared, opts: &InferOptions) -> Prediction {
+    let Net { model, engine, cfg, device } = *net;
     let n = p.len();
     let c = cfg.num_classes;
     let none = Prediction {

@@ -8,7 +8,7 @@
 //! counted, logged (first 5, then every 100th) and skipped; the node keeps running.
 
 use crate::data::Prepared;
-use crate::infer::{engine_for, infer_with, InferOptions};
+use crate::infer::{engine_for, infer_with, InferOptions, Net};
 use crate::io::{load_model, resolve_model};
 use burn::tensor::Device;
 use schemars::JsonSchema;
@@ -192,7 +192,8 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
                 Some(tjy_msgs::PointField::FLOAT32) => XyzType::F32,
                 _ => XyzType::F64,
             };
-            let pred = infer_with(model, engine.as_ref(), cfg, &Prepared::new(&cloud, cfg.num_classes), opts, &device);
+            let net = Net { model, engine: engine.as_ref(), cfg, device: &device };
+            let pred = infer_with(&net, &Prepared::new(&cloud, cfg.num_classes), opts);
             if let Some(old) = cloud.label.take() {
                 cloud.set_extra("label_in", Scalar::U8, old.into_iter().map(f64::from).collect());
             }
