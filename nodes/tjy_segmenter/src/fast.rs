@@ -334,7 +334,20 @@ impl UnitW {
             .iter()
             .zip(&u.agg)
             .zip(u.ks.iter().zip(&u.dilations))
-            .map(|((r, a), (&k, &dilation))| Ok((RceW::new(r)?, AggW::new(a)?, Neighbourhood { k, dilation })))
+            .map(|((r, a), (&k, &dilation))| {
+                let (r, a) = (RceW::new(r)?, AggW::new(a)?);
+                if let AggW::Cau { ws, heads, .. } = &a {
+                    // `ws` is [c, H]: a head sums c / H columns.
+                    let ch = ws.len() / heads / heads;
+                    if r.ce > MAX_ROW || ch > MAX_ROW {
+                        return Err(format!(
+                            "CAU rows of {} and {ch}: the engine sums rows of at most {MAX_ROW}",
+                            r.ce
+                        ));
+                    }
+                }
+                Ok((r, a, Neighbourhood { k, dilation }))
+            })
             .collect::<Result<_, String>>()?;
         Ok(Self { branches, fuse: u.fuse.as_ref().map(Dense::from_mlp).transpose()? })
     }
@@ -429,12 +442,14 @@ impl Engine {
         assert!(s.levels.len() > stages, "the crop has {} levels for {stages} stages", s.levels.len());
         let geo = |l: usize| Geo { xyz: &s.xyz, normals: &s.normals, lv: &s.levels[l], n: s.levels[l].n };
         let n0 = s.levels[0].n;
-        let mut f = self.fc0.forward(s.features.as_flattened(), n0);
+        let input = self.fc0.forward(s.features.as_flattened(), n0);
+        // Stage 0's output, then each stage's pooled output (the next stage's input).
         let mut skips: Vec<(Vec<f32>, usize)> = Vec::with_capacity(stages + 1);
         let plain = Neighbourhood { k: self.k, dilation: 1 };
         for (l, block) in self.encoder.iter().enumerate() {
             let g = geo(l);
-            let enc = self.heb(block, &f, &g);
+            let x = if l == 0 { &input } else { &skips[skips.len() - 1].0 };
+            let enc = self.heb(block, x, &g);
             let c = block.mlp_out.d_out;
             let m = s.levels[l + 1].n;
             let mut pooled = vec![f32::NEG_INFINITY; m * c];
@@ -442,10 +457,9 @@ impl Engine {
             if l == 0 {
                 skips.push((enc, c));
             }
-            skips.push((pooled.clone(), c));
-            f = pooled;
+            skips.push((pooled, c));
         }
-        let mut f = self.dec0.forward(&f, s.levels[stages].n);
+        let mut f = self.dec0.forward(&skips[stages].0, s.levels[stages].n);
         let mut c = self.dec0.d_out;
         for (j, dec) in self.decoder.iter().enumerate() {
             let t = stages - 1 - j;
@@ -708,7 +722,7 @@ fn softmax_in_place(v: &mut [f32]) {
     v.iter_mut().for_each(|x| *x *= inv);
 }
 
-/// The widest encoding and head the fixed-width CAU kernels hold on the stack.
+/// The widest encoding and head row the CAU kernel sums on the stack.
 const MAX_ROW: usize = 256;
 
 /// CAU's per-point inputs: the encoding's rows of the score map (`[ce, H]`), and the
@@ -843,32 +857,22 @@ fn cau_points_imp<const K: usize, const CE: usize, const CH: usize>(
         }
         let ui = &mut u[i * h * ce..(i + 1) * h * ce];
         let ai = &mut att[i * c..(i + 1) * c];
-        if ce <= MAX_ROW && ch <= MAX_ROW {
-            // Each head's sums in a stack row (registers for the narrow widths).
-            for hd in 0..h {
-                let w = &sc[hd * k..(hd + 1) * k];
-                let a = &mut acc[..ce];
-                a.fill(0.0);
-                for (j, &wj) in w.iter().enumerate() {
-                    axpy(a, wj, &enc[j * ce..(j + 1) * ce]);
-                }
-                ui[hd * ce..(hd + 1) * ce].copy_from_slice(a);
-                let a = &mut acc[..ch];
-                a.fill(0.0);
-                for (&q, &wj) in who.iter().zip(w) {
-                    axpy(a, wj, &gv[q * c + hd * ch..q * c + (hd + 1) * ch]);
-                }
-                ai[hd * ch..(hd + 1) * ch].copy_from_slice(a);
+        // Each head's sums in a stack row (registers for the narrow widths; the engine
+        // takes no wider rows: `UnitW::new`).
+        for hd in 0..h {
+            let w = &sc[hd * k..(hd + 1) * k];
+            let a = &mut acc[..ce];
+            a.fill(0.0);
+            for (j, &wj) in w.iter().enumerate() {
+                axpy(a, wj, &enc[j * ce..(j + 1) * ce]);
             }
-        } else {
-            for j in 0..k {
-                let q = who[j];
-                for hd in 0..h {
-                    let w = sc[hd * k + j];
-                    axpy(&mut ui[hd * ce..(hd + 1) * ce], w, &enc[j * ce..(j + 1) * ce]);
-                    axpy(&mut ai[hd * ch..(hd + 1) * ch], w, &gv[q * c + hd * ch..q * c + (hd + 1) * ch]);
-                }
+            ui[hd * ce..(hd + 1) * ce].copy_from_slice(a);
+            let a = &mut acc[..ch];
+            a.fill(0.0);
+            for (&q, &wj) in who.iter().zip(w) {
+                axpy(a, wj, &gv[q * c + hd * ch..q * c + (hd + 1) * ch]);
             }
+            ai[hd * ch..(hd + 1) * ch].copy_from_slice(a);
         }
     }
 }
