@@ -4,6 +4,8 @@
 //!
 //! - the outputs are the same bytes over iceoryx2 (processes), inproc (one process) and
 //!   dds (processes);
+//! - the lane centre lines, reconstructed from the predicted labels, follow the test
+//!   world's true lanes (within 5 cm RMS, every lane found);
 //! - a second iceoryx2 replay, with a corrupt bag played beside the real ones
 //!   (undecodable messages on every input topic of every node, inconsistent clouds on
 //!   every cloud topic), counts and logs the corrupt messages, skips them and gives the
@@ -214,6 +216,30 @@ fn demo_outputs_are_the_same_over_iceoryx2_and_inproc() {
 
     let inproc = demo("inproc", &["--transport", "inproc", "--composition", "single_process"], &[]);
     assert_same_outputs(&inproc, "inproc, one process");
+}
+
+/// The demo's lane centre lines, from predicted labels on the fused cloud, against the
+/// test world's true lanes, scored as `tjy report` scores them.
+#[test]
+fn demo_lanes_follow_the_true_lanes() {
+    let _l = lock();
+    let r = reference();
+    let out = Command::new(env!("CARGO_BIN_EXE_tjy"))
+        .args(["report", "--json", "--dir"])
+        .arg(&r.out)
+        .arg("--truth")
+        .arg(repo().join("bags/demo_truth"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "tjy report: {}", String::from_utf8_lossy(&out.stderr));
+    let rep: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let s = &rep["lanes"]["ok"]["score"];
+    eprintln!("demo lanes: {s}");
+    let f = |k: &str| s[k].as_f64().unwrap_or(f64::NAN);
+    assert!(f("rms_m") <= 0.05, "centre-line RMS over 5 cm: {s}");
+    assert!(f("coverage") >= 0.75, "coverage: {s}");
+    assert_eq!(s["true_lanes_found"], s["true_lanes"], "every true lane found: {s}");
+    assert_eq!(s["unmatched"], 0, "no lane off the true ones: {s}");
 }
 
 #[test]

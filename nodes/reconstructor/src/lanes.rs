@@ -101,6 +101,10 @@ pub struct LaneConfig {
     pub min_line_m: f64,
     /// Two lines closer than this (m) are one double line.
     pub double_line_max_m: f64,
+    /// A fitted line whose marking points stand higher than this (m, their median) above
+    /// the road points around them is a kerb (a bright raised edge taken for paint), not a
+    /// line, and is dropped. Paint is millimetres thick; a kerb stands 10–20 cm.
+    pub max_line_height_m: f64,
     /// The centres of a double line's two painted lines lie this far apart (m). A 4-lane
     /// bidirectional layout (dashed dividers on both sides) has a double centre line, so a
     /// solid line found off the dividers' midpoint by about half this is the one half of
@@ -150,6 +154,7 @@ impl Default for LaneConfig {
             smoothing: 1.0,
             min_line_m: 5.0,
             double_line_max_m: 0.45,
+            max_line_height_m: 0.05,
             double_line_sep_m: 0.3,
             edge_line_inset_m: 0.25,
             line_width_m: 0.15,
@@ -194,6 +199,7 @@ impl LaneConfig {
             ("lanes.min_segment_m", self.min_segment_m),
             ("lanes.min_line_m", self.min_line_m),
             ("lanes.double_line_max_m", self.double_line_max_m),
+            ("lanes.max_line_height_m", self.max_line_height_m),
             ("lanes.double_line_sep_m", self.double_line_sep_m),
             ("lanes.edge_line_inset_m", self.edge_line_inset_m),
             ("lanes.min_lane_m", self.min_lane_m),
@@ -1299,6 +1305,57 @@ fn detect_lines(marks: &[(f64, f64, f64)], range: (f64, f64), cfg: &LaneConfig, 
     found
 }
 
+/// The road points' heights around a segment, for telling paint from kerbs: median z
+/// per `cell` × `cell` square of (s, d).
+struct RoadHeight {
+    cell: f64,
+    z: BTreeMap<(i64, i64), Vec<f64>>,
+}
+
+impl RoadHeight {
+    fn new(road_sd: &[(f64, f64, f64, f64)], cell: f64) -> Self {
+        let mut z: BTreeMap<(i64, i64), Vec<f64>> = BTreeMap::new();
+        for &(s, d, h, _) in road_sd {
+            z.entry(((s / cell).floor() as i64, (d / cell).floor() as i64)).or_default().push(h);
+        }
+        Self { cell, z }
+    }
+
+    /// The median road height in the 3 × 3 cells around `(s, d)`; `None` with no road there.
+    fn at(&self, s: f64, d: f64) -> Option<f64> {
+        let (i, j) = ((s / self.cell).floor() as i64, (d / self.cell).floor() as i64);
+        let mut v: Vec<f64> = Vec::new();
+        for di in -1..=1 {
+            for dj in -1..=1 {
+                if let Some(c) = self.z.get(&(i + di, j + dj)) {
+                    v.extend_from_slice(c);
+                }
+            }
+        }
+        if v.is_empty() {
+            return None;
+        }
+        let mid = v.len() / 2;
+        Some(*v.select_nth_unstable_by(mid, f64::total_cmp).1)
+    }
+
+    /// Whether the marks of line `f` (within 10 cm of it, along its data) stand, by
+    /// their median, more than `max` above the road beside them. Lines with under five
+    /// such marks are kept (too few to tell).
+    fn raised(&self, f: &Fitted, marks: &[(f64, f64, f64, f64)], max: f64) -> bool {
+        let mut lift: Vec<f64> = marks
+            .iter()
+            .filter(|m| m.0 >= f.s_lo && m.0 <= f.s_hi && (m.1 - f.sp.eval(m.0)).abs() < 0.1)
+            .filter_map(|m| Some(m.2 - self.at(m.0, m.1)?))
+            .collect();
+        if lift.len() < 5 {
+            return false;
+        }
+        let mid = lift.len() / 2;
+        *lift.select_nth_unstable_by(mid, f64::total_cmp).1 > max
+    }
+}
+
 /// How far (m) a continuation runs past the end of the sparse segment's skeleton: a
 /// patchy footprint's skeleton stops short of its road's scanned end.
 const CONTINUATION_PAD_M: f64 = 10.0;
@@ -1952,7 +2009,12 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
                     .unwrap_or_default();
                 (continued_lines(&donor_lines, &marks, range, cfg), Vec::new())
             }
-            None => (Vec::new(), detect_lines(&marks, range, cfg, 2)),
+            None => {
+                let mut found = detect_lines(&marks, range, cfg, 2);
+                let lift = RoadHeight::new(&road_sd, cfg.grid_m);
+                found.retain(|f| !lift.raised(f, &mark_sd, cfg.max_line_height_m));
+                (Vec::new(), found)
+            }
         };
         let mut it = detected.into_iter().peekable();
         while let Some(f) = it.next() {

@@ -107,6 +107,8 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
     let from = cloud.extra("fused_from").map(|e| &e.values);
     let mut by_class: Vec<Vec<[f64; 3]>> = vec![Vec::new(); 7];
     let mut image_ground: Vec<[f64; 3]> = Vec::new();
+    // Which of `image_ground` are marking paint.
+    let mut image_paint: Vec<bool> = Vec::new();
     let mut unlabelled = 0usize;
     let mut non_finite = 0usize;
     for (i, (p, &l)) in cloud.xyz.iter().zip(labels).enumerate() {
@@ -116,6 +118,7 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
             let image = from.is_some_and(|f| f[i] != 0.0);
             if image && (l == label::ROAD_SURFACE || l == label::ROAD_MARKING) {
                 image_ground.push(*p);
+                image_paint.push(l == label::ROAD_MARKING);
             } else {
                 by_class[l as usize].push(*p);
             }
@@ -128,6 +131,10 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
     let image_ground_total = image_ground.len();
     // The laser's own road points (the image ground is appended after them below).
     let laser_road = by_class[label::ROAD_SURFACE as usize].len();
+    // The lanes' input (below): the image cloud's road and its marking points.
+    let (image_road, image_marks): (Vec<_>, Vec<_>) = image_ground.iter().zip(&image_paint).partition(|(_, &m)| !m);
+    let image_road: Vec<[f64; 3]> = image_road.into_iter().map(|(p, _)| *p).collect();
+    let image_marks: Vec<[f64; 3]> = image_marks.into_iter().map(|(p, _)| *p).collect();
     let image_ground_kept = {
         let cell = cfg.image_ground_cell_m;
         let key = |p: &[f64; 3]| ((p[0] / cell).floor() as i64, (p[1] / cell).floor() as i64);
@@ -172,17 +179,25 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
     tick("road_s", t);
 
     let t = Instant::now();
-    // The lanes' footprint: the laser's road where the laser saw any. Lane lines come from
-    // the laser's marking points only, and the image cloud's ground beyond the drive (its
-    // labels the weaker ones: a road-coloured yard or verge joins the road) turns the
-    // footprint's skeleton away from the carriageways the lines lie on. An image-only
-    // cloud keeps its own road.
-    let lane_road = match laser_road {
-        0 => &by_class[label::ROAD_SURFACE as usize][..],
-        n => &by_class[label::ROAD_SURFACE as usize][..n],
+    // The lanes' footprint: the image cloud's road where the cloud has one. A survey
+    // flight covers the scene evenly and its labels are the surer ones, while a line
+    // scanner's far field is a few scan lines each seen from afar, and the ones its
+    // labels put on the road beyond the kerb (a lawn at road level) run the footprint's
+    // skeleton off the carriageways. The lines come from both clouds' marking points:
+    // the laser's are the sharper, the image cloud's reach the far side of the road and
+    // the side roads. A laser-only cloud keeps its own road.
+    let lane_graph = if image_road.is_empty() {
+        lanes(
+            &by_class[label::ROAD_SURFACE as usize][..laser_road],
+            &by_class[label::ROAD_MARKING as usize],
+            road.as_ref().map(|s| &s.grid),
+            &cfg.lanes,
+        )?
+    } else {
+        let mut marks = by_class[label::ROAD_MARKING as usize].clone();
+        marks.extend_from_slice(&image_marks);
+        lanes(&image_road, &marks, road.as_ref().map(|s| &s.grid), &cfg.lanes)?
     };
-    let lane_graph =
-        lanes(lane_road, &by_class[label::ROAD_MARKING as usize], road.as_ref().map(|s| &s.grid), &cfg.lanes)?;
     tick("lanes_s", t);
 
     let t = Instant::now();

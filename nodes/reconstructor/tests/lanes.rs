@@ -243,6 +243,66 @@ fn unseen_double_line_half_and_edge_line_are_completed() {
     assert!(off.rms_m > s.rms_m + 0.03, "without completion RMS {:.4}", off.rms_m);
 }
 
+/// A straight 2-lane road, 60 m along x: road points every 5 cm over ±3.5 m, a solid
+/// centre line and edge lines at ±3.25 (15 cm of paint, marking points), and beyond each
+/// edge a kerb 0.3–0.5 m outside it, 12 cm high, which the labels took for paint (bright,
+/// like the line). Lanes 3.5 m wide (the carriageway edge `edge_line_inset_m` outside the
+/// edge line, as the test world paints it): true lanes at ±1.75, right-hand traffic.
+fn kerbed_road() -> (Vec<[f64; 3]>, Vec<[f64; 3]>, Vec<Polyline>) {
+    let (mut road, mut marks) = (Vec::new(), Vec::new());
+    let mut k = 7u64;
+    for i in 0..1200 {
+        for j in -72..=72 {
+            k = k.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            let jit = ((k >> 33) as f64 / (1u64 << 31) as f64 - 0.5) * 0.04;
+            let (x, y) = (i as f64 * 0.05 + jit, j as f64 * 0.05 - jit);
+            let line = [-3.25, 0.0, 3.25].iter().any(|o: &f64| (y - o).abs() <= 0.075);
+            let kerb = (3.55..=3.75).contains(&y.abs());
+            if kerb {
+                marks.push([x, y, 0.12]);
+            } else if line {
+                marks.push([x, y, 0.0]);
+            } else if y.abs() <= 3.5 {
+                road.push([x, y, 0.0]);
+            }
+        }
+    }
+    let right: Polyline = (0..=60).map(|i| [i as f64, -1.75]).collect();
+    let left: Polyline = (0..=60).rev().map(|i| [i as f64, 1.75]).collect();
+    (road, marks, vec![right, left])
+}
+
+/// Kerbs taken for paint stand 12 cm above the road: the lane fit drops them
+/// (`max_line_height_m`), the edge lines stay edge lines and the centre line parts the
+/// directions. Taken for lines, each kerb and its edge line were one "double" line, which
+/// the fit took for the centre: both lanes ran one way.
+#[test]
+fn raised_kerbs_are_not_lane_lines() {
+    let (road, marks, truth) = kerbed_road();
+    let ground: Vec<[f64; 3]> = road.iter().chain(&marks).copied().collect();
+    let run = |cfg: &LaneConfig| {
+        let rec = lanes(&road, &marks, None, cfg).expect("lanes");
+        let kinds: Vec<(String, f64)> =
+            rec.segments.iter().flat_map(|s| s.lines.iter().map(|l| (l.kind.clone(), l.offset_m))).collect();
+        let s = score(&rec, &truth, &ground);
+        eprintln!("max_line_height_m {}: lines {kinds:.2?}; {s:?}", cfg.max_line_height_m);
+        (rec, kinds, s)
+    };
+    let (rec, kinds, s) = run(&LaneConfig::default());
+    let names: Vec<&str> = kinds.iter().map(|k| k.0.as_str()).collect();
+    assert_eq!(names, ["edge", "solid", "edge"], "{kinds:?}");
+    assert_eq!(rec.lanes.len(), 2);
+    assert_eq!(rec.lanes.iter().map(|l| l.direction).sum::<i8>(), 0, "one lane each way");
+    assert_eq!((s.true_lanes_found, s.unmatched), (2, 0), "{s:?}");
+    assert!(s.rms_m < 0.03, "RMS {:.4}", s.rms_m);
+    let (_, kinds, off) = run(&LaneConfig { max_line_height_m: 1.0, ..LaneConfig::default() });
+    assert!(
+        kinds.iter().any(|k| k.0 == "double"),
+        "without the height test a kerb pairs with its edge line: {kinds:?}"
+    );
+    assert!(off.true_lanes_found < 2, "{off:?}");
+}
+
 #[test]
 fn no_road_points_give_no_lanes() {
     let cfg = LaneConfig::default();
