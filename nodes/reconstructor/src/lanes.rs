@@ -2049,6 +2049,26 @@ pub fn lanes(road: &[[f64; 3]], marking: &[[f64; 3]], surface: Option<&HeightGri
         let mean = |sp: &Spline| centroids.iter().map(|c| sp.eval(c[0])).sum::<f64>() / centroids.len() as f64;
         let (foot_lo, foot_hi) = (mean(&edge_lo), mean(&edge_hi));
         let n_lines = lines.len();
+        // An outermost double line at the footprint's edge, with a double or solid line
+        // inside the layout to part the directions, is an edge line and a strip beside it
+        // taken for paint (a kerb, a verge at road level): its inner half is the edge line.
+        let inner_centre = (1..n_lines.saturating_sub(1)).any(|i| matches!(lines[i].kind, "double" | "solid"));
+        if n_lines >= 3 && inner_centre {
+            for (i, inner, gap) in
+                [(0, 1, lines[0].offset - foot_lo), (n_lines - 1, 0, foot_hi - lines[n_lines - 1].offset)]
+            {
+                let l = &mut lines[i];
+                if l.kind == "double" && l.parts.len() == 2 && gap < 0.8 {
+                    let part = l.parts.swap_remove(inner);
+                    let n = 20;
+                    l.offset =
+                        (0..=n).map(|k| part.eval(l.s_lo + (l.s_hi - l.s_lo) * k as f64 / n as f64)).sum::<f64>()
+                            / (n + 1) as f64;
+                    l.parts = vec![part];
+                    l.kind = "solid";
+                }
+            }
+        }
         let mut edge_first = n_lines >= 2 && lines[0].kind != "double" && lines[0].offset - foot_lo < 0.8;
         let mut edge_last =
             n_lines >= 2 && lines[n_lines - 1].kind != "double" && foot_hi - lines[n_lines - 1].offset < 0.8;

@@ -38,6 +38,11 @@ pub struct ReconConfig {
     /// In a fused cloud, image-cloud road points are used only in cells of this size (m)
     /// that hold no laser road point.
     pub image_ground_cell_m: f64,
+    /// Paint lies on the road: a marking point standing higher than this (m) above the
+    /// road points around it, or three times their height noise where that is more (an
+    /// image cloud's), is a kerb or some other bright raised thing taken for paint, and is
+    /// modelled as road. 0 keeps every marking point.
+    pub max_paint_height_m: f64,
 }
 
 impl Default for ReconConfig {
@@ -51,6 +56,7 @@ impl Default for ReconConfig {
             poles: PoleConfig::default(),
             buildings: BuildingConfig::default(),
             image_ground_cell_m: 1.0,
+            max_paint_height_m: 0.05,
             lod_cell_m: 0.48,
         }
     }
@@ -126,6 +132,40 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
             unlabelled += 1;
         }
     }
+    // Raised "paint" (kerbs) is road: the laser's marking points against its road, the
+    // image cloud's against its own (each cloud with its own height noise).
+    let raised_laser = if cfg.max_paint_height_m > 0.0 {
+        let raised = raised_paint(
+            &by_class[label::ROAD_MARKING as usize],
+            &by_class[label::ROAD_SURFACE as usize],
+            cfg.max_paint_height_m,
+        );
+        let (up, kept): (Vec<_>, Vec<_>) =
+            by_class[label::ROAD_MARKING as usize].iter().zip(&raised).partition(|(_, &r)| r);
+        let up: Vec<[f64; 3]> = up.into_iter().map(|(p, _)| *p).collect();
+        by_class[label::ROAD_MARKING as usize] = kept.into_iter().map(|(p, _)| *p).collect();
+        by_class[label::ROAD_SURFACE as usize].extend_from_slice(&up);
+        up.len()
+    } else {
+        0
+    };
+    let raised_image = if cfg.max_paint_height_m > 0.0 {
+        let pick = |paint: bool| -> Vec<[f64; 3]> {
+            image_ground.iter().zip(&image_paint).filter(|(_, &m)| m == paint).map(|(p, _)| *p).collect()
+        };
+        let raised = raised_paint(&pick(true), &pick(false), cfg.max_paint_height_m);
+        let mut up = raised.into_iter();
+        let mut n = 0;
+        for m in image_paint.iter_mut().filter(|m| **m) {
+            if up.next() == Some(true) {
+                *m = false;
+                n += 1;
+            }
+        }
+        n
+    } else {
+        0
+    };
     // The road surface takes the laser's points (cm-accurate) wherever the laser saw the
     // road, and the image cloud's only where it did not (coverage beyond the drive).
     let image_ground_total = image_ground.len();
@@ -232,6 +272,7 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
         "non_finite": non_finite,
         "unlabelled": unlabelled,
         "image_road_points": {"total": image_ground_total, "used": image_ground_kept},
+        "raised_marking_points": {"laser": raised_laser, "image": raised_image},
         "class_points": by_class.iter().map(Vec::len).collect::<Vec<_>>(),
         "not_modelled": {"green_belt": by_class[label::GREEN_BELT as usize].len(), "car": by_class[label::CAR as usize].len()},
         "road": road.as_ref().map(|s| serde_json::to_value(&s.stats).unwrap_or_default()),
@@ -260,6 +301,46 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
         assets: all,
         report,
     })
+}
+
+/// Which of `marks` stand higher above the road than paint: more than `min_height`, or
+/// three times the road points' own height noise where that is more, above the median
+/// height of the road points in the 1.5 m square around them (0.5 m cells' medians). The
+/// noise is the road points' spread about their cell's median (1.4826 × MAD over cells of
+/// at least 8 points). A mark with no road point near is kept.
+fn raised_paint(marks: &[[f64; 3]], road: &[[f64; 3]], min_height: f64) -> Vec<bool> {
+    const CELL: f64 = 0.5;
+    let key = |p: &[f64; 3]| ((p[0] / CELL).floor() as i64, (p[1] / CELL).floor() as i64);
+    let mut cells: std::collections::HashMap<(i64, i64), Vec<f64>> = std::collections::HashMap::new();
+    for p in road.iter().filter(|p| p.iter().all(|v| v.is_finite())) {
+        cells.entry(key(p)).or_default().push(p[2]);
+    }
+    let median = |v: &mut [f64]| -> f64 {
+        let mid = v.len() / 2;
+        *v.select_nth_unstable_by(mid, f64::total_cmp).1
+    };
+    let mut dev: Vec<f64> = Vec::new();
+    let mut level: std::collections::HashMap<(i64, i64), f64> = std::collections::HashMap::new();
+    for (k, z) in cells.iter_mut() {
+        let m = median(z);
+        if z.len() >= 8 {
+            dev.extend(z.iter().map(|h| (h - m).abs()));
+        }
+        level.insert(*k, m);
+    }
+    let sigma = if dev.is_empty() { 0.0 } else { 1.4826 * median(&mut dev) };
+    let limit = min_height.max(3.0 * sigma);
+    marks
+        .iter()
+        .map(|p| {
+            let (i, j) = key(p);
+            let mut near: Vec<f64> = (-1..=1)
+                .flat_map(|di| (-1..=1).map(move |dj| (i + di, j + dj)))
+                .filter_map(|c| level.get(&c).copied())
+                .collect();
+            !near.is_empty() && p[2] - median(&mut near) > limit
+        })
+        .collect()
 }
 
 impl Reconstruction {

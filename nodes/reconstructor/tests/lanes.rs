@@ -244,23 +244,23 @@ fn unseen_double_line_half_and_edge_line_are_completed() {
 }
 
 /// A straight 2-lane road, 60 m along x: road points every 5 cm over ±3.5 m, a solid
-/// centre line and edge lines at ±3.25 (15 cm of paint, marking points), and beyond each
-/// edge a kerb 0.3–0.5 m outside it, 12 cm high, which the labels took for paint (bright,
-/// like the line). Lanes 3.5 m wide (the carriageway edge `edge_line_inset_m` outside the
-/// edge line, as the test world paints it): true lanes at ±1.75, right-hand traffic.
-fn kerbed_road() -> (Vec<[f64; 3]>, Vec<[f64; 3]>, Vec<Polyline>) {
+/// centre line and (with `edge_lines`) edge lines at ±3.25 (15 cm of paint, marking
+/// points), and beyond each edge a kerb 0.3–0.5 m outside it, 12 cm high, which the
+/// labels took for paint (bright, like the line). Lanes 3.5 m wide (the carriageway edge
+/// `edge_line_inset_m` outside the edge line, as the test world paints it): true lanes at
+/// ±1.75, right-hand traffic.
+fn kerbed_road(edge_lines: bool) -> (Vec<[f64; 3]>, Vec<[f64; 3]>, Vec<Polyline>) {
     let (mut road, mut marks) = (Vec::new(), Vec::new());
+    let painted: &[f64] = if edge_lines { &[-3.25, 0.0, 3.25] } else { &[0.0] };
     let mut k = 7u64;
     for i in 0..1200 {
         for j in -72..=72 {
             k = k.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
             let jit = ((k >> 33) as f64 / (1u64 << 31) as f64 - 0.5) * 0.04;
             let (x, y) = (i as f64 * 0.05 + jit, j as f64 * 0.05 - jit);
-            let line = [-3.25, 0.0, 3.25].iter().any(|o: &f64| (y - o).abs() <= 0.075);
-            let kerb = (3.55..=3.75).contains(&y.abs());
-            if kerb {
+            if (3.55..=3.75).contains(&y.abs()) {
                 marks.push([x, y, 0.12]);
-            } else if line {
+            } else if painted.iter().any(|o| (y - o).abs() <= 0.075) {
                 marks.push([x, y, 0.0]);
             } else if y.abs() <= 3.5 {
                 road.push([x, y, 0.0]);
@@ -272,35 +272,42 @@ fn kerbed_road() -> (Vec<[f64; 3]>, Vec<[f64; 3]>, Vec<Polyline>) {
     (road, marks, vec![right, left])
 }
 
+/// The lines `lanes` finds on `kerbed_road(edge_lines)`, with and without the kerb height
+/// test, and the lanes' score.
+fn kerbed_lines(edge_lines: bool, max_line_height_m: f64) -> (Vec<(String, f64)>, LaneScore) {
+    let (road, marks, truth) = kerbed_road(edge_lines);
+    let ground: Vec<[f64; 3]> = road.iter().chain(&marks).copied().collect();
+    let cfg = LaneConfig { max_line_height_m, ..LaneConfig::default() };
+    let rec = lanes(&road, &marks, None, &cfg).expect("lanes");
+    let kinds: Vec<(String, f64)> =
+        rec.segments.iter().flat_map(|s| s.lines.iter().map(|l| (l.kind.clone(), l.offset_m))).collect();
+    let s = score(&rec, &truth, &ground);
+    eprintln!("edge lines {edge_lines}, max_line_height_m {max_line_height_m}: lines {kinds:.2?}; {s:?}");
+    (kinds, s)
+}
+
 /// Kerbs taken for paint stand 12 cm above the road: the lane fit drops them
 /// (`max_line_height_m`), the edge lines stay edge lines and the centre line parts the
-/// directions. Taken for lines, each kerb and its edge line were one "double" line, which
-/// the fit took for the centre: both lanes ran one way.
+/// directions. A kerb beside an edge line is also caught without the height test: an
+/// outermost "double" line at the footprint's edge (edge line + kerb, which the fit once
+/// took for the centre line, so both lanes ran one way) keeps its inner half. Where no
+/// edge line is painted, only the height test keeps the kerbs out of the lines.
 #[test]
 fn raised_kerbs_are_not_lane_lines() {
-    let (road, marks, truth) = kerbed_road();
-    let ground: Vec<[f64; 3]> = road.iter().chain(&marks).copied().collect();
-    let run = |cfg: &LaneConfig| {
-        let rec = lanes(&road, &marks, None, cfg).expect("lanes");
-        let kinds: Vec<(String, f64)> =
-            rec.segments.iter().flat_map(|s| s.lines.iter().map(|l| (l.kind.clone(), l.offset_m))).collect();
-        let s = score(&rec, &truth, &ground);
-        eprintln!("max_line_height_m {}: lines {kinds:.2?}; {s:?}", cfg.max_line_height_m);
-        (rec, kinds, s)
-    };
-    let (rec, kinds, s) = run(&LaneConfig::default());
-    let names: Vec<&str> = kinds.iter().map(|k| k.0.as_str()).collect();
-    assert_eq!(names, ["edge", "solid", "edge"], "{kinds:?}");
-    assert_eq!(rec.lanes.len(), 2);
-    assert_eq!(rec.lanes.iter().map(|l| l.direction).sum::<i8>(), 0, "one lane each way");
-    assert_eq!((s.true_lanes_found, s.unmatched), (2, 0), "{s:?}");
-    assert!(s.rms_m < 0.03, "RMS {:.4}", s.rms_m);
-    let (_, kinds, off) = run(&LaneConfig { max_line_height_m: 1.0, ..LaneConfig::default() });
-    assert!(
-        kinds.iter().any(|k| k.0 == "double"),
-        "without the height test a kerb pairs with its edge line: {kinds:?}"
-    );
-    assert!(off.true_lanes_found < 2, "{off:?}");
+    for height in [LaneConfig::default().max_line_height_m, 1.0] {
+        let (kinds, s) = kerbed_lines(true, height);
+        let names: Vec<&str> = kinds.iter().map(|k| k.0.as_str()).collect();
+        assert_eq!(names, ["edge", "solid", "edge"], "{kinds:?}");
+        assert_eq!((s.matched, s.unmatched, s.true_lanes_found), (2, 0, 2), "one lane each way: {s:?}");
+        assert!(s.rms_m < 0.03, "RMS {:.4}", s.rms_m);
+    }
+    let (kinds, s) = kerbed_lines(false, LaneConfig::default().max_line_height_m);
+    assert!(kinds.iter().all(|k| k.1.abs() < 0.5), "only the centre line: {kinds:?}");
+    assert_eq!((s.unmatched, s.true_lanes_found), (0, 2), "{s:?}");
+    let (kinds, off) = kerbed_lines(false, 1.0);
+    assert!(kinds.iter().any(|k| k.1.abs() > 3.0), "without the height test the kerbs are lines: {kinds:?}");
+    // Measured: 5.8 cm RMS (lanes from the footprint's edges) against 16.8 cm.
+    assert!(s.rms_m + 0.05 < off.rms_m, "RMS {:.4} with the height test, {:.4} without", s.rms_m, off.rms_m);
 }
 
 #[test]
