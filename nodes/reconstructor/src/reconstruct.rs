@@ -43,6 +43,11 @@ pub struct ReconConfig {
     /// image cloud's), is a kerb or some other bright raised thing taken for paint, and is
     /// modelled as road. 0 keeps every marking point.
     pub max_paint_height_m: f64,
+    /// In a fused cloud, a laser marking point where the image cloud's ground points
+    /// within this radius (m) are mostly green belt is green belt: beside an edge line a
+    /// lawn at road level is as bright to a line scanner as the paint, while the image
+    /// cloud's colours tell them apart. 0: off.
+    pub image_paint_vote_m: f64,
 }
 
 impl Default for ReconConfig {
@@ -57,6 +62,7 @@ impl Default for ReconConfig {
             buildings: BuildingConfig::default(),
             image_ground_cell_m: 1.0,
             max_paint_height_m: 0.05,
+            image_paint_vote_m: 0.3,
             lod_cell_m: 0.48,
         }
     }
@@ -115,6 +121,8 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
     let mut image_ground: Vec<[f64; 3]> = Vec::new();
     // Which of `image_ground` are marking paint.
     let mut image_paint: Vec<bool> = Vec::new();
+    // The image cloud's green belt (also in `by_class`).
+    let mut image_green: Vec<[f64; 3]> = Vec::new();
     let mut unlabelled = 0usize;
     let mut non_finite = 0usize;
     for (i, (p, &l)) in cloud.xyz.iter().zip(labels).enumerate() {
@@ -126,6 +134,9 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
                 image_ground.push(*p);
                 image_paint.push(l == label::ROAD_MARKING);
             } else {
+                if image && l == label::GREEN_BELT {
+                    image_green.push(*p);
+                }
                 by_class[l as usize].push(*p);
             }
         } else {
@@ -163,6 +174,18 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
             }
         }
         n
+    } else {
+        0
+    };
+    let on_lawn = if cfg.image_paint_vote_m > 0.0 && !image_green.is_empty() {
+        let lawn =
+            on_image_lawn(&by_class[label::ROAD_MARKING as usize], &image_ground, &image_green, cfg.image_paint_vote_m);
+        let (green, kept): (Vec<_>, Vec<_>) =
+            by_class[label::ROAD_MARKING as usize].iter().zip(&lawn).partition(|(_, &g)| g);
+        let green: Vec<[f64; 3]> = green.into_iter().map(|(p, _)| *p).collect();
+        by_class[label::ROAD_MARKING as usize] = kept.into_iter().map(|(p, _)| *p).collect();
+        by_class[label::GREEN_BELT as usize].extend_from_slice(&green);
+        green.len()
     } else {
         0
     };
@@ -273,6 +296,7 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
         "unlabelled": unlabelled,
         "image_road_points": {"total": image_ground_total, "used": image_ground_kept},
         "raised_marking_points": {"laser": raised_laser, "image": raised_image},
+        "marking_points_on_image_lawn": on_lawn,
         "class_points": by_class.iter().map(Vec::len).collect::<Vec<_>>(),
         "not_modelled": {"green_belt": by_class[label::GREEN_BELT as usize].len(), "car": by_class[label::CAR as usize].len()},
         "road": road.as_ref().map(|s| serde_json::to_value(&s.stats).unwrap_or_default()),
@@ -343,6 +367,34 @@ fn raised_paint(marks: &[[f64; 3]], road: &[[f64; 3]], min_height: f64) -> Vec<b
         .collect()
 }
 
+/// Which of `marks` have, within `radius` in the plane, more of the image cloud's green
+/// belt points (`green`) than of its road and marking points (`ground`).
+fn on_image_lawn(marks: &[[f64; 3]], ground: &[[f64; 3]], green: &[[f64; 3]], radius: f64) -> Vec<bool> {
+    let key = |x: f64, y: f64| ((x / radius).floor() as i64, (y / radius).floor() as i64);
+    let mut cells: std::collections::HashMap<(i64, i64), Vec<([f64; 2], bool)>> = std::collections::HashMap::new();
+    for (pts, is_green) in [(ground, false), (green, true)] {
+        for p in pts.iter().filter(|p| p[0].is_finite() && p[1].is_finite()) {
+            cells.entry(key(p[0], p[1])).or_default().push(([p[0], p[1]], is_green));
+        }
+    }
+    let r2 = radius * radius;
+    marks
+        .iter()
+        .map(|p| {
+            let (i, j) = key(p[0], p[1]);
+            let mut vote = 0i64;
+            for c in (-1..=1).flat_map(|di| (-1..=1).map(move |dj| (i + di, j + dj))) {
+                for (q, g) in cells.get(&c).into_iter().flatten() {
+                    if (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) <= r2 {
+                        vote += if *g { 1 } else { -1 };
+                    }
+                }
+            }
+            vote > 0
+        })
+        .collect()
+}
+
 impl Reconstruction {
     /// Writes the output folder: `road.obj`, `markings.obj`, `buildings.obj`,
     /// `vegetation.obj`, `poles.obj` (each with its `.mtl`), `scene.glb`, `assets.json`,
@@ -392,5 +444,45 @@ impl Reconstruction {
         write_atomic(&dir.join("report.json"), &js(&report))
             .map_err(|source| ReconError::Write { path: dir.join("report.json"), source })?;
         Ok(report)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A flat road, 10 × 6 m, points every 5 cm at z = ±1 cm (or ±4 cm: an image cloud's
+    /// noise), deterministic.
+    fn road(noise: f64) -> Vec<[f64; 3]> {
+        let mut k = 3u64;
+        let mut out = Vec::new();
+        for i in 0..200 {
+            for j in 0..120 {
+                k = k.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                let u = (k >> 11) as f64 / (1u64 << 53) as f64 - 0.5;
+                out.push([i as f64 * 0.05, j as f64 * 0.05, 2.0 * noise * u]);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn paint_standing_above_the_road_is_a_kerb() {
+        let marks = [[5.0, 3.0, 0.005], [5.0, 3.0, 0.12], [5.0, 3.0, 0.04], [50.0, 50.0, 1.0]];
+        // Laser-like road: the 5 cm floor applies.
+        assert_eq!(raised_paint(&marks, &road(0.01), 0.05), [false, true, false, false]);
+        // Image-like road (uniform ±4 cm: σ ≈ 2.3 cm): the limit is 3σ, so 4 cm paint noise stays paint.
+        let noisy = raised_paint(&[[5.0, 3.0, 0.06], [5.0, 3.0, 0.12]], &road(0.04), 0.05);
+        assert_eq!(noisy, [false, true]);
+        assert!(raised_paint(&marks, &[], 0.05).iter().all(|r| !r), "no road: nothing to tell");
+    }
+
+    #[test]
+    fn laser_paint_on_the_image_clouds_lawn_is_lawn() {
+        // The image cloud: road left of x = 5, lawn right of it.
+        let pts = road(0.0);
+        let (ground, green): (Vec<[f64; 3]>, Vec<[f64; 3]>) = pts.iter().partition(|p| p[0] < 5.0);
+        let marks = [[4.0, 3.0, 0.0], [6.0, 3.0, 0.0], [4.95, 3.0, 0.0], [5.2, 3.0, 0.0], [20.0, 3.0, 0.0]];
+        assert_eq!(on_image_lawn(&marks, &ground, &green, 0.3), [false, true, false, true, false]);
     }
 }
