@@ -151,12 +151,7 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
             &by_class[label::ROAD_SURFACE as usize],
             cfg.max_paint_height_m,
         );
-        let (up, kept): (Vec<_>, Vec<_>) =
-            by_class[label::ROAD_MARKING as usize].iter().zip(&raised).partition(|(_, &r)| r);
-        let up: Vec<[f64; 3]> = up.into_iter().map(|(p, _)| *p).collect();
-        by_class[label::ROAD_MARKING as usize] = kept.into_iter().map(|(p, _)| *p).collect();
-        by_class[label::ROAD_SURFACE as usize].extend_from_slice(&up);
-        up.len()
+        relabel(&mut by_class, label::ROAD_MARKING, label::ROAD_SURFACE, &raised)
     } else {
         0
     };
@@ -180,12 +175,7 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
     let on_lawn = if cfg.image_paint_vote_m > 0.0 && !image_green.is_empty() {
         let lawn =
             on_image_lawn(&by_class[label::ROAD_MARKING as usize], &image_ground, &image_green, cfg.image_paint_vote_m);
-        let (green, kept): (Vec<_>, Vec<_>) =
-            by_class[label::ROAD_MARKING as usize].iter().zip(&lawn).partition(|(_, &g)| g);
-        let green: Vec<[f64; 3]> = green.into_iter().map(|(p, _)| *p).collect();
-        by_class[label::ROAD_MARKING as usize] = kept.into_iter().map(|(p, _)| *p).collect();
-        by_class[label::GREEN_BELT as usize].extend_from_slice(&green);
-        green.len()
+        relabel(&mut by_class, label::ROAD_MARKING, label::GREEN_BELT, &lawn)
     } else {
         0
     };
@@ -325,6 +315,16 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
         assets: all,
         report,
     })
+}
+
+/// Moves the points of class `from` that `moved` flags (in order) to class `to`; returns
+/// how many moved.
+fn relabel(by_class: &mut [Vec<[f64; 3]>], from: u8, to: u8, moved: &[bool]) -> usize {
+    let (go, stay): (Vec<_>, Vec<_>) = by_class[from as usize].iter().zip(moved).partition(|(_, &m)| m);
+    let go: Vec<[f64; 3]> = go.into_iter().map(|(p, _)| *p).collect();
+    by_class[from as usize] = stay.into_iter().map(|(p, _)| *p).collect();
+    by_class[to as usize].extend_from_slice(&go);
+    go.len()
 }
 
 /// Which of `marks` stand higher above the road than paint: more than `min_height`, or
