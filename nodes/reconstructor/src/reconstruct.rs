@@ -6,6 +6,11 @@
 //! lane centerlines of `centerlines.json`); trees → plant assets, traffic poles → pole
 //! assets, buildings → extruded footprints ([`assets`](crate::assets)). Green belt and car points
 //! are counted, not modelled (cars move; the green belt is ground under the plants).
+//!
+//! Before that, marking labels are checked against what paint is: on the road, and
+//! millimetres thick. A marking point standing above the road points around it (a kerb)
+//! is road; in a fused cloud, a laser marking point on what the image cloud calls lawn is
+//! green belt. A fused cloud's lanes take the image cloud's road as their footprint.
 
 use std::path::Path;
 use std::time::Instant;
