@@ -241,32 +241,21 @@ pub fn reconstruct(cloud: &Cloud, cfg: &ReconConfig) -> Result<Reconstruction> {
     // flight covers the scene evenly and its labels are the surer ones, while a line
     // scanner's far field is a few scan lines each seen from afar, and the ones its
     // labels put on the road beyond the kerb (a lawn at road level) run the footprint's
-    // skeleton off the carriageways. The lines come from both clouds' marking points:
-    // the laser's are the sharper, the image cloud's reach the far side of the road and
-    // the side roads. A laser-only cloud keeps its own road.
-    let lane_graph = if image_road.is_empty() {
-        lanes(
-            &by_class[label::ROAD_SURFACE as usize][..laser_road],
-            &by_class[label::ROAD_MARKING as usize],
-            road.as_ref().map(|s| &s.grid),
-            &cfg.lanes,
-        )?
-    } else {
-        let mut marks = by_class[label::ROAD_MARKING as usize].clone();
-        marks.extend_from_slice(&image_marks);
-        lanes(&image_road, &marks, road.as_ref().map(|s| &s.grid), &cfg.lanes)?
-    };
+    // skeleton off the carriageways. The lines, and the marking meshes below, come from
+    // both clouds' marking points: the laser's are the sharper, the image cloud's reach
+    // the far side of the road, the side roads and the crossings the drive saw in part.
+    // A laser-only cloud keeps its own road.
+    let mut paint = by_class[label::ROAD_MARKING as usize].clone();
+    paint.extend_from_slice(&image_marks);
+    let lane_road =
+        if image_road.is_empty() { &by_class[label::ROAD_SURFACE as usize][..laser_road] } else { &image_road[..] };
+    let lane_graph = lanes(lane_road, &paint, road.as_ref().map(|s| &s.grid), &cfg.lanes)?;
     tick("lanes_s", t);
 
     let t = Instant::now();
     // The lines the lane fit followed: solid ones swept where the rays missed them,
     // dashes centred on the dashed ones.
-    let marks = markings_with_lines(
-        &by_class[label::ROAD_MARKING as usize],
-        road.as_ref().map(|s| &s.grid),
-        &lane_graph.guides(),
-        &cfg.markings,
-    )?;
+    let marks = markings_with_lines(&paint, road.as_ref().map(|s| &s.grid), &lane_graph.guides(), &cfg.markings)?;
     tick("markings_s", t);
 
     let t = Instant::now();
