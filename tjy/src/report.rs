@@ -217,6 +217,13 @@ struct LaneAccuracy {
     score: tjy_reconstructor::lane_score::LaneScore,
 }
 
+/// `markings.obj` against the truth's marking polygons ([`tjy_reconstructor::marking_score`]).
+#[derive(Debug, Serialize)]
+struct MarkingAccuracy {
+    truth_file: String,
+    score: tjy_reconstructor::marking_score::MarkingScore,
+}
+
 #[derive(Debug, Serialize)]
 struct TopicRow {
     topic: String,
@@ -292,6 +299,7 @@ struct Report {
     reconstruction: Section<Reconstruction>,
     assets: Section<Assets>,
     lanes: Section<LaneAccuracy>,
+    markings: Section<MarkingAccuracy>,
     bag: Section<BagSummary>,
     launch: Section<Value>,
 }
@@ -369,6 +377,11 @@ fn gather(a: &ReportArgs, html_path: &Path) -> Report {
         (Some(_), Err(e)) => Section::Missing(e.clone()),
         (Some(t), Ok((_, c))) => Section::from_result(lane_accuracy(dir, c, t)),
     };
+    let markings = match (&a.truth, &fused) {
+        (None, _) => Section::Missing("no truth folder given (--truth DIR)".into()),
+        (Some(_), Err(e)) => Section::Missing(e.clone()),
+        (Some(t), Ok((_, c))) => Section::from_result(marking_accuracy(dir, c, t)),
+    };
     let launch = Section::from_result(read_json(&dir.join("launch.json")).map_err(|e| {
         if dir.join("launch.json").exists() {
             e
@@ -387,6 +400,7 @@ fn gather(a: &ReportArgs, html_path: &Path) -> Report {
         reconstruction,
         assets,
         lanes,
+        markings,
         bag,
         launch,
     }
@@ -413,10 +427,19 @@ fn lane_accuracy(dir: &Path, c: &Cloud, truth: &Path) -> std::result::Result<Lan
                 .ok_or(format!("{}: lane {i}'s 'points' is not an array of [x, y, z] points", path.display()))
         })
         .collect::<std::result::Result<Vec<_>, _>>()?;
+    Ok(LaneAccuracy {
+        truth_file: roads.display().to_string(),
+        lanes: rec.len() as u64,
+        score: tjy_reconstructor::lane_score::score(&rec, &true_lanes, &laser_ground(c)?),
+    })
+}
+
+/// The road the laser saw: the fused cloud's laser points labelled road surface or
+/// marking (every such point when the cloud does not say where its points came from).
+fn laser_ground(c: &Cloud) -> std::result::Result<Vec<[f64; 3]>, String> {
     let labels = c.label.as_ref().ok_or("the fused cloud has no 'label' column")?;
     let from = column(c, "fused_from");
-    let ground: Vec<[f64; 3]> = c
-        .xyz
+    Ok(c.xyz
         .iter()
         .zip(labels)
         .enumerate()
@@ -424,12 +447,23 @@ fn lane_accuracy(dir: &Path, c: &Cloud, truth: &Path) -> std::result::Result<Lan
             (l == label::ROAD_SURFACE || l == label::ROAD_MARKING) && from.is_none_or(|f| f[*i] == 0.0)
         })
         .map(|(_, (p, _))| *p)
-        .collect();
-    Ok(LaneAccuracy {
-        truth_file: roads.display().to_string(),
-        lanes: rec.len() as u64,
-        score: tjy_reconstructor::lane_score::score(&rec, &true_lanes, &ground),
-    })
+        .collect())
+}
+
+/// The marking meshes of `dir/markings.obj` scored against `truth/markings.json` over the
+/// road the laser saw.
+fn marking_accuracy(dir: &Path, c: &Cloud, truth: &Path) -> std::result::Result<MarkingAccuracy, String> {
+    use tjy_reconstructor::marking_score::{mesh_cells, score, true_markings, TruthRaster};
+    let file = truth.join("markings.json");
+    if !file.is_file() {
+        return Err(format!("no true markings: {} not found", file.display()));
+    }
+    let truth_markings = true_markings(&read_json(&file)?).map_err(|e| format!("{}: {e}", file.display()))?;
+    let obj = dir.join("markings.obj");
+    let mesh = render::read_obj(&obj).map_err(|e| format!("{e:#}"))?;
+    let mesh = tjy_reconstructor::Mesh { vertices: mesh.vertices, triangles: mesh.triangles };
+    let raster = TruthRaster::new(&truth_markings, &laser_ground(c)?);
+    Ok(MarkingAccuracy { truth_file: file.display().to_string(), score: score(&mesh_cells(&mesh), &raster) })
 }
 
 fn read_json(p: &Path) -> std::result::Result<Value, String> {
@@ -1416,6 +1450,34 @@ fn html(r: &Report) -> String {
                     opt(s.rms_m.is_finite().then_some(s.rms_m), 3),
                 ),
             ];
+            kv_table(&mut h, ("metric", "value"), &rows);
+        }
+    }
+    h.push_str("<h3>Road markings against the truth</h3>");
+    match &r.markings {
+        Section::Missing(why) => missing(&mut h, why),
+        Section::Ok(m) => {
+            let _ = write!(
+                h,
+                "<p class=\"note\"><code>markings.obj</code> and the polygons of <code>{}</code> on a 5 cm raster seen \
+                 from above, where the laser saw road (within 25 cm of its road or marking points).</p>",
+                esc(&m.truth_file)
+            );
+            let s = &m.score;
+            let mut rows = vec![
+                ("IoU".to_string(), opt(Some(s.iou), 3)),
+                (
+                    "precision / recall".to_string(),
+                    format!("{} / {}", opt(Some(s.precision), 3), opt(Some(s.recall), 3)),
+                ),
+                (
+                    "true / modelled area (m²)".to_string(),
+                    format!("{} / {}", opt(Some(s.true_m2), 1), opt(Some(s.predicted_m2), 1)),
+                ),
+            ];
+            for (kind, (share, m2)) in &s.recall_by_kind {
+                rows.push((format!("recall: {kind} ({} m²)", opt(Some(*m2), 1)), pct(Some(*share))));
+            }
             kv_table(&mut h, ("metric", "value"), &rows);
         }
     }

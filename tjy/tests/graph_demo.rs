@@ -5,7 +5,8 @@
 //! - the outputs are the same bytes over iceoryx2 (processes), inproc (one process) and
 //!   dds (processes);
 //! - the lane centre lines, reconstructed from the predicted labels, follow the test
-//!   world's true lanes (within 5 cm RMS, every lane found);
+//!   world's true lanes (within 5 cm RMS, every lane found), and the marking meshes overlap
+//!   its true markings;
 //! - a second iceoryx2 replay, with a corrupt bag played beside the real ones
 //!   (undecodable messages on every input topic of every node, inconsistent clouds on
 //!   every cloud topic), counts and logs the corrupt messages, skips them and gives the
@@ -240,6 +241,11 @@ fn demo_lanes_follow_the_true_lanes() {
     assert!(f("coverage") >= 0.75, "coverage: {s}");
     assert_eq!(s["true_lanes_found"], s["true_lanes"], "every true lane found: {s}");
     assert_eq!(s["unmatched"], 0, "no lane off the true ones: {s}");
+    // The marking meshes, on the same predicted labels: 0.739 measured (0.803 on the
+    // drive's true labels, the reconstructor's `markings` test); a floor against regressions.
+    let m = &rep["markings"]["ok"]["score"];
+    eprintln!("demo markings: {m}");
+    assert!(m["iou"].as_f64().unwrap_or(0.0) >= 0.7, "markings IoU: {m}");
 }
 
 #[test]

@@ -21,6 +21,7 @@ pub mod error;
 pub mod gltf;
 pub mod lane_score;
 pub mod lanes;
+pub mod marking_score;
 pub mod markings;
 pub mod mesh;
 pub mod node;

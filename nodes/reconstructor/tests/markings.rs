@@ -1,55 +1,15 @@
 //! Marking meshes against the test world's true marking polygons (`markings.json`), on the
-//! demo drive's marking points: IoU on a 5 cm raster (the cells whose centre the mesh
-//! covers), within the part of the road the drive scanned (5 cm cells with a road or
-//! marking point within 25 cm).
+//! demo drive's marking points, scored by [`tjy_reconstructor::marking_score`] (IoU on a
+//! 5 cm raster within the road the drive scanned).
 
 mod common;
 
 use std::collections::HashSet;
 
 use tjy_reconstructor::lanes::{lanes, LaneConfig};
+use tjy_reconstructor::marking_score::{mesh_cells, score, true_markings, Cell, TruthRaster, RES};
 use tjy_reconstructor::markings::{markings_with_lines, LineGuides, MarkingConfig, MarkingMethod};
-use tjy_reconstructor::mesh::Mesh;
 use tjy_reconstructor::surface::{reconstruct_surface, SurfaceConfig};
-
-const RES: f64 = 0.05;
-
-fn key(x: f64, y: f64) -> (i64, i64) {
-    ((x / RES).floor() as i64, (y / RES).floor() as i64)
-}
-
-fn inside(poly: &[[f64; 2]], x: f64, y: f64) -> bool {
-    let mut c = false;
-    let n = poly.len();
-    for i in 0..n {
-        let (a, b) = (poly[i], poly[(i + n - 1) % n]);
-        if (a[1] > y) != (b[1] > y) && x < (b[0] - a[0]) * (y - a[1]) / (b[1] - a[1]) + a[0] {
-            c = !c;
-        }
-    }
-    c
-}
-
-/// The 5 cm cells whose centre lies in a triangle of `mesh` (seen from above).
-fn mesh_cells(mesh: &Mesh) -> HashSet<(i64, i64)> {
-    let mut out = HashSet::new();
-    for t in &mesh.triangles {
-        let [a, b, c] = t.map(|i| mesh.vertices[i as usize]);
-        let cross = |p: [f64; 3], q: [f64; 3], x: f64, y: f64| (q[0] - p[0]) * (y - p[1]) - (q[1] - p[1]) * (x - p[0]);
-        let (i0, j0) = key(a[0].min(b[0]).min(c[0]), a[1].min(b[1]).min(c[1]));
-        let (i1, j1) = key(a[0].max(b[0]).max(c[0]), a[1].max(b[1]).max(c[1]));
-        for j in j0..=j1 {
-            for i in i0..=i1 {
-                let (x, y) = ((i as f64 + 0.5) * RES, (j as f64 + 0.5) * RES);
-                let (d0, d1, d2) = (cross(a, b, x, y), cross(b, c, x, y), cross(c, a, x, y));
-                if (d0 >= 0.0 && d1 >= 0.0 && d2 >= 0.0) || (d0 <= 0.0 && d1 <= 0.0 && d2 <= 0.0) {
-                    out.insert((i, j));
-                }
-            }
-        }
-    }
-    out
-}
 
 #[test]
 fn marking_meshes_overlap_the_true_polygons() {
@@ -57,49 +17,11 @@ fn marking_meshes_overlap_the_true_polygons() {
     let marks = common::of_class(&d.estimated, &[0]);
     let ground = common::of_class(&d.estimated, &[0, 1]);
     let surface = reconstruct_surface(&ground, &SurfaceConfig::default()).expect("surface");
-    // Scanned region.
-    let mut near: HashSet<(i64, i64)> = HashSet::new();
-    for p in &ground {
-        let (i, j) = key(p[0], p[1]);
-        for dj in -5..=5 {
-            for di in -5..=5 {
-                near.insert((i + di, j + dj));
-            }
-        }
-    }
-    // Truth.
     let js: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(d.truth_dir.join("markings.json")).expect("markings.json"))
             .expect("json");
-    let mut truth: HashSet<(i64, i64)> = HashSet::new();
-    let mut kind_of: std::collections::BTreeMap<(i64, i64), String> = Default::default();
-    for mk in js["markings"].as_array().expect("array") {
-        let kind = mk["kind"].as_str().unwrap_or("?").to_string();
-        let poly: Vec<[f64; 2]> = mk["polygon"]
-            .as_array()
-            .expect("polygon")
-            .iter()
-            .map(|v| [v[0].as_f64().expect("x"), v[1].as_f64().expect("y")])
-            .collect();
-        let (mut lo, mut hi) = ([f64::MAX; 2], [f64::MIN; 2]);
-        for v in &poly {
-            for k in 0..2 {
-                lo[k] = lo[k].min(v[k]);
-                hi[k] = hi[k].max(v[k]);
-            }
-        }
-        let (i0, j0) = key(lo[0], lo[1]);
-        let (i1, j1) = key(hi[0], hi[1]);
-        for j in j0..=j1 {
-            for i in i0..=i1 {
-                let (x, y) = ((i as f64 + 0.5) * RES, (j as f64 + 0.5) * RES);
-                if near.contains(&(i, j)) && inside(&poly, x, y) {
-                    truth.insert((i, j));
-                    kind_of.insert((i, j), kind.clone());
-                }
-            }
-        }
-    }
+    let raster = TruthRaster::new(&true_markings(&js).expect("true markings"), &ground);
+    let kind_of = &raster.kind_of;
     // The solid lines the lane fit follows (what `tjy reconstruct` sweeps).
     let road = common::of_class(&d.estimated, &[1]);
     let guides = lanes(&road, &marks, Some(&surface.grid), &LaneConfig::default()).expect("lanes").guides();
@@ -127,11 +49,10 @@ fn marking_meshes_overlap_the_true_polygons() {
             _ => &guides,
         };
         let m = markings_with_lines(&marks, Some(&surface.grid), lines, &mc).expect("markings");
-        let pred: HashSet<(i64, i64)> = mesh_cells(&m.mesh).into_iter().filter(|k| near.contains(k)).collect();
-        let inter = pred.intersection(&truth).count() as f64;
-        let iou = inter / pred.union(&truth).count() as f64;
-        let precision = inter / pred.len() as f64;
-        let recall = inter / truth.len() as f64;
+        let cells = mesh_cells(&m.mesh);
+        let sc = score(&cells, &raster);
+        let (iou, precision, recall) = (sc.iou, sc.precision, sc.recall);
+        let pred: HashSet<Cell> = cells.into_iter().filter(|k| raster.near.contains(k)).collect();
         eprintln!(
             "markings ({name}): {} points -> {} pieces, {} strips ({} swept, {} dashes centred, {} zebras), {} triangles; IoU {iou:.3} (precision {precision:.3}, recall {recall:.3}) over {:.1} m² of true marking in the scanned road",
             marks.len(),
@@ -141,24 +62,14 @@ fn marking_meshes_overlap_the_true_polygons() {
             m.stats.snapped_dashes,
             m.stats.zebras,
             m.mesh.triangles.len(),
-            truth.len() as f64 * RES * RES
+            sc.true_m2
         );
-        let mut per_kind: std::collections::BTreeMap<&str, (usize, usize)> = Default::default();
-        for (k, kind) in &kind_of {
-            let e = per_kind.entry(kind.as_str()).or_default();
-            e.1 += 1;
-            if pred.contains(k) {
-                e.0 += 1;
-            }
-        }
-        let kinds: Vec<String> = per_kind
-            .iter()
-            .map(|(k, (hit, all))| format!("{k} {:.2} of {:.1} m²", *hit as f64 / *all as f64, *all as f64 * RES * RES))
-            .collect();
+        let kinds: Vec<String> =
+            sc.recall_by_kind.iter().map(|(k, (share, m2))| format!("{k} {share:.2} of {m2:.1} m²")).collect();
         eprintln!("  recall by kind: {}", kinds.join(", "));
         // Where the false cells are: the kind of the nearest true cell within 0.5 m.
         let mut false_by: std::collections::BTreeMap<&str, usize> = Default::default();
-        for &(i, j) in pred.difference(&truth) {
+        for &(i, j) in pred.iter().filter(|c| !kind_of.contains_key(c)) {
             let mut best: Option<(i64, &str)> = None;
             for dj in -10i64..=10 {
                 for di in -10i64..=10 {
