@@ -241,11 +241,11 @@ fn demo_lanes_follow_the_true_lanes() {
     assert!(f("coverage") >= 0.75, "coverage: {s}");
     assert_eq!(s["true_lanes_found"], s["true_lanes"], "every true lane found: {s}");
     assert_eq!(s["unmatched"], 0, "no lane off the true ones: {s}");
-    // The marking meshes, on the same predicted labels: 0.739 measured (0.803 on the
+    // The marking meshes, on the same predicted labels: 0.792 measured (0.805 on the
     // drive's true labels, the reconstructor's `markings` test); a floor against regressions.
     let m = &rep["markings"]["ok"]["score"];
     eprintln!("demo markings: {m}");
-    assert!(m["iou"].as_f64().unwrap_or(0.0) >= 0.7, "markings IoU: {m}");
+    assert!(m["iou"].as_f64().unwrap_or(0.0) >= 0.75, "markings IoU: {m}");
 }
 
 #[test]

@@ -21,7 +21,9 @@
 //! template (`min_width_m` wide, two for a double line) is swept along each, over the span
 //! of its points, as strips of `drape_m`, and the point strips lying on a swept line
 //! (centre within 10 cm of its edge, axis within 20° of it, no wider than two lines) are
-//! dropped for it. Dashed lines and stop lines keep their point strips: their pieces are
+//! dropped for it, and so are those alongside it within `beside_line_m` (points taken
+//! for paint beside the line: the verge or kerb outside an edge line). Dashed lines and
+//! stop lines keep their point strips: their pieces are
 //! where the paint is. A dash's strip lying on a dashed line of the lane fit (the same
 //! test) is centred on it at the painted width: a dash hit by one ray track has its
 //! points anywhere across the paint, the line placed with its neighbours
@@ -90,6 +92,13 @@ pub struct MarkingConfig {
     /// and double line the lane fit found, over the span of its points, replacing the
     /// point strips that lie on it (see the module docs).
     pub sweep_lines: bool,
+    /// Template path with `sweep_lines`: a point strip along a swept line (axis within
+    /// 20°, no wider than two lines, not on a dashed line) whose centre lies within this
+    /// (m) of the line's centre is points taken for paint beside the line (the road strip
+    /// and verge outside an edge line, a kerb) and is dropped: no marking runs alongside
+    /// a solid line closer than a double line's other half, which the lane fit follows
+    /// itself. 0: off.
+    pub beside_line_m: f64,
     /// Template path: fit the zebra crossing template (equal bars on a lattice, aligned
     /// ends) to every row of at least three wide parallel strips (see [`zebra`]).
     pub zebra_template: bool,
@@ -122,6 +131,7 @@ impl Default for MarkingConfig {
             pad_m: 0.075,
             drape_m: 0.5,
             sweep_lines: true,
+            beside_line_m: 0.45,
             zebra_template: true,
             zebra_bar_widths_m: vec![0.40, 0.45],
             stop_line_width_m: 0.4,
@@ -153,6 +163,9 @@ impl MarkingConfig {
                 self.stop_line_width_m,
                 "must be finite and ≥ 0",
             ));
+        }
+        if !(self.beside_line_m.is_finite() && self.beside_line_m >= 0.0) {
+            return Err(ReconError::param("markings.beside_line_m", self.beside_line_m, "must be finite and ≥ 0"));
         }
         if !(self.pad_m.is_finite() && self.pad_m >= 0.0) {
             return Err(ReconError::param("markings.pad_m", self.pad_m, "must be finite and ≥ 0"));
@@ -264,17 +277,7 @@ fn swept_strips(line: &[[f64; 3]], half_w: f64) -> Vec<Strip> {
 /// double line and the gap between, hit by several ray tracks) when its two long edges
 /// each lie within 5 cm of a swept strip so aligned.
 fn on_swept(p: &Strip, swept: &[Strip], min_width: f64) -> Option<(usize, f64)> {
-    let cos_max = 20f64.to_radians().cos();
-    let near = |q: [f64; 2], margin: f64| {
-        swept.iter().enumerate().find_map(|(i, s)| {
-            let (a, b) = s.local(q[0], q[1]);
-            (a >= s.a0 - margin
-                && a <= s.a1 + margin
-                && b.abs() <= s.half_w + margin
-                && (p.u[0] * s.u[0] + p.u[1] * s.u[1]).abs() >= cos_max)
-                .then_some((i, b))
-        })
-    };
+    let near = |q: [f64; 2], margin: f64| near_parallel(p, q, swept, margin);
     if p.half_w <= min_width + 1e-9 {
         return near(p.c, 0.1);
     }
@@ -284,6 +287,20 @@ fn on_swept(p: &Strip, swept: &[Strip], min_width: f64) -> Option<(usize, f64)> 
     let (i, _) = near(p.point(0.5 * (p.a0 + p.a1), p.half_w), 0.05)?;
     near(p.point(0.5 * (p.a0 + p.a1), -p.half_w), 0.05)?;
     Some((i, swept[i].local(p.c[0], p.c[1]).1))
+}
+
+/// The first swept strip whose rectangle, grown by `margin`, holds the point `q`, and whose
+/// axis lies within 20° of `p`'s; with `q`'s offset across it.
+fn near_parallel(p: &Strip, q: [f64; 2], swept: &[Strip], margin: f64) -> Option<(usize, f64)> {
+    let cos_max = 20f64.to_radians().cos();
+    swept.iter().enumerate().find_map(|(i, s)| {
+        let (a, b) = s.local(q[0], q[1]);
+        (a >= s.a0 - margin
+            && a <= s.a1 + margin
+            && b.abs() <= s.half_w + margin
+            && (p.u[0] * s.u[0] + p.u[1] * s.u[1]).abs() >= cos_max)
+            .then_some((i, b))
+    })
 }
 
 /// The paint's height at `(x, y)`: the road surface when it covers it, else the mean
@@ -649,17 +666,28 @@ fn template(finite: &[[f64; 3]], guides: &LineGuides, heights: &Heights, cfg: &M
     // and the painted width is the template's.
     let hw = 0.5 * cfg.min_width_m;
     let dashed: Vec<Strip> = guides.dashed.iter().flat_map(|l| swept_strips(l, hw)).collect();
-    for p in &mut strips {
+    let mut on_dashed = vec![false; strips.len()];
+    for (p, snapped) in strips.iter_mut().zip(&mut on_dashed) {
         if let Some((i, b)) = on_swept(p, &dashed, cfg.min_width_m) {
             let v = dashed[i].v();
             p.c = [p.c[0] - b * v[0], p.c[1] - b * v[1]];
             p.half_w = hw;
             stats.snapped_dashes += 1;
+            *snapped = true;
         }
     }
     if !guides.solid.is_empty() {
         let swept: Vec<Strip> = guides.solid.iter().flat_map(|l| swept_strips(l, hw)).collect();
-        strips.retain(|p| on_swept(p, &swept, cfg.min_width_m).is_none());
+        let beside = |p: &Strip| {
+            cfg.beside_line_m > 0.0
+                && p.half_w <= 2.0 * cfg.min_width_m + 1e-9
+                && near_parallel(p, p.c, &swept, (cfg.beside_line_m - hw).max(0.0)).is_some()
+        };
+        let mut keep = on_dashed.iter();
+        strips.retain(|p| {
+            let snapped = keep.next().copied().unwrap_or(false);
+            on_swept(p, &swept, cfg.min_width_m).is_none() && (snapped || !beside(p))
+        });
         stats.swept_strips = swept.len();
         strips.extend(swept);
     }
@@ -896,6 +924,45 @@ mod tests {
                 assert!(m.cells.binary_search(&key).is_ok(), "dash {dash} at x {x}");
             }
         }
+    }
+
+    #[test]
+    fn points_taken_for_paint_beside_a_swept_line_are_dropped() {
+        // A solid line at y = 0 the lane fit followed, its points, and beside it two ray
+        // tracks of verge points 25–30 cm off (labelled paint), and a stop line at x = 5
+        // meeting the line square.
+        let mut pts = Vec::new();
+        sparse_line(0.0, 10.0, 0.0, &mut pts);
+        for y in [-0.25, -0.3] {
+            let mut x = 2.0;
+            while x < 8.0 {
+                pts.push([x, y, 1.0]);
+                x += 0.15;
+            }
+        }
+        let mut y = -3.0;
+        while y <= -0.1 {
+            for dx in [-0.15, -0.05, 0.05, 0.15] {
+                pts.push([5.0 + dx, y, 1.0]);
+            }
+            y += 0.05;
+        }
+        let guides =
+            LineGuides { solid: vec![(0..=20).map(|i| [f64::from(i) * 0.5, 0.0, 1.0]).collect()], dashed: Vec::new() };
+        let covered = |m: &Markings, x: f64, y: f64| {
+            m.cells.binary_search(&((x / m_cell()).floor() as i64, (y / m_cell()).floor() as i64)).is_ok()
+        };
+        let m = markings_with_lines(&pts, None, &guides, &MarkingConfig::default()).unwrap();
+        assert!(covered(&m, 3.0, 0.0) && covered(&m, 9.0, 0.0), "the swept line");
+        assert!(covered(&m, 5.0, -2.0), "the stop line");
+        assert!(!covered(&m, 3.0, -0.27) && !covered(&m, 7.0, -0.27), "the verge points");
+        let off = MarkingConfig { beside_line_m: 0.0, ..MarkingConfig::default() };
+        let m = markings_with_lines(&pts, None, &guides, &off).unwrap();
+        assert!(covered(&m, 3.0, -0.27), "kept without the test");
+    }
+
+    fn m_cell() -> f64 {
+        MarkingConfig::default().cell_m
     }
 
     #[test]
