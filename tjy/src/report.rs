@@ -372,15 +372,17 @@ fn gather(a: &ReportArgs, html_path: &Path) -> Report {
     let registration = Section::from_result(registration(dir, bag_reports.get("/fuser/report"), a.truth.as_deref()));
     let reconstruction = Section::from_result(reconstruction(dir, bag_reports.get("/recon/report")));
     let assets = Section::from_result(assets(dir));
-    let lanes = match (&a.truth, &fused) {
-        (None, _) => Section::Missing("no truth folder given (--truth DIR)".into()),
-        (Some(_), Err(e)) => Section::Missing(e.clone()),
-        (Some(t), Ok((_, c))) => Section::from_result(lane_accuracy(dir, c, t)),
-    };
-    let markings = match (&a.truth, &fused) {
-        (None, _) => Section::Missing("no truth folder given (--truth DIR)".into()),
-        (Some(_), Err(e)) => Section::Missing(e.clone()),
-        (Some(t), Ok((_, c))) => Section::from_result(marking_accuracy(dir, c, t)),
+    // Lanes and markings are scored over the road the laser saw (one pass over the cloud).
+    let (lanes, markings) = match (&a.truth, fused.as_ref().map_err(Clone::clone).and_then(|(_, c)| laser_ground(c))) {
+        (None, _) => {
+            let why = "no truth folder given (--truth DIR)";
+            (Section::Missing(why.into()), Section::Missing(why.into()))
+        }
+        (Some(_), Err(e)) => (Section::Missing(e.clone()), Section::Missing(e)),
+        (Some(t), Ok(ground)) => (
+            Section::from_result(lane_accuracy(dir, &ground, t)),
+            Section::from_result(marking_accuracy(dir, &ground, t)),
+        ),
     };
     let launch = Section::from_result(read_json(&dir.join("launch.json")).map_err(|e| {
         if dir.join("launch.json").exists() {
@@ -407,9 +409,8 @@ fn gather(a: &ReportArgs, html_path: &Path) -> Report {
 }
 
 /// The centre lines of `dir/centerlines.json` scored against `truth/roads.json` over the
-/// road the laser saw (the fused cloud's laser points labelled road surface or marking;
-/// every such point when the cloud does not say where its points came from).
-fn lane_accuracy(dir: &Path, c: &Cloud, truth: &Path) -> std::result::Result<LaneAccuracy, String> {
+/// road the laser saw (`ground`, [`laser_ground`]).
+fn lane_accuracy(dir: &Path, ground: &[[f64; 3]], truth: &Path) -> std::result::Result<LaneAccuracy, String> {
     let roads = truth.join("roads.json");
     if !roads.is_file() {
         return Err(format!("no true lanes: {} not found", roads.display()));
@@ -430,7 +431,7 @@ fn lane_accuracy(dir: &Path, c: &Cloud, truth: &Path) -> std::result::Result<Lan
     Ok(LaneAccuracy {
         truth_file: roads.display().to_string(),
         lanes: rec.len() as u64,
-        score: tjy_reconstructor::lane_score::score(&rec, &true_lanes, &laser_ground(c)?),
+        score: tjy_reconstructor::lane_score::score(&rec, &true_lanes, ground),
     })
 }
 
@@ -452,7 +453,7 @@ fn laser_ground(c: &Cloud) -> std::result::Result<Vec<[f64; 3]>, String> {
 
 /// The marking meshes of `dir/markings.obj` scored against `truth/markings.json` over the
 /// road the laser saw.
-fn marking_accuracy(dir: &Path, c: &Cloud, truth: &Path) -> std::result::Result<MarkingAccuracy, String> {
+fn marking_accuracy(dir: &Path, ground: &[[f64; 3]], truth: &Path) -> std::result::Result<MarkingAccuracy, String> {
     use tjy_reconstructor::marking_score::{mesh_cells, score, true_markings, TruthRaster};
     let file = truth.join("markings.json");
     if !file.is_file() {
@@ -462,7 +463,7 @@ fn marking_accuracy(dir: &Path, c: &Cloud, truth: &Path) -> std::result::Result<
     let obj = dir.join("markings.obj");
     let mesh = render::read_obj(&obj).map_err(|e| format!("{e:#}"))?;
     let mesh = tjy_reconstructor::Mesh { vertices: mesh.vertices, triangles: mesh.triangles };
-    let raster = TruthRaster::new(&truth_markings, &laser_ground(c)?);
+    let raster = TruthRaster::new(&truth_markings, ground);
     Ok(MarkingAccuracy { truth_file: file.display().to_string(), score: score(&mesh_cells(&mesh), &raster) })
 }
 
