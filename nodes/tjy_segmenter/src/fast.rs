@@ -738,33 +738,15 @@ struct CauIn<'a> {
 
 /// CAU's local attention for every point: per head the softmax over the `k` pairs of
 /// `enc_ij · Ws_enc + sn_j`, then the weighed sums of the encodings (`u`, `[n, H, ce]`)
-/// and of the neighbours' value rows (`att`, `[n, c]`, head-major). The widths of the
-/// shipped networks (4 heads, `ce` = 8 … 256) run kernels compiled for their width.
+/// and of the neighbours' value rows (`att`, `[n, c]`, head-major, zeroed by the caller).
+/// Four heads (the shipped networks') run eight points at a time ([`cau_lanes`]: 1.2–1.5×
+/// the point-at-a-time kernel at every stage), other head counts a point at a time.
 fn cau_points(p: &Pairs<'_>, a: &CauIn<'_>, u: &mut [f32], att: &mut [f32]) {
-    let h = a.heads;
-    let ch = att.len() / p.g.n.max(1) / h.max(1);
-    macro_rules! fixed {
-        ($(($k:literal, $ce:literal)),*) => {
-            match (h, p.nb.k, p.r.ce, ch) {
-                $((4, $k, $ce, ch) if ch == $ce / 2 => cau_points_at::<$k, $ce, { $ce / 2 }>(p, a, u, att),)*
-                _ => cau_points_at::<0, 0, 0>(p, a, u, att),
-            }
-        };
+    if a.heads == 4 {
+        cau_lanes(p, a, u, att);
+    } else {
+        cau_points_at::<0, 0, 0>(p, a, u, att);
     }
-    fixed!(
-        (8, 8),
-        (16, 8),
-        (8, 16),
-        (16, 16),
-        (8, 32),
-        (16, 32),
-        (8, 64),
-        (16, 64),
-        (8, 128),
-        (16, 128),
-        (8, 256),
-        (16, 256)
-    )
 }
 
 /// [`cau_points`] for `K` neighbours, encodings of `CE` and heads of `CH` columns with 4
@@ -873,6 +855,286 @@ fn cau_points_imp<const K: usize, const CE: usize, const CH: usize>(
                 axpy(a, wj, &gv[q * c + hd * ch..q * c + (hd + 1) * ch]);
             }
             ai[hd * ch..(hd + 1) * ch].copy_from_slice(a);
+        }
+    }
+}
+
+/// Points a [`cau_lanes`] group holds, one per vector lane.
+const LANES: usize = 8;
+
+/// A value per lane (per point of a group).
+type Row = [f32; LANES];
+
+/// [`cau_points`] eight points at a time, for 4 heads: every per-pair quantity is held as
+/// a [`Row`] (one lane per point), so each step is one full-width vector operation
+/// whatever the widths are (a point at a time, the first stage's rows of 8 and 4 filled
+/// a half or a quarter of a vector). The steps are compiled apart ([`multiversion!`]),
+/// where each vectorises over its lanes. The sums run in [`cau_points_at`]'s order, the
+/// softmaxes' totals aside, so the two agree to float rounding.
+fn cau_lanes(p: &Pairs<'_>, a: &CauIn<'_>, u: &mut [f32], att: &mut [f32]) {
+    const H: usize = 4;
+    let CauIn { ws_enc, sn, gv, .. } = *a;
+    let (r, g) = (p.r, p.g);
+    let (n, k, ce) = (g.n, p.nb.k, r.ce);
+    let ch = att.len() / n.max(1) / H;
+    let rows: Vec<&[f32]> = r.wp.chunks_exact(ce).collect();
+    let zero = vec![0f32; ce];
+    // Without DWM there is no fifth row; its weight is then 0.
+    let w5: &[f32] = if r.dwm.is_some() { rows[4] } else { &zero };
+    let w = EncW { w0: rows[0], w1: rows[1], w2: rows[2], w3: rows[3], w5 };
+    let mut who = vec![[0usize; LANES]; k];
+    // Per pair: offset x, y, z, distance, cos angle; DWM's weight.
+    let mut geo = vec![[0f32; LANES]; 5 * k];
+    let mut wd = vec![[0f32; LANES]; k];
+    let mut base = vec![[0f32; LANES]; ce];
+    let mut enc = vec![[0f32; LANES]; k * ce];
+    let mut sc = vec![[0f32; LANES]; H * k];
+    let mut us = vec![[0f32; LANES]; H * ce];
+    for i0 in (0..n).step_by(LANES) {
+        let live = (n - i0).min(LANES);
+        // A short last group repeats its last point in the spare lanes (not written out).
+        let at = |l: usize| i0 + l.min(live - 1);
+        for l in 0..LANES {
+            let i = at(l);
+            let (pi, ni) = (g.xyz[i], g.normals[i]);
+            for j in 0..k {
+                let q = g.lv.neighbour(i, j, p.nb) as usize;
+                who[j][l] = q;
+                let pj = g.xyz[q];
+                let d = [pi[0] - pj[0], pi[1] - pj[1], pi[2] - pj[2]];
+                geo[5 * j][l] = d[0];
+                geo[5 * j + 1][l] = d[1];
+                geo[5 * j + 2][l] = d[2];
+                geo[5 * j + 4][l] = d[0] * ni[0] + d[1] * ni[1] + d[2] * ni[2];
+            }
+            for (e, b) in base.iter_mut().enumerate() {
+                b[l] = p.pq[i * ce + e];
+            }
+        }
+        lanes_geometry(&mut geo);
+        match &r.dwm {
+            Some(d) => lanes_dwm(&mut wd, &geo, d, r.normals),
+            None => wd.iter_mut().for_each(|x| *x = [0.0; LANES]),
+        }
+        lanes_encode(&mut enc, &base, &geo, &wd, &w);
+        for j in 0..k {
+            for l in 0..LANES {
+                let q = who[j][l];
+                for hd in 0..H {
+                    sc[hd * k + j][l] = sn[q * H + hd];
+                }
+            }
+        }
+        lanes_scores(&mut sc, &enc, ws_enc, k);
+        lanes_weigh(&mut us, &sc, &enc, k);
+        for l in 0..live {
+            let i = i0 + l;
+            for (x, row) in u[i * H * ce..(i + 1) * H * ce].iter_mut().zip(&us) {
+                *x = row[l];
+            }
+        }
+        match ch {
+            4 => lanes_values::<4>(att, &who, &sc, gv, i0, live, k, ch),
+            8 => lanes_values::<8>(att, &who, &sc, gv, i0, live, k, ch),
+            16 => lanes_values::<16>(att, &who, &sc, gv, i0, live, k, ch),
+            32 => lanes_values::<32>(att, &who, &sc, gv, i0, live, k, ch),
+            64 => lanes_values::<64>(att, &who, &sc, gv, i0, live, k, ch),
+            128 => lanes_values::<128>(att, &who, &sc, gv, i0, live, k, ch),
+            _ => lanes_values::<0>(att, &who, &sc, gv, i0, live, k, ch),
+        }
+    }
+}
+
+/// The weighed sums of the neighbours' value rows into `att` (`[n, 4·CH]`, zeroed), for
+/// the group of points from `i0` (`live` of them): a point at a time, each head's row of
+/// `CH` columns (0: any width, read from `att`).
+#[allow(clippy::too_many_arguments)]
+fn lanes_values<const CH: usize>(
+    att: &mut [f32],
+    who: &[[usize; LANES]],
+    sc: &[Row],
+    gv: &[f32],
+    i0: usize,
+    live: usize,
+    k: usize,
+    ch: usize,
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2,fma")]
+        #[allow(clippy::too_many_arguments)]
+        fn avx2<const CH: usize>(
+            att: &mut [f32],
+            who: &[[usize; LANES]],
+            sc: &[Row],
+            gv: &[f32],
+            i0: usize,
+            live: usize,
+            k: usize,
+            ch: usize,
+        ) {
+            lanes_values_imp::<CH>(att, who, sc, gv, i0, live, k, ch)
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU has AVX2 and FMA, checked just above.
+            return unsafe { avx2::<CH>(att, who, sc, gv, i0, live, k, ch) };
+        }
+    }
+    lanes_values_imp::<CH>(att, who, sc, gv, i0, live, k, ch)
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn lanes_values_imp<const CH: usize>(
+    att: &mut [f32],
+    who: &[[usize; LANES]],
+    sc: &[Row],
+    gv: &[f32],
+    i0: usize,
+    live: usize,
+    k: usize,
+    ch: usize,
+) {
+    let ch = if CH > 0 { CH } else { ch };
+    let c = 4 * ch;
+    for l in 0..live {
+        let ai = &mut att[(i0 + l) * c..(i0 + l + 1) * c];
+        for j in 0..k {
+            let q = who[j][l];
+            let row = &gv[q * c..(q + 1) * c];
+            for ((dst, src), hd) in ai.chunks_exact_mut(ch).zip(row.chunks_exact(ch)).zip(0..4) {
+                let w = sc[hd * k + j][l];
+                for (d, s) in dst.iter_mut().zip(src) {
+                    *d += w * s;
+                }
+            }
+        }
+    }
+}
+
+/// RCE's pair rows: offset x, y, z, distance, then DWM's row (`[5, ce]`).
+struct EncW<'a> {
+    w0: &'a [f32],
+    w1: &'a [f32],
+    w2: &'a [f32],
+    w3: &'a [f32],
+    w5: &'a [f32],
+}
+
+multiversion! {
+    /// Per pair (`geo`: rows of x, y, z, ·, n·d), the distance and the cos angle.
+    #[allow(clippy::needless_range_loop)]
+    fn lanes_geometry(geo: &mut [Row]) {
+        for o in geo.chunks_exact_mut(5) {
+            for l in 0..LANES {
+                let dist = (o[0][l] * o[0][l] + o[1][l] * o[1][l] + o[2][l] * o[2][l] + 1e-12).sqrt();
+                o[3][l] = dist;
+                o[4][l] = -o[4][l] / (dist + 1e-6);
+            }
+        }
+    }
+}
+
+multiversion! {
+    /// DWM's weights over the pairs: f = 8-wide hidden layer → score, then the softmax.
+    fn lanes_dwm(wd: &mut [Row], geo: &[Row], d: &Dwm, normals: bool) {
+        for row in wd.iter_mut() {
+            *row = [d.b2; LANES];
+        }
+        for hu in 0..8 {
+            let (wa, wb, b1, w2) = (d.w1[hu], if normals { d.w1[8 + hu] } else { 0.0 }, d.b1[hu], d.w2[hu]);
+            for (x, o) in wd.iter_mut().zip(geo.chunks_exact(5)) {
+                for l in 0..LANES {
+                    let hidden = leaky(b1 + o[3][l] * wa + o[4][l] * wb);
+                    x[l] += w2 * hidden;
+                }
+            }
+        }
+        softmax_rows_lanes(wd);
+    }
+}
+
+multiversion! {
+    /// RCE's encodings `enc` (`[k, ce]` rows): leaky(base + offset · W + w_ij · W5).
+    fn lanes_encode(enc: &mut [Row], base: &[Row], geo: &[Row], wd: &[Row], w: &EncW<'_>) {
+        let ce = base.len();
+        for ((rows, o), w4) in enc.chunks_exact_mut(ce).zip(geo.chunks_exact(5)).zip(wd) {
+            for (e, row) in rows.iter_mut().enumerate() {
+                let (a0, a1, a2, a3, a5) = (w.w0[e], w.w1[e], w.w2[e], w.w3[e], w.w5[e]);
+                for l in 0..LANES {
+                    row[l] = leaky(base[e][l] + o[0][l] * a0 + o[1][l] * a1 + o[2][l] * a2 + o[3][l] * a3 + w4[l] * a5);
+                }
+            }
+        }
+    }
+}
+
+multiversion! {
+    /// CAU's scores (`sc`, `[4, k]` rows, holding the feature part): plus `enc · Ws`, then
+    /// each head's softmax over the pairs.
+    fn lanes_scores(sc: &mut [Row], enc: &[Row], ws: &[f32], k: usize) {
+        let ce = enc.len() / k.max(1);
+        for (j, rows) in enc.chunks_exact(ce).enumerate() {
+            let mut s = [sc[j], sc[k + j], sc[2 * k + j], sc[3 * k + j]];
+            for (x, w) in rows.iter().zip(ws.chunks_exact(4)) {
+                for (s, &w) in s.iter_mut().zip(w) {
+                    for l in 0..LANES {
+                        s[l] += x[l] * w;
+                    }
+                }
+            }
+            for (hd, s) in s.into_iter().enumerate() {
+                sc[hd * k + j] = s;
+            }
+        }
+        for head in sc.chunks_exact_mut(k.max(1)) {
+            softmax_rows_lanes(head);
+        }
+    }
+}
+
+multiversion! {
+    /// Each head's weighed sum of the encodings (`us`, `[4, ce]` rows).
+    fn lanes_weigh(us: &mut [Row], sc: &[Row], enc: &[Row], k: usize) {
+        let ce = us.len() / 4;
+        us.iter_mut().for_each(|x| *x = [0.0; LANES]);
+        for (j, rows) in enc.chunks_exact(ce).enumerate() {
+            for (hd, acc) in us.chunks_exact_mut(ce).enumerate() {
+                let w = sc[hd * k + j];
+                for (y, x) in acc.iter_mut().zip(rows) {
+                    for l in 0..LANES {
+                        y[l] += w[l] * x[l];
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// In place, per lane, a softmax over the rows of `v`.
+#[inline(always)]
+fn softmax_rows_lanes(v: &mut [Row]) {
+    let mut m = [f32::NEG_INFINITY; LANES];
+    for row in v.iter() {
+        for l in 0..LANES {
+            m[l] = if row[l] > m[l] { row[l] } else { m[l] };
+        }
+    }
+    for row in v.iter_mut() {
+        for l in 0..LANES {
+            row[l] = exp(row[l] - m[l]);
+        }
+    }
+    let mut total = [0f32; LANES];
+    for row in v.iter() {
+        for l in 0..LANES {
+            total[l] += row[l];
+        }
+    }
+    let inv = total.map(|t| 1.0 / t);
+    for row in v.iter_mut() {
+        for l in 0..LANES {
+            row[l] *= inv[l];
         }
     }
 }
@@ -1035,10 +1297,13 @@ mod tests {
             ("attentive pooling", NetConfig { cau: false, ..full.clone() }),
             ("no dilation", NetConfig { dilation: false, ..full.clone() }),
             ("image", NetConfig::image(5).scaled(0.5)),
+            // Other head counts run the point-at-a-time kernel.
+            ("2 heads", NetConfig { heads: 2, ..NetConfig::laser(7) }.scaled(0.5)),
         ];
-        for (name, cfg) in variants {
+        // 1,000 points: levels of 250, 62 and 15, so the last group of eight is short.
+        for ((name, cfg), n) in variants.into_iter().zip([1024, 1000].into_iter().cycle()) {
             let model = TjyRoadNet::new(&cfg, &device);
-            let (diff, scale) = compare(&model, &cfg, 1024, 3);
+            let (diff, scale) = compare(&model, &cfg, n, 3);
             assert!(diff <= 1e-4 * scale.max(1.0), "{name}: logits differ by {diff} (largest {scale})");
         }
     }
