@@ -933,68 +933,53 @@ fn cau_lanes(p: &Pairs<'_>, a: &CauIn<'_>, u: &mut [f32], att: &mut [f32]) {
                 *x = row[l];
             }
         }
+        let vin = ValuesIn { who: &who, sc: &sc, gv, i0, live, k, ch };
         match ch {
-            4 => lanes_values::<4>(att, &who, &sc, gv, i0, live, k, ch),
-            8 => lanes_values::<8>(att, &who, &sc, gv, i0, live, k, ch),
-            16 => lanes_values::<16>(att, &who, &sc, gv, i0, live, k, ch),
-            32 => lanes_values::<32>(att, &who, &sc, gv, i0, live, k, ch),
-            64 => lanes_values::<64>(att, &who, &sc, gv, i0, live, k, ch),
-            128 => lanes_values::<128>(att, &who, &sc, gv, i0, live, k, ch),
-            _ => lanes_values::<0>(att, &who, &sc, gv, i0, live, k, ch),
+            4 => lanes_values::<4>(att, &vin),
+            8 => lanes_values::<8>(att, &vin),
+            16 => lanes_values::<16>(att, &vin),
+            32 => lanes_values::<32>(att, &vin),
+            64 => lanes_values::<64>(att, &vin),
+            128 => lanes_values::<128>(att, &vin),
+            _ => lanes_values::<0>(att, &vin),
         }
     }
 }
 
-/// The weighed sums of the neighbours' value rows into `att` (`[n, 4·CH]`, zeroed), for
-/// the group of points from `i0` (`live` of them): a point at a time, each head's row of
-/// `CH` columns (0: any width, read from `att`).
-#[allow(clippy::too_many_arguments)]
-fn lanes_values<const CH: usize>(
-    att: &mut [f32],
-    who: &[[usize; LANES]],
-    sc: &[Row],
-    gv: &[f32],
+/// What [`lanes_values`] reads for one group of points: the neighbours (`[k]` rows of
+/// lanes), the heads' weights (`[4, k]` rows), the value rows (`[n, 4·ch]`), the group's
+/// first point, how many of its lanes are points, and the widths.
+#[derive(Clone, Copy)]
+struct ValuesIn<'a> {
+    who: &'a [[usize; LANES]],
+    sc: &'a [Row],
+    gv: &'a [f32],
     i0: usize,
     live: usize,
     k: usize,
     ch: usize,
-) {
+}
+
+/// The weighed sums of the neighbours' value rows into `att` (`[n, 4·CH]`, zeroed): a
+/// point at a time, each head's row of `CH` columns (0: any width, `v.ch`).
+fn lanes_values<const CH: usize>(att: &mut [f32], v: &ValuesIn<'_>) {
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx2,fma")]
-        #[allow(clippy::too_many_arguments)]
-        fn avx2<const CH: usize>(
-            att: &mut [f32],
-            who: &[[usize; LANES]],
-            sc: &[Row],
-            gv: &[f32],
-            i0: usize,
-            live: usize,
-            k: usize,
-            ch: usize,
-        ) {
-            lanes_values_imp::<CH>(att, who, sc, gv, i0, live, k, ch)
+        fn avx2<const CH: usize>(att: &mut [f32], v: &ValuesIn<'_>) {
+            lanes_values_imp::<CH>(att, v)
         }
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
             // SAFETY: the CPU has AVX2 and FMA, checked just above.
-            return unsafe { avx2::<CH>(att, who, sc, gv, i0, live, k, ch) };
+            return unsafe { avx2::<CH>(att, v) };
         }
     }
-    lanes_values_imp::<CH>(att, who, sc, gv, i0, live, k, ch)
+    lanes_values_imp::<CH>(att, v)
 }
 
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn lanes_values_imp<const CH: usize>(
-    att: &mut [f32],
-    who: &[[usize; LANES]],
-    sc: &[Row],
-    gv: &[f32],
-    i0: usize,
-    live: usize,
-    k: usize,
-    ch: usize,
-) {
+fn lanes_values_imp<const CH: usize>(att: &mut [f32], v: &ValuesIn<'_>) {
+    let ValuesIn { who, sc, gv, i0, live, k, ch } = *v;
     let ch = if CH > 0 { CH } else { ch };
     let c = 4 * ch;
     for l in 0..live {
