@@ -12,6 +12,8 @@
 //!   computed per pair;
 //! - CAU's heads sum their weighed encodings first and project the sums once per point
 //!   (`(Σ_j w_jh enc_ij) · V_h`), as the burn path does;
+//! - CAU's pair loops run eight points at a time, one per vector lane (`cau_lanes`), so
+//!   the narrow first stage fills whole vectors;
 //! - the per-point loops are compiled twice, for AVX2 + FMA and for the baseline
 //!   instruction set, and the CPU picks at run time; products over all points of a level
 //!   go to `gemm` (the crate burn-flex uses);
