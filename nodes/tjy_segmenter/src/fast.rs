@@ -747,116 +747,59 @@ fn cau_points(p: &Pairs<'_>, a: &CauIn<'_>, u: &mut [f32], att: &mut [f32]) {
     if a.heads == 4 {
         cau_lanes(p, a, u, att);
     } else {
-        cau_points_at::<0, 0, 0>(p, a, u, att);
+        cau_points_one(p, a, u, att);
     }
 }
 
-/// [`cau_points`] for `K` neighbours, encodings of `CE` and heads of `CH` columns with 4
-/// heads (0, 0, 0: any sizes, read from the arguments), for AVX2 + FMA where the CPU has
-/// them. Loops of 8 or 16 of unknown length run scalar (the vectoriser wants 32); known,
-/// they are one or two vector operations.
-fn cau_points_at<const K: usize, const CE: usize, const CH: usize>(
-    p: &Pairs<'_>,
-    a: &CauIn<'_>,
-    u: &mut [f32],
-    att: &mut [f32],
-) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2,fma")]
-        fn avx2<const K: usize, const CE: usize, const CH: usize>(
-            p: &Pairs<'_>,
-            a: &CauIn<'_>,
-            u: &mut [f32],
-            att: &mut [f32],
-        ) {
-            cau_points_imp::<K, CE, CH>(p, a, u, att)
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU has AVX2 and FMA, checked just above.
-            return unsafe { avx2::<K, CE, CH>(p, a, u, att) };
-        }
-    }
-    cau_points_imp::<K, CE, CH>(p, a, u, att)
-}
-
-#[inline(always)]
-fn cau_points_imp<const K: usize, const CE: usize, const CH: usize>(
-    p: &Pairs<'_>,
-    a: &CauIn<'_>,
-    u: &mut [f32],
-    att: &mut [f32],
-) {
-    let CauIn { ws_enc, sn, gv, heads: h } = *a;
-    // Constants where the widths are fixed, so that every row loop below has a known
-    // length (unrolled, in registers).
-    let fixed = CE > 0;
-    let n = p.g.n;
-    let k = if fixed { K } else { p.nb.k };
-    let h = if fixed { 4 } else { h };
-    let ce = if fixed { CE } else { p.r.ce };
-    let ch = if fixed { CH } else { att.len() / n.max(1) / h.max(1) };
-    let c = h * ch;
-    // Other than 4 heads: the encoding's score columns as rows, head by head ([H, ce]).
-    let mut wst = Vec::new();
-    if h != 4 {
-        wst = vec![0f32; h * ce];
+multiversion! {
+    /// [`cau_points`] a point at a time, for any head count (the shipped networks' 4 heads
+    /// run [`cau_lanes`]).
+    fn cau_points_one(p: &Pairs<'_>, a: &CauIn<'_>, u: &mut [f32], att: &mut [f32]) {
+        let CauIn { ws_enc, sn, gv, heads: h } = *a;
+        let (n, k, ce) = (p.g.n, p.nb.k, p.r.ce);
+        let ch = att.len() / n.max(1) / h.max(1);
+        let c = h * ch;
+        // The encoding's score columns as rows, head by head ([H, ce]).
+        let mut wst = vec![0f32; h * ce];
         for e in 0..ce {
             for hd in 0..h {
                 wst[hd * ce + e] = ws_enc[e * h + hd];
             }
         }
-    }
-    let mut scratch = Scratch::new(k, ce);
-    // Scores, head-major: [H, k].
-    let mut sc = vec![0f32; h * k];
-    let mut acc = [0f32; MAX_ROW];
-    for i in 0..n {
-        encode(p, i, &mut scratch, ce, k);
-        let (enc, who) = (&scratch.enc, &scratch.who);
-        if h == 4 {
-            // Four heads: each pair's scores in one register, no horizontal sums.
-            for j in 0..k {
-                let mut a = [0f32; 4];
-                a.copy_from_slice(&sn[who[j] * 4..who[j] * 4 + 4]);
-                for (&e, w) in enc[j * ce..(j + 1) * ce].iter().zip(ws_enc.chunks_exact(4)) {
-                    for l in 0..4 {
-                        a[l] += e * w[l];
-                    }
-                }
-                for (l, a) in a.into_iter().enumerate() {
-                    sc[l * k + j] = a;
-                }
-            }
-        } else {
+        let mut scratch = Scratch::new(k, ce);
+        // Scores, head-major: [H, k].
+        let mut sc = vec![0f32; h * k];
+        let mut acc = [0f32; MAX_ROW];
+        for i in 0..n {
+            encode(p, i, &mut scratch, ce, k);
+            let (enc, who) = (&scratch.enc, &scratch.who);
             for hd in 0..h {
                 let w = &wst[hd * ce..(hd + 1) * ce];
                 for j in 0..k {
                     sc[hd * k + j] = sn[who[j] * h + hd] + dot(&enc[j * ce..(j + 1) * ce], w);
                 }
             }
-        }
-        for hd in 0..h {
-            softmax_in_place(&mut sc[hd * k..(hd + 1) * k]);
-        }
-        let ui = &mut u[i * h * ce..(i + 1) * h * ce];
-        let ai = &mut att[i * c..(i + 1) * c];
-        // Each head's sums in a stack row (registers for the narrow widths; the engine
-        // takes no wider rows: `UnitW::new`).
-        for hd in 0..h {
-            let w = &sc[hd * k..(hd + 1) * k];
-            let a = &mut acc[..ce];
-            a.fill(0.0);
-            for (j, &wj) in w.iter().enumerate() {
-                axpy(a, wj, &enc[j * ce..(j + 1) * ce]);
+            for hd in 0..h {
+                softmax_in_place(&mut sc[hd * k..(hd + 1) * k]);
             }
-            ui[hd * ce..(hd + 1) * ce].copy_from_slice(a);
-            let a = &mut acc[..ch];
-            a.fill(0.0);
-            for (&q, &wj) in who.iter().zip(w) {
-                axpy(a, wj, &gv[q * c + hd * ch..q * c + (hd + 1) * ch]);
+            let ui = &mut u[i * h * ce..(i + 1) * h * ce];
+            let ai = &mut att[i * c..(i + 1) * c];
+            // Each head's sums in a stack row (the engine takes no wider rows: `UnitW::new`).
+            for hd in 0..h {
+                let w = &sc[hd * k..(hd + 1) * k];
+                let a = &mut acc[..ce];
+                a.fill(0.0);
+                for (j, &wj) in w.iter().enumerate() {
+                    axpy(a, wj, &enc[j * ce..(j + 1) * ce]);
+                }
+                ui[hd * ce..(hd + 1) * ce].copy_from_slice(a);
+                let a = &mut acc[..ch];
+                a.fill(0.0);
+                for (&q, &wj) in who.iter().zip(w) {
+                    axpy(a, wj, &gv[q * c + hd * ch..q * c + (hd + 1) * ch]);
+                }
+                ai[hd * ch..(hd + 1) * ch].copy_from_slice(a);
             }
-            ai[hd * ch..(hd + 1) * ch].copy_from_slice(a);
         }
     }
 }
@@ -871,7 +814,7 @@ type Row = [f32; LANES];
 /// a [`Row`] (one lane per point), so each step is one full-width vector operation
 /// whatever the widths are (a point at a time, the first stage's rows of 8 and 4 filled
 /// a half or a quarter of a vector). The steps are compiled apart ([`multiversion!`]),
-/// where each vectorises over its lanes. The sums run in [`cau_points_at`]'s order, the
+/// where each vectorises over its lanes. The sums run in [`cau_points_one`]'s order, the
 /// softmaxes' totals aside, so the two agree to float rounding.
 fn cau_lanes(p: &Pairs<'_>, a: &CauIn<'_>, u: &mut [f32], att: &mut [f32]) {
     const H: usize = 4;
