@@ -741,8 +741,9 @@ struct CauIn<'a> {
 /// CAU's local attention for every point: per head the softmax over the `k` pairs of
 /// `enc_ij · Ws_enc + sn_j`, then the weighed sums of the encodings (`u`, `[n, H, ce]`)
 /// and of the neighbours' value rows (`att`, `[n, c]`, head-major, zeroed by the caller).
-/// Four heads (the shipped networks') run eight points at a time ([`cau_lanes`]: 1.2–1.5×
-/// the point-at-a-time kernel at every stage), other head counts a point at a time.
+/// Four heads (the shipped networks') run eight points at a time ([`cau_lanes`]: 1.1–1.55×
+/// the fixed-width point-at-a-time kernels it replaced, by stage), other head counts a
+/// point at a time.
 fn cau_points(p: &Pairs<'_>, a: &CauIn<'_>, u: &mut [f32], att: &mut [f32]) {
     if a.heads == 4 {
         cau_lanes(p, a, u, att);
