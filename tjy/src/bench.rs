@@ -56,6 +56,15 @@ pub struct TransportArgs {
     /// it runs as a single-host graph does with `ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`.
     #[arg(long)]
     pub dds_all_interfaces: bool,
+    /// Hold a PM QoS request for this CPU wake-up latency (µs, `/dev/cpu_dma_latency`)
+    /// while measuring, as `cyclictest` does by default, so the figure is the
+    /// transport's and not the idle CPUs' (see `tjy_graph::latency`). Launch files ask for
+    /// the same with `cpu_dma_latency_us`.
+    #[arg(long, default_value_t = 0)]
+    pub cpu_dma_latency_us: u32,
+    /// Measure without the PM QoS request: idle CPUs sleep as the system has them.
+    #[arg(long)]
+    pub no_cpu_dma_latency: bool,
 }
 
 #[derive(Args, Debug)]
@@ -181,6 +190,8 @@ fn transport(a: TransportArgs) -> Result<()> {
     let count = (a.rate * a.seconds).round().max(1.0) as u64;
     let ctx = bench_context(a.backend, Some(&domain), a.dds_all_interfaces);
     let timeout = a.seconds + 60.0;
+    let latency =
+        tjy_graph::latency::request_or_warn((!a.no_cpu_dma_latency).then_some(a.cpu_dma_latency_us), "tjy bench");
 
     // The subscriber: another process, except in-process (which is the point of inproc).
     let mut child = None;
@@ -279,6 +290,7 @@ fn transport(a: TransportArgs) -> Result<()> {
         "payload_copies": copies, "payload_copies_per_message": copies / sent.max(1) as f64,
         "malformed": sub["malformed"],
         "publish_call_p50_us": publish_p50,
+        "cpu_dma_latency_us": latency.as_ref().map(|r| r.max_us()),
     });
     println!("{out}");
     Ok(())

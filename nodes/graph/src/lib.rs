@@ -7,6 +7,7 @@ pub mod alloc;
 pub mod bag;
 pub mod clock;
 pub mod context;
+pub mod latency;
 pub mod launch;
 pub mod node;
 pub mod params;

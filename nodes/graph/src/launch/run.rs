@@ -749,6 +749,8 @@ fn run_threads(launch: &Launch, kinds: &[NodeKind], exe: &Path, stop: &Stop) -> 
 /// Run a validated launch until every node has ended, or `stop` (then shut down in
 /// order). `exe` is the `tjy` binary, used for node processes and the bag player.
 pub fn run(launch: &Launch, kinds: &[NodeKind], exe: &Path, stop: &Stop) -> LaunchReport {
+    // System-wide, so the launcher's request covers every node process.
+    let _latency = crate::latency::request_or_warn(launch.spec.cpu_dma_latency_us, "tjy launch");
     match launch.spec.composition {
         Composition::Processes => run_processes(launch, exe, stop),
         Composition::SingleProcess => run_threads(launch, kinds, exe, stop),

@@ -175,10 +175,22 @@ impl ShmContext {
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Svc>()
             .map_err(|e| iox_err(topic, e))?;
+        let listener = Box::new(listener);
+        let waitset = Box::new(waitset);
+        // SAFETY: the guard borrows the listener and the wait set, which live in boxes
+        // owned by the same subscriber, are never moved out of them or replaced, and are
+        // dropped after it (fields drop in declaration order, `attachment` first). Moving
+        // the subscriber moves the boxes' pointers, not what they point to.
+        let attachment = unsafe {
+            let w: &'static WaitSet<Svc> = &*std::ptr::from_ref::<WaitSet<Svc>>(&*waitset);
+            let l: &'static Listener<Svc> = &*std::ptr::from_ref::<Listener<Svc>>(&*listener);
+            w.attach_notification(l).map_err(|e| iox_err(topic, e))?
+        };
         Ok(ShmSubscriber {
-            subscriber,
+            attachment: Some(attachment),
             listener,
             waitset,
+            subscriber,
             topic: topic.into(),
             // Samples published before the subscriber joined are the service history:
             // volatile subscribers skip it, transient-local ones take its last `depth`.
@@ -399,9 +411,13 @@ impl ShmCloudSample {
 }
 
 pub struct ShmSubscriber<T: RosMessage> {
+    /// The listener's attachment to the wait set, made once: attaching and detaching
+    /// around every wait (an `epoll_ctl` each) put ~13 µs between the wake-up and the
+    /// sample. It borrows the two boxes below, so it is declared (and dropped) first.
+    attachment: Option<WaitSetGuard<'static, 'static, Svc>>,
+    listener: Box<Listener<Svc>>,
+    waitset: Box<WaitSet<Svc>>,
     subscriber: IoxSubscriber<Svc, [u8], ShmHeader>,
-    listener: Listener<Svc>,
-    waitset: WaitSet<Svc>,
     topic: String,
     joined_ns: i64,
     history_depth: usize,
@@ -462,63 +478,67 @@ impl<T: RosMessage> ShmSubscriber<T> {
         }
     }
 
+    /// The next sample already delivered to this subscriber (history first), if any.
+    fn take(&mut self) -> Result<Option<Event<T>>, RecvError> {
+        while let Some(sample) = self.subscriber.receive().map_err(|e| self.rerr(e))? {
+            let h = sample.user_header();
+            let (publisher_id, seq, history) = (h.publisher_id, h.seq, h.publish_ns < self.joined_ns);
+            let last = self.last_seq.entry(publisher_id).or_insert(0);
+            if seq <= *last {
+                continue; // a repeat of a retried reliable send
+            }
+            *last = seq;
+            if history {
+                if self.history_depth > 0 {
+                    let ev = match self.convert(sample) {
+                        Event::Message(s) => {
+                            let info = s.info;
+                            Event::Message(Sample { body: Body::Owned(s.into_owned()), info })
+                        }
+                        m => m,
+                    };
+                    self.pending.push_back(ev);
+                    while self.pending.len() > self.history_depth {
+                        self.pending.pop_front();
+                    }
+                }
+                continue;
+            }
+            if let Some(first) = self.pending.pop_front() {
+                let live = self.convert(sample);
+                self.pending.push_back(live);
+                return Ok(Some(first));
+            }
+            return Ok(Some(self.convert(sample)));
+        }
+        Ok(self.pending.pop_front())
+    }
+
+    /// Waits on the wait set for the next sample. After a wake-up the sample is read
+    /// first; the wake-ups are drained only when nothing is left to read, and then the
+    /// subscriber looks once more before it blocks (a sample sent between the look and
+    /// the drain has its wake-up after the drain, so the wait returns for it).
     pub fn next_event(&mut self, timeout: Duration) -> Result<Option<Event<T>>, RecvError> {
         let deadline = Instant::now() + timeout;
         loop {
             serve_latched();
-            while let Some(sample) = self.subscriber.receive().map_err(|e| self.rerr(e))? {
-                let h = sample.user_header();
-                let (publisher_id, seq, history) = (h.publisher_id, h.seq, h.publish_ns < self.joined_ns);
-                let last = self.last_seq.entry(publisher_id).or_insert(0);
-                if seq <= *last {
-                    continue; // a repeat of a retried reliable send
-                }
-                *last = seq;
-                if history {
-                    if self.history_depth > 0 {
-                        let ev = match self.convert(sample) {
-                            Event::Message(s) => {
-                                let info = s.info;
-                                Event::Message(Sample { body: Body::Owned(s.into_owned()), info })
-                            }
-                            m => m,
-                        };
-                        self.pending.push_back(ev);
-                        while self.pending.len() > self.history_depth {
-                            self.pending.pop_front();
-                        }
-                    }
-                    continue;
-                }
-                if let Some(first) = self.pending.pop_front() {
-                    let live = self.convert(sample);
-                    self.pending.push_back(live);
-                    return Ok(Some(first));
-                }
-                return Ok(Some(self.convert(sample)));
+            if let Some(ev) = self.take()? {
+                return Ok(Some(ev));
             }
-            if let Some(first) = self.pending.pop_front() {
-                return Ok(Some(first));
+            let _ = self.listener.try_wait(|_| {});
+            if let Some(ev) = self.take()? {
+                return Ok(Some(ev));
             }
             let left = deadline.saturating_duration_since(Instant::now());
             if left.is_zero() {
                 return Ok(None);
             }
-            let guard = self.waitset.attach_notification(&self.listener).map_err(|e| self.rerr(e))?;
-            let listener = &self.listener;
+            if self.attachment.is_none() {
+                return Err(self.rerr("the listener is not attached to the wait set"));
+            }
             self.waitset
-                .wait_and_process_once_with_timeout(
-                    |id| {
-                        if id.has_event_from(&guard) {
-                            // Drain the wake-ups; the samples are read above.
-                            let _ = listener.try_wait(|_| {});
-                        }
-                        CallbackProgression::Continue
-                    },
-                    left,
-                )
+                .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, left)
                 .map_err(|e| self.rerr(e))?;
-            drop(guard);
         }
     }
 }
