@@ -411,9 +411,9 @@ impl ShmCloudSample {
 }
 
 pub struct ShmSubscriber<T: RosMessage> {
-    /// The listener's attachment to the wait set, made once: attaching and detaching
-    /// around every wait (an `epoll_ctl` each) put ~13 µs between the wake-up and the
-    /// sample. It borrows the two boxes below, so it is declared (and dropped) first.
+    /// The listener's attachment to the wait set, made once: detaching after every wait
+    /// (an `epoll_ctl`) and draining the wake-up in the callback put ~13 µs between the
+    /// wake-up and the sample. It borrows the two boxes below, so it is declared (and dropped) first.
     attachment: Option<WaitSetGuard<'static, 'static, Svc>>,
     listener: Box<Listener<Svc>>,
     waitset: Box<WaitSet<Svc>>,
