@@ -210,3 +210,14 @@ nodes:
     let e = err("nodes:\n  - node: test_talker\n    name: a\n    on_exit: explode\n");
     assert!(e.key.contains("on_exit") && e.what.contains("unknown variant"), "{e}");
 }
+
+#[test]
+fn cpu_dma_latency_is_optional_and_checked() {
+    let l = parse(Path::new("g.launch.yaml"), GOOD, &kinds()).expect("valid");
+    assert_eq!(l.spec.cpu_dma_latency_us, None);
+    let text = format!("cpu_dma_latency_us: 0\n{GOOD}");
+    let l = parse(Path::new("g.launch.yaml"), &text, &kinds()).expect("valid");
+    assert_eq!(l.spec.cpu_dma_latency_us, Some(0));
+    let e = err(&format!("cpu_dma_latency_us: -5\n{GOOD}"));
+    assert_eq!((e.line, e.key.as_str()), (Some(1), "cpu_dma_latency_us"), "{e}");
+}
