@@ -66,6 +66,15 @@ impl CpuLatencyRequest {
     }
 }
 
+/// The bound the kernel applies now (the strictest request held by any process), in µs;
+/// `None` where the device cannot be read.
+pub fn current_bound_us() -> Option<i32> {
+    let mut b = [0u8; 4];
+    let mut f = std::fs::File::open(CPU_DMA_LATENCY).ok()?;
+    std::io::Read::read_exact(&mut f, &mut b).ok()?;
+    Some(i32::from_ne_bytes(b))
+}
+
 /// A request for `max_us` if one is asked for, or `None` with a warning that names what
 /// failed: callers run on without it (slower wake-ups, nothing else).
 pub fn request_or_warn(max_us: Option<u32>, who: &str) -> Option<CpuLatencyRequest> {
@@ -97,6 +106,19 @@ mod tests {
         assert_eq!(std::fs::read(&path).unwrap(), 7i32.to_ne_bytes());
         drop(r);
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn the_kernel_applies_the_request_while_it_is_held() {
+        match CpuLatencyRequest::new(3) {
+            Ok(r) => {
+                let now = current_bound_us().expect("the device reads back");
+                assert!(now <= 3, "the kernel's bound is {now} µs with a 3 µs request held");
+                drop(r);
+            }
+            // Without write access (not root) the error names the device.
+            Err(e) => assert!(e.to_string().contains(CPU_DMA_LATENCY), "{e}"),
+        }
     }
 
     #[test]
