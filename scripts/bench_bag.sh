@@ -2,14 +2,15 @@
 # Bag throughput, ours beside the Python `mcap` reader and writer on the same files in
 # the same run: for each compression (none, lz4, zstd) and each repeat,
 #   1. `tjy bench bag`: the same message bytes written to a new file with plain write()
-#      calls (the ceiling any writer has on this disk and page cache), then BagWriter
-#      write (+ finish; fsync timed apart), then the streaming reader into PointCloud2
-#      views (sum of x over every point), with the CPU time of each phase,
+#      calls (what a writer through the page cache gets on this disk), then BagWriter
+#      write (O_DIRECT; + finish; fsync timed apart), then the streaming reader into
+#      PointCloud2 views (sum of x over every point), with the CPU time of each phase,
 #   2. Python mcap reader on that same bag: iter_messages(), and iter_messages() with
 #      each cloud decoded to a numpy view (np.frombuffer on the data field, sum of x),
 #   3. Python mcap writer: the same messages (read from our bag), same chunk size and
 #      compression, finish included, fsync timed apart.
-# Reads are warm-cache (the bag was just written). Prints one JSON line per measurement
+# Reads follow the writes: the bag writer bypasses the page cache, so tjy's read comes
+# from the disk, and the Python readers then find what it cached. Prints one JSON line per measurement
 # and a table of medians at the end.
 #
 # Usage: scripts/bench_bag.sh [GB] [REPEATS] [POINTS]    (defaults 1.0 3 1000000)

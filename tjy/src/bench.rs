@@ -472,8 +472,8 @@ fn bag_bench(a: BagBenchArgs) -> Result<()> {
     let msg_bytes = clouds[0].len();
     let count = ((a.gb * 1e9) / msg_bytes as f64).ceil().max(1.0) as u64;
     let opts = BagOptions { compression: a.compression, ..BagOptions::default() };
-    // The ceiling: the same bytes written to a new file with plain write() calls, just
-    // before the bag (both build their page cache from the same kind of free memory).
+    // What a plain writer gets: the same bytes written to a new file with write()
+    // calls through the page cache, just before the bag (which bypasses it, O_DIRECT).
     std::fs::create_dir_all(&base)?;
     let raw_path = base.join(format!("tjy_bench_raw_{}.bin", std::process::id()));
     let t = Instant::now();
@@ -541,7 +541,7 @@ fn bag_bench(a: BagBenchArgs) -> Result<()> {
         "messages": count, "message_bytes": msg_bytes, "bytes": total, "file_bytes": file_bytes,
         "write_s": write_s, "write_gb_s": total as f64 / write_s / 1e9,
         "write_fsync_s": write_fsync_s, "write_fsync_gb_s": total as f64 / write_fsync_s / 1e9,
-        "read_s": read_s, "read_gb_s": total as f64 / read_s / 1e9, "read_cache": "warm",
+        "read_s": read_s, "read_gb_s": total as f64 / read_s / 1e9, "read_cache": "as written (the writer bypasses the page cache: from the disk)",
         "read_in_place_fraction": in_place as f64 / total.max(1) as f64,
         "sum_x": sum_x, "cold": cold,
         "write_cpu_user_s": cpu1.0 - cpu0.0, "write_cpu_sys_s": cpu1.1 - cpu0.1,

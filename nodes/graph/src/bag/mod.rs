@@ -1,5 +1,6 @@
 //! MCAP bags (profile `ros2`, `ros2msg` schemas, `cdr` messages), as rosbag2 writes them.
 
+mod direct;
 pub mod read;
 pub mod write;
 

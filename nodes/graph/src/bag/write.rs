@@ -7,19 +7,20 @@
 //! The MCAP records are written here rather than through the `mcap` crate's writer, for
 //! throughput: a chunk's CRC is computed once (the data-section CRC is combined from
 //! it), lz4 frames carry no XXH32 content checksum on top of the chunk CRC (as the
-//! Python `mcap` writer does), a message larger than a chunk is written from the
-//! caller's buffer into an uncompressed chunk without being copied, and compressed
-//! chunks are compressed by worker threads while the next chunk fills, written in order.
+//! Python `mcap` writer does), a message larger than a chunk goes into an uncompressed
+//! chunk without being copied into the chunk buffer, compressed chunks are compressed by worker threads
+//! while the next chunk fills and written in order, and the file is written with
+//! `O_DIRECT` from one aligned block ([`super::direct`]): no page-cache copy, no page
+//! cache filled by a long recording (1 GB uncompressed: 0.29–0.44 → 1.1–1.2 GB/s here).
 //! `read.rs` and the independent readers in the tests (rosbags, Python `mcap`) check
 //! the format.
 //!
 //! Crash safety: chunks are closed at `chunk_bytes` and at least every `flush_every_ns`
 //! of log time, so a recorder killed with SIGKILL leaves a file whose complete chunks
-//! [`super::read`] recovers. Splitting by size or duration starts `<name>_<n>.mcap`.
+//! [`super::read`] recovers (all but the last ≤ 4 MB gathered for the next direct
+//! write; [`BagWriter::flush`] puts those in the file too). Splitting by size or duration starts `<name>_<n>.mcap`.
 
 use std::collections::{BTreeMap, HashMap};
-use std::fs::File;
-use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc;
 use tjy_msgs::MsgDescriptor;
@@ -349,7 +350,7 @@ struct ChunkIndex {
 
 /// One `.mcap` file being written.
 struct McapFile {
-    out: BufWriter<File>,
+    out: super::direct::Sink,
     path: PathBuf,
     pos: u64,
     /// CRC of everything written so far (the data section, up to DataEnd).
@@ -381,7 +382,7 @@ const IN_FLIGHT_PER_WORKER: usize = 2;
 impl McapFile {
     fn create(path: &Path, opts: &BagOptions) -> Result<Self, BagWriteError> {
         let io = |source| BagWriteError::Io { path: path.display().to_string(), source };
-        let f = File::create(path).map_err(io)?;
+        let out = super::direct::Sink::create(path).map_err(io)?;
         let workers = match opts.compression {
             BagCompression::None => None,
             c => {
@@ -393,7 +394,7 @@ impl McapFile {
             }
         };
         let mut m = Self {
-            out: BufWriter::with_capacity(1 << 20, f),
+            out,
             path: path.to_path_buf(),
             pos: 0,
             crc: crc32fast::Hasher::new(),
