@@ -217,7 +217,7 @@ pub struct LaunchFile {
     pub ready_timeout_s: f64,
     /// While the graph runs, hold a Linux PM QoS request (`/dev/cpu_dma_latency`) that
     /// keeps idle CPUs within this wake-up latency, in µs (0: idle CPUs poll). It cuts the
-    /// time a blocked subscriber takes to wake for a message (iceoryx2 p50 ~130 → ~45 µs
+    /// time a blocked subscriber takes to wake for a message (iceoryx2 p50 ~145 → ~50 µs
     /// on the test VM) at the cost of busy idle cores. Needs write access to the device;
     /// without it the graph runs on with a warning. Unset: no request.
     #[serde(default)]
