@@ -66,15 +66,6 @@ impl CpuLatencyRequest {
     }
 }
 
-/// The bound the kernel applies now (the strictest request held by any process), in µs;
-/// `None` where the device cannot be read.
-pub fn current_bound_us() -> Option<i32> {
-    let mut b = [0u8; 4];
-    let mut f = std::fs::File::open(CPU_DMA_LATENCY).ok()?;
-    std::io::Read::read_exact(&mut f, &mut b).ok()?;
-    Some(i32::from_ne_bytes(b))
-}
-
 /// A request for `max_us` if one is asked for, or `None` with a warning that names what
 /// failed: callers run on without it (slower wake-ups, nothing else).
 pub fn request_or_warn(max_us: Option<u32>, who: &str) -> Option<CpuLatencyRequest> {
@@ -94,6 +85,14 @@ pub fn request_or_warn(max_us: Option<u32>, who: &str) -> Option<CpuLatencyReque
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The bound the kernel applies now (the strictest request held by any process), µs.
+    fn current_bound_us() -> Option<i32> {
+        let mut b = [0u8; 4];
+        let mut f = std::fs::File::open(CPU_DMA_LATENCY).ok()?;
+        std::io::Read::read_exact(&mut f, &mut b).ok()?;
+        Some(i32::from_ne_bytes(b))
+    }
 
     #[test]
     fn a_request_writes_the_bound_and_holds_the_file() {

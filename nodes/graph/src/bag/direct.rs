@@ -39,6 +39,9 @@ pub(crate) struct Sink {
     len: usize,
     /// File offset of the block's first byte (a multiple of `ALIGN` while direct).
     at: u64,
+    /// Bytes were written since the last flush (a second flush, e.g. the drop's after
+    /// the writer's own, has nothing to do).
+    dirty: bool,
 }
 
 impl Sink {
@@ -48,7 +51,7 @@ impl Sink {
         let direct = OpenOptions::new().write(true).custom_flags(libc::O_DIRECT).open(path).ok();
         let buf = vec![0u8; BLOCK + ALIGN];
         let off = buf.as_ptr().align_offset(ALIGN).min(ALIGN);
-        Ok(Self { direct, plain, buf, off, len: 0, at: 0 })
+        Ok(Self { direct, plain, buf, off, len: 0, at: 0, dirty: false })
     }
 
     /// Whether blocks still go out with `O_DIRECT`.
@@ -58,6 +61,7 @@ impl Sink {
     }
 
     pub(crate) fn write_all(&mut self, mut data: &[u8]) -> io::Result<()> {
+        self.dirty |= !data.is_empty();
         while !data.is_empty() {
             let n = (BLOCK - self.len).min(data.len());
             let (off, len) = (self.off, self.len);
@@ -96,16 +100,23 @@ impl Sink {
     /// Puts every byte written so far into the file. The whole blocks go out directly;
     /// the partial last one through the ordinary handle, and stays gathered.
     pub(crate) fn flush(&mut self) -> io::Result<()> {
+        if !self.dirty {
+            return Ok(());
+        }
         if self.direct.is_none() {
-            return if self.len > 0 { self.write_block(self.len) } else { Ok(()) };
+            if self.len > 0 {
+                self.write_block(self.len)?;
+            }
+        } else {
+            let whole = self.len / ALIGN * ALIGN;
+            if whole > 0 {
+                self.write_block(whole)?;
+            }
+            if self.len > 0 {
+                self.plain.write_all_at(&self.buf[self.off..self.off + self.len], self.at)?;
+            }
         }
-        let whole = self.len / ALIGN * ALIGN;
-        if whole > 0 {
-            self.write_block(whole)?;
-        }
-        if self.len > 0 {
-            self.plain.write_all_at(&self.buf[self.off..self.off + self.len], self.at)?;
-        }
+        self.dirty = false;
         Ok(())
     }
 }

@@ -8,17 +8,19 @@
 //! throughput: a chunk's CRC is computed once (the data-section CRC is combined from
 //! it), lz4 frames carry no XXH32 content checksum on top of the chunk CRC (as the
 //! Python `mcap` writer does), a message larger than a chunk goes into an uncompressed
-//! chunk without being copied into the chunk buffer, compressed chunks are compressed by worker threads
-//! while the next chunk fills and written in order, and the file is written with
-//! `O_DIRECT` from one aligned block ([`super::direct`]): no page-cache copy, no page
-//! cache filled by a long recording (1 GB uncompressed: 0.29–0.44 → 1.1–1.2 GB/s here).
+//! chunk without being copied into the chunk buffer, compressed chunks are compressed by
+//! worker threads while the next chunk fills and written in order, and the file is
+//! written with `O_DIRECT` from one aligned block ([`super::direct`]): no page-cache
+//! copy, no page cache filled by a long recording (1 GB uncompressed: 0.29–0.44 →
+//! 1.1–1.7 GB/s here).
 //! `read.rs` and the independent readers in the tests (rosbags, Python `mcap`) check
 //! the format.
 //!
 //! Crash safety: chunks are closed at `chunk_bytes` and at least every `flush_every_ns`
 //! of log time, so a recorder killed with SIGKILL leaves a file whose complete chunks
 //! [`super::read`] recovers (all but the last ≤ 4 MB gathered for the next direct
-//! write; [`BagWriter::flush`] puts those in the file too). Splitting by size or duration starts `<name>_<n>.mcap`.
+//! write; [`BagWriter::flush`] puts those in the file too). Splitting by size or
+//! duration starts `<name>_<n>.mcap`.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};

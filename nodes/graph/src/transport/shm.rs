@@ -179,7 +179,7 @@ impl ShmContext {
         let waitset = Box::new(waitset);
         // SAFETY: the guard borrows the listener and the wait set, which live in boxes
         // owned by the same subscriber, are never moved out of them or replaced, and are
-        // dropped after it (fields drop in declaration order, `attachment` first). Moving
+        // dropped after it (fields drop in declaration order, `_attachment` first). Moving
         // the subscriber moves the boxes' pointers, not what they point to.
         let attachment = unsafe {
             let w: &'static WaitSet<Svc> = &*std::ptr::from_ref::<WaitSet<Svc>>(&*waitset);
@@ -187,7 +187,7 @@ impl ShmContext {
             w.attach_notification(l).map_err(|e| iox_err(topic, e))?
         };
         Ok(ShmSubscriber {
-            attachment: Some(attachment),
+            _attachment: attachment,
             listener,
             waitset,
             subscriber,
@@ -413,8 +413,9 @@ impl ShmCloudSample {
 pub struct ShmSubscriber<T: RosMessage> {
     /// The listener's attachment to the wait set, made once: detaching after every wait
     /// (an `epoll_ctl`) and draining the wake-up in the callback put ~13 µs between the
-    /// wake-up and the sample. It borrows the two boxes below, so it is declared (and dropped) first.
-    attachment: Option<WaitSetGuard<'static, 'static, Svc>>,
+    /// wake-up and the sample. It borrows the two boxes below, so it is declared (and
+    /// dropped) first; it is never read, only held.
+    _attachment: WaitSetGuard<'static, 'static, Svc>,
     listener: Box<Listener<Svc>>,
     waitset: Box<WaitSet<Svc>>,
     subscriber: IoxSubscriber<Svc, [u8], ShmHeader>,
@@ -532,9 +533,6 @@ impl<T: RosMessage> ShmSubscriber<T> {
             let left = deadline.saturating_duration_since(Instant::now());
             if left.is_zero() {
                 return Ok(None);
-            }
-            if self.attachment.is_none() {
-                return Err(self.rerr("the listener is not attached to the wait set"));
             }
             self.waitset
                 .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, left)
