@@ -11,6 +11,7 @@
 pub mod dds;
 pub mod inproc;
 pub mod shm;
+mod wake;
 
 use std::any::Any;
 use std::sync::atomic::{AtomicU64, Ordering};

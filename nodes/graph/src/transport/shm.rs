@@ -5,9 +5,13 @@
 //! PointCloud2's point bytes are the slice itself (filled in place by the publisher, read
 //! in place by subscribers); other messages travel as CDR in the slice.
 //!
-//! Subscribers block on an iceoryx2 `WaitSet` attached to the topic's listener. On start
-//! the context removes the stale resources of nodes whose process died.
+//! Subscribers block on an iceoryx2 `WaitSet` attached to the topic's listener and to an
+//! eventfd of their own, which they hand to the topic's publishers: a publisher that holds
+//! one from every listener writes to those instead of sending iceoryx2's wake-up
+//! datagrams, ~10–40 µs sooner here ([`super::wake`]). On start the context removes the
+//! stale resources of nodes whose process died.
 
+use super::wake::{inbox_path, remove_stale_inboxes, ring, Inbox, WakeFd};
 use super::{
     check_message, note_copy, Body, CreateError, Event, Malformed, PublishError, RecvError, Sample, SampleInfo,
 };
@@ -24,6 +28,9 @@ use std::cell::{Cell, RefCell};
 use std::collections::HashMap;
 use std::collections::VecDeque;
 use std::marker::PhantomData;
+use std::os::fd::OwnedFd;
+use std::os::unix::ffi::OsStrExt;
+use std::path::PathBuf;
 use std::rc::{Rc, Weak};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
@@ -53,6 +60,12 @@ const RELIABLE_RETRY_LIMIT: Duration = Duration::from_secs(120);
 pub struct ShmContext {
     node: Node<Svc>,
     config: Config,
+    domain: String,
+    /// iceoryx2's root folder, where publishers' wake-up inboxes live too.
+    root: PathBuf,
+    /// Publishers take subscribers' eventfds (the default); `TJY_SHM_WAKE=iceoryx2` makes
+    /// them wake through iceoryx2's event service only.
+    eventfd_wake: bool,
 }
 
 impl std::fmt::Debug for ShmContext {
@@ -90,7 +103,19 @@ impl ShmContext {
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Svc>()
             .map_err(|e| iox_err(node_name, e))?;
-        Ok(Self { node, config: cfg })
+        let root = PathBuf::from(std::ffi::OsStr::from_bytes(cfg.global.root_path().as_bytes()));
+        let stale = remove_stale_inboxes(&root, domain);
+        if stale > 0 {
+            tracing::info!(domain, stale, "removed wake-up inboxes of dead publishers");
+        }
+        let eventfd_wake = match std::env::var("TJY_SHM_WAKE").as_deref() {
+            Err(_) | Ok("" | "eventfd") => true,
+            Ok("iceoryx2") => false,
+            Ok(other) => {
+                return Err(iox_err(domain, format!("TJY_SHM_WAKE={other}: expected eventfd or iceoryx2")));
+            }
+        };
+        Ok(Self { node, config: cfg, domain: domain.into(), root, eventfd_wake })
     }
 
     fn services(
@@ -152,7 +177,30 @@ impl ShmContext {
         // Unique per process and publisher; collisions across processes would need the
         // same pid, which cannot coexist.
         let publisher_id = (u64::from(std::process::id()) << 32) | NEXT_PUBLISHER.fetch_add(1, Ordering::Relaxed);
-        let ports = Rc::new(Ports { publisher, notifier, ps, served: RefCell::new(Vec::new()) });
+        // Bound before the first send, so a subscriber that learns this id from a sample
+        // finds it. Without one (a path too long, or `TJY_SHM_WAKE=iceoryx2`) every
+        // wake-up goes through iceoryx2.
+        let inbox = if self.eventfd_wake {
+            match Inbox::bind(inbox_path(&self.root, &self.domain, publisher_id)) {
+                Ok(i) => Some(i),
+                Err(e) => {
+                    tracing::warn!(topic, "no eventfd wake-ups for this publisher (iceoryx2's are used): {e}");
+                    None
+                }
+            }
+        } else {
+            None
+        };
+        let ports = Rc::new(Ports {
+            publisher,
+            notifier,
+            ps,
+            ev,
+            inbox,
+            wakers: RefCell::new(Vec::new()),
+            woken: Cell::new((0, 0)),
+            served: RefCell::new(Vec::new()),
+        });
         if qos.durability == Durability::TransientLocal {
             ports.serve_late_joiners(); // the subscribers there already count as served
             LATCHED.with(|l| l.borrow_mut().push(Rc::downgrade(&ports)));
@@ -175,20 +223,32 @@ impl ShmContext {
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Svc>()
             .map_err(|e| iox_err(topic, e))?;
+        let wake = Box::new(WakeFd::new().map_err(|e| iox_err(topic, format!("eventfd: {e}")))?);
+        let listener_id = listener.id().value();
         let listener = Box::new(listener);
         let waitset = Box::new(waitset);
-        // SAFETY: the guard borrows the listener and the wait set, which live in boxes
-        // owned by the same subscriber, are never moved out of them or replaced, and are
-        // dropped after it (fields drop in declaration order, `_attachment` first). Moving
-        // the subscriber moves the boxes' pointers, not what they point to.
-        let attachment = unsafe {
+        // SAFETY: the guards borrow the listener, the eventfd and the wait set, which live
+        // in boxes owned by the same subscriber, are never moved out of them or replaced,
+        // and are dropped after them (fields drop in declaration order, the attachments
+        // first). Moving the subscriber moves the boxes' pointers, not what they point to.
+        let (attachment, wake_attachment) = unsafe {
             let w: &'static WaitSet<Svc> = &*std::ptr::from_ref::<WaitSet<Svc>>(&*waitset);
             let l: &'static Listener<Svc> = &*std::ptr::from_ref::<Listener<Svc>>(&*listener);
-            w.attach_notification(l).map_err(|e| iox_err(topic, e))?
+            let f: &'static WakeFd = &*std::ptr::from_ref::<WakeFd>(&*wake);
+            (
+                w.attach_notification(l).map_err(|e| iox_err(topic, e))?,
+                w.attach_notification(f).map_err(|e| iox_err(topic, e))?,
+            )
         };
         Ok(ShmSubscriber {
             _attachment: attachment,
+            _wake_attachment: wake_attachment,
             listener,
+            wake,
+            listener_id,
+            root: self.root.clone(),
+            domain: self.domain.clone(),
+            to_offer: Vec::new(),
             waitset,
             subscriber,
             topic: topic.into(),
@@ -224,11 +284,56 @@ struct Ports {
     publisher: IoxPublisher<Svc, [u8], ShmHeader>,
     notifier: Notifier<Svc>,
     ps: PsFactory,
+    ev: iceoryx2::service::port_factory::event::PortFactory<Svc>,
+    /// Where subscribers offer their eventfds ([`super::wake`]); none if it could not be bound.
+    inbox: Option<Inbox>,
+    /// The eventfds offered, by the offering subscriber's listener id.
+    wakers: RefCell<Vec<(u128, OwnedFd)>>,
+    /// Sends whose wake-up went through the eventfds, and through iceoryx2.
+    woken: Cell<(u64, u64)>,
     /// Subscriber ids when late joiners were last served (transient-local publishers).
     served: RefCell<Vec<u128>>,
 }
 
 impl Ports {
+    /// Wakes every listener of the topic: through the eventfds they offered when all of
+    /// them have, otherwise (or if a write fails) through iceoryx2's event service, which
+    /// reaches them all. Then takes new offers and forgets those of listeners that left.
+    fn wake(&self) -> Result<(), String> {
+        let mut ids = [0u128; MAX_SUBSCRIBERS];
+        let mut n = 0;
+        self.ev.dynamic_config().list_listeners(|d| {
+            if n < ids.len() {
+                ids[n] = d.listener_id.value();
+                n += 1;
+            }
+            CallbackProgression::Continue
+        });
+        let rung = {
+            let wakers = self.wakers.borrow();
+            let fd_of = |id: &u128| wakers.iter().find(|(w, _)| w == id).map(|(_, fd)| fd);
+            n > 0
+                && ids[..n].iter().all(|id| fd_of(id).is_some())
+                && ids[..n].iter().all(|id| fd_of(id).is_some_and(ring))
+        };
+        let mut wakers = self.wakers.borrow_mut();
+        wakers.retain(|(w, _)| ids[..n].contains(w));
+        let (e, i) = self.woken.get();
+        if rung {
+            self.woken.set((e + 1, i));
+            return Ok(()); // every listener has an eventfd here: no offer is missing
+        }
+        self.woken.set((e, i + 1));
+        self.notifier.notify().map_err(|e| format!("{e:?}"))?;
+        if let Some(inbox) = &self.inbox {
+            inbox.collect(|id, fd| {
+                wakers.retain(|(w, _)| *w != id);
+                wakers.push((id, fd));
+            });
+        }
+        Ok(())
+    }
+
     /// Hand the history to subscribers that joined since the last call, and wake them.
     fn serve_late_joiners(&self) {
         let mut ids = Vec::new();
@@ -323,7 +428,7 @@ impl ShmPublisher {
             h.seq = seq;
             h.publish_ns = wall_ns();
             let delivered = sample.send().map_err(|e| self.perr(e))?;
-            self.ports.notifier.notify().map_err(|e| self.perr(e))?;
+            self.ports.wake().map_err(|e| self.perr(e))?;
             if !self.reliable || delivered >= expected {
                 return Ok(());
             }
@@ -391,6 +496,12 @@ impl ShmPublisher {
     pub fn subscriber_count(&self) -> usize {
         self.ports.ps.dynamic_config().number_of_subscribers()
     }
+
+    /// Sends so far whose subscribers were woken through their eventfds, and through
+    /// iceoryx2's event service ([`super::wake`]).
+    pub fn wake_counts(&self) -> (u64, u64) {
+        self.ports.woken.get()
+    }
 }
 
 /// A PointCloud2 still in the publisher's shared memory.
@@ -416,7 +527,17 @@ pub struct ShmSubscriber<T: RosMessage> {
     /// wake-up and the sample. It borrows the two boxes below, so it is declared (and
     /// dropped) first; it is never read, only held.
     _attachment: WaitSetGuard<'static, 'static, Svc>,
+    /// The eventfd's attachment, made once as well (it borrows `wake`).
+    _wake_attachment: WaitSetGuard<'static, 'static, Svc>,
     listener: Box<Listener<Svc>>,
+    /// Woken by publishers that hold it ([`super::wake`]); offered to each publisher
+    /// whose first sample this subscriber takes.
+    wake: Box<WakeFd>,
+    listener_id: u128,
+    root: PathBuf,
+    domain: String,
+    /// Publishers seen for the first time, to be offered the eventfd before the next wait.
+    to_offer: Vec<u64>,
     waitset: Box<WaitSet<Svc>>,
     subscriber: IoxSubscriber<Svc, [u8], ShmHeader>,
     topic: String,
@@ -484,7 +605,10 @@ impl<T: RosMessage> ShmSubscriber<T> {
         while let Some(sample) = self.subscriber.receive().map_err(|e| self.rerr(e))? {
             let h = sample.user_header();
             let (publisher_id, seq, history) = (h.publisher_id, h.seq, h.publish_ns < self.joined_ns);
-            let last = self.last_seq.entry(publisher_id).or_insert(0);
+            let last = self.last_seq.entry(publisher_id).or_insert_with(|| {
+                self.to_offer.push(publisher_id);
+                0
+            });
             if seq <= *last {
                 continue; // a repeat of a retried reliable send
             }
@@ -515,6 +639,18 @@ impl<T: RosMessage> ShmSubscriber<T> {
         Ok(self.pending.pop_front())
     }
 
+    /// Hands the eventfd to publishers seen for the first time (off the path from a
+    /// wake-up to its sample: only before blocking). A publisher without an inbox (another
+    /// program's, or one whose inbox could not be bound) keeps waking through iceoryx2.
+    fn offer_wake(&mut self) {
+        for id in std::mem::take(&mut self.to_offer) {
+            let path = inbox_path(&self.root, &self.domain, id);
+            if let Err(e) = self.wake.offer(&path, self.listener_id) {
+                tracing::debug!(topic = %self.topic, publisher = id, "eventfd not offered: {e}");
+            }
+        }
+    }
+
     /// Waits on the wait set for the next sample. After a wake-up the sample is read
     /// first; the wake-ups are drained only when nothing is left to read, and then the
     /// subscriber looks once more before it blocks (a sample sent between the look and
@@ -527,9 +663,11 @@ impl<T: RosMessage> ShmSubscriber<T> {
                 return Ok(Some(ev));
             }
             let _ = self.listener.try_wait(|_| {});
+            self.wake.drain();
             if let Some(ev) = self.take()? {
                 return Ok(Some(ev));
             }
+            self.offer_wake();
             let left = deadline.saturating_duration_since(Instant::now());
             if left.is_zero() {
                 return Ok(None);
@@ -583,4 +721,80 @@ pub fn list_topics(domain: &str) -> Result<Vec<String>, CreateError> {
     out.sort();
     out.dedup();
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tjy_msgs::types::std_msgs::StringMsg;
+
+    fn text(e: Option<Event<StringMsg>>) -> String {
+        match e {
+            Some(Event::Message(s)) => s.into_owned().data,
+            other => panic!("expected a message, got {:?}", other.map(|_| "another event")),
+        }
+    }
+
+    /// The first send to a subscriber goes through iceoryx2; once it has offered its
+    /// eventfd the wake-ups go through that, a blocked subscriber returns for them, and a
+    /// subscriber that joins later (no offer yet) makes the publisher fall back until it
+    /// has offered too. Nothing is lost on the way.
+    #[test]
+    fn eventfd_wakeups_take_over_and_fall_back_for_a_newcomer() {
+        let domain = format!("wake{}", std::process::id());
+        let ctx = ShmContext::new("wake_sub", &domain).unwrap();
+        let qos = Qos::reliable(4);
+        let mut a = ctx.subscriber::<StringMsg>("/wake_test", &qos).unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        let (go_tx, go_rx) = std::sync::mpsc::channel::<()>();
+        let d = domain.clone();
+        let publisher = std::thread::spawn(move || {
+            let ctx = ShmContext::new("wake_pub", &d).unwrap();
+            let p = ctx.publisher("/wake_test", &Qos::reliable(4)).unwrap();
+            while p.subscriber_count() < 1 {
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            for i in 0..4 {
+                // Each send after the subscriber has had time to take the last and block.
+                go_rx.recv().unwrap();
+                std::thread::sleep(Duration::from_millis(30));
+                p.publish(&StringMsg { data: format!("m{i}") }).unwrap();
+                tx.send(p.wake_counts()).unwrap();
+            }
+            go_rx.recv().unwrap();
+            p.publish(&StringMsg { data: "m4".into() }).unwrap();
+            tx.send(p.wake_counts()).unwrap();
+            go_rx.recv().unwrap();
+            p.publish(&StringMsg { data: "m5".into() }).unwrap();
+            tx.send(p.wake_counts()).unwrap();
+        });
+        let long = Duration::from_secs(20);
+        let mut counts = Vec::new();
+        for i in 0..4 {
+            go_tx.send(()).unwrap();
+            let t = Instant::now();
+            assert_eq!(text(a.next_event(long).unwrap()), format!("m{i}"));
+            assert!(t.elapsed() < Duration::from_secs(10), "the wait returned for the sample, not its timeout");
+            counts.push(rx.recv().unwrap());
+        }
+        // m0: no offer yet; m1: the offer arrives with it; m2, m3: through the eventfd.
+        assert_eq!(counts, vec![(0, 1), (0, 2), (1, 2), (2, 2)]);
+        // A newcomer that has not offered: the publisher falls back so that both wake.
+        let mut b = ctx.subscriber::<StringMsg>("/wake_test", &qos).unwrap();
+        go_tx.send(()).unwrap();
+        assert_eq!(text(a.next_event(long).unwrap()), "m4");
+        assert_eq!(text(b.next_event(long).unwrap()), "m4");
+        assert_eq!(rx.recv().unwrap(), (2, 3));
+        // Both have offered now (before they blocked); both eventfds are rung.
+        assert!(a.next_event(Duration::from_millis(50)).unwrap().is_none());
+        go_tx.send(()).unwrap();
+        assert_eq!(text(b.next_event(long).unwrap()), "m5");
+        assert_eq!(text(a.next_event(long).unwrap()), "m5");
+        let last = rx.recv().unwrap();
+        publisher.join().unwrap();
+        remove_domain_files(&domain);
+        // b offered before its wait for m5; whether its offer was collected before m5
+        // depends on which send collected last, so m5 went either way.
+        assert!(last == (3, 3) || last == (2, 4), "{last:?}");
+    }
 }
