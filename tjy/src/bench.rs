@@ -291,6 +291,8 @@ fn transport(a: TransportArgs) -> Result<()> {
         "malformed": sub["malformed"],
         "publish_call_p50_us": publish_p50,
         "cpu_dma_latency_us": latency.as_ref().map(|r| r.max_us()),
+        // iceoryx2: how the subscriber was woken for each send (eventfd, or iceoryx2's event).
+        "wakeups": publisher.shm_wake_counts().map(|(e, i)| json!({"eventfd": e, "iceoryx2": i})),
     });
     println!("{out}");
     Ok(())

@@ -337,6 +337,15 @@ impl<T: RosMessage> Publisher<T> {
         }
     }
 
+    /// iceoryx2 only: sends whose subscribers were woken through their eventfds, and
+    /// through iceoryx2's event service (`shm`'s wake-ups); `None` on other backends.
+    pub fn shm_wake_counts(&self) -> Option<(u64, u64)> {
+        match &self.inner {
+            PubInner::Shm(p) => Some(p.wake_counts()),
+            _ => None,
+        }
+    }
+
     /// Subscribers currently matched.
     pub fn subscriber_count(&self) -> usize {
         match &self.inner {
