@@ -50,6 +50,9 @@ const MAX_BORROWED: usize = 2;
 const INITIAL_SLICE: usize = 64 * 1024;
 static NEXT_PUBLISHER: AtomicU64 = AtomicU64::new(1);
 
+/// Tries a subscriber makes to hand its eventfd to a publisher whose inbox is full.
+const OFFER_TRIES: u32 = 8;
+
 /// How long a reliable publisher keeps retrying a subscriber whose buffer stays full.
 /// A subscriber busy for a while (a segmenter labels a tile in 5-20 s on 2 cores) with a
 /// burst queued behind its full buffer makes the publisher wait this long per sample.
@@ -536,8 +539,9 @@ pub struct ShmSubscriber<T: RosMessage> {
     listener_id: u128,
     root: PathBuf,
     domain: String,
-    /// Publishers seen for the first time, to be offered the eventfd before the next wait.
-    to_offer: Vec<u64>,
+    /// Publishers seen for the first time, to be offered the eventfd before the next
+    /// wait, with the tries made so far.
+    to_offer: Vec<(u64, u32)>,
     waitset: Box<WaitSet<Svc>>,
     subscriber: IoxSubscriber<Svc, [u8], ShmHeader>,
     topic: String,
@@ -606,7 +610,7 @@ impl<T: RosMessage> ShmSubscriber<T> {
             let h = sample.user_header();
             let (publisher_id, seq, history) = (h.publisher_id, h.seq, h.publish_ns < self.joined_ns);
             let last = self.last_seq.entry(publisher_id).or_insert_with(|| {
-                self.to_offer.push(publisher_id);
+                self.to_offer.push((publisher_id, 0));
                 0
             });
             if seq <= *last {
@@ -643,10 +647,16 @@ impl<T: RosMessage> ShmSubscriber<T> {
     /// wake-up to its sample: only before blocking). A publisher without an inbox (another
     /// program's, or one whose inbox could not be bound) keeps waking through iceoryx2.
     fn offer_wake(&mut self) {
-        for id in std::mem::take(&mut self.to_offer) {
+        for (id, tries) in std::mem::take(&mut self.to_offer) {
             let path = inbox_path(&self.root, &self.domain, id);
-            if let Err(e) = self.wake.offer(&path, self.listener_id) {
-                tracing::debug!(topic = %self.topic, publisher = id, "eventfd not offered: {e}");
+            match self.wake.offer(&path, self.listener_id) {
+                Ok(()) => {}
+                // The inbox's queue is full (many subscribers joining at once): again
+                // before the next wait, a few times.
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock && tries < OFFER_TRIES => {
+                    self.to_offer.push((id, tries + 1));
+                }
+                Err(e) => tracing::debug!(topic = %self.topic, publisher = id, "eventfd not offered: {e}"),
             }
         }
     }
