@@ -188,7 +188,8 @@ impl Inbox {
     }
 
     /// Takes every offer waiting: `(listener id, eventfd)`. Datagrams of another shape
-    /// (no descriptor, the wrong length) are dropped, their descriptors closed.
+    /// (no descriptor or several, another length, cut short) are dropped, their
+    /// descriptors closed.
     pub(super) fn collect(&self, mut f: impl FnMut(u128, OwnedFd)) {
         loop {
             let mut bytes = [0u8; 16];
@@ -226,7 +227,8 @@ impl Inbox {
                     c = libc::CMSG_NXTHDR(&msg, c);
                 }
             }
-            if n as usize == bytes.len() && fds.len() == 1 && msg.msg_flags & libc::MSG_CTRUNC == 0 {
+            let cut = msg.msg_flags & (libc::MSG_CTRUNC | libc::MSG_TRUNC) != 0;
+            if n as usize == bytes.len() && fds.len() == 1 && !cut {
                 f(u128::from_le_bytes(bytes), fds.pop().expect("one descriptor"));
             } else {
                 tracing::debug!(bytes = n, fds = fds.len(), "dropped a malformed wake-up offer");
@@ -304,6 +306,24 @@ mod tests {
         inbox.collect(|_, _| panic!("no second offer"));
         drop(inbox);
         assert!(!path.exists(), "the inbox is unlinked on drop");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn malformed_offers_are_dropped_and_a_good_one_after_them_taken() {
+        let dir = std::env::temp_dir().join(format!("tjy_wake_bad_{}", std::process::id()));
+        let path = inbox_path(&dir, "b", 3);
+        let inbox = Inbox::bind(path.clone()).unwrap();
+        let s = std::os::unix::net::UnixDatagram::unbound().unwrap();
+        s.send_to(&[0u8; 16], &path).unwrap(); // the right length, no descriptor
+        s.send_to(b"short", &path).unwrap();
+        s.send_to(&[1u8; 40], &path).unwrap(); // too long: cut short on receipt
+        let wake = WakeFd::new().unwrap();
+        wake.offer(&path, 9).unwrap();
+        let mut got = Vec::new();
+        inbox.collect(|id, fd| got.push((id, fd)));
+        assert_eq!(got.iter().map(|(id, _)| *id).collect::<Vec<_>>(), vec![9]);
+        drop(inbox);
         let _ = std::fs::remove_dir_all(&dir);
     }
 
