@@ -65,6 +65,11 @@ pub struct TransportArgs {
     /// Measure without the PM QoS request: idle CPUs sleep as the system has them.
     #[arg(long)]
     pub no_cpu_dma_latency: bool,
+    /// Publish a cloud the producer holds (`publish_shared`, as nodes publish what they
+    /// computed) instead of writing the points into the transport's buffer in place
+    /// (`publish_cloud_with`): over iceoryx2 that is one copy into shared memory.
+    #[arg(long)]
+    pub owned: bool,
 }
 
 #[derive(Args, Debug)]
@@ -230,6 +235,11 @@ fn transport(a: TransportArgs) -> Result<()> {
     let bytes = layout.point_step as usize * a.points;
     let copies_before = payload_copies().1;
     let period = Duration::from_secs_f64(1.0 / a.rate);
+    let mut owned = a.owned.then(|| {
+        let mut c = layout.zeroed_cloud(Header::new(0, "map"), a.points);
+        crate::topic::fill_test_points(&mut c.data, 1);
+        std::sync::Arc::new(c)
+    });
     let start = Instant::now();
     let start_ns = wall_ns();
     let mut sent = 0u64;
@@ -238,6 +248,18 @@ fn transport(a: TransportArgs) -> Result<()> {
         let due = start + period.mul_f64(i as f64);
         if let Some(w) = due.checked_duration_since(Instant::now()) {
             std::thread::sleep(w);
+        }
+        if let Some(cloud) = owned.as_mut() {
+            // Unshared again once the last message is out (in-process: a copy while a
+            // subscriber still holds it, the producer's, outside the timed call).
+            let c = std::sync::Arc::make_mut(cloud);
+            c.header.stamp = Header::new(wall_ns(), "map").stamp;
+            c.data[..8].copy_from_slice(&i.to_le_bytes());
+            let t = Instant::now();
+            publisher.publish_shared(cloud.clone())?;
+            publish_us.push(t.elapsed().as_secs_f64() * 1e6);
+            sent += 1;
+            continue;
         }
         let mut meta = layout.zeroed_cloud(Header::new(wall_ns(), "map"), 0);
         meta.width = a.points as u32;
@@ -283,6 +305,7 @@ fn transport(a: TransportArgs) -> Result<()> {
     let publish_p50 = percentile(&publish_us, 0.5);
     let out = json!({
         "backend": a.backend.to_string(),
+        "owned": a.owned,
         "dds_interfaces": if a.backend != Backend::Dds { "n/a" } else if a.dds_all_interfaces { "all" } else { "loopback" }, "points": a.points, "bytes": bytes, "rate_hz": a.rate,
         "sent": sent, "delivered": delivered,
         "p50_us": percentile(&lat, 0.5), "p99_us": percentile(&lat, 0.99), "max_us": lat.last().copied().unwrap_or(f64::NAN),

@@ -381,6 +381,20 @@ fn serve_latched() {
     });
 }
 
+/// What a send puts in its loan.
+enum Payload<'a, F: FnMut(&mut [u8])> {
+    /// These bytes (an owned cloud's points, CDR): copied in, in one pass.
+    Bytes(&'a [u8]),
+    /// Written in place by the producer, into a zeroed loan.
+    Fill(F),
+}
+
+impl<'a> Payload<'a, fn(&mut [u8])> {
+    fn bytes(b: &'a [u8]) -> Self {
+        Payload::Bytes(b)
+    }
+}
+
 pub struct ShmPublisher {
     ports: Rc<Ports>,
     topic: String,
@@ -408,11 +422,11 @@ impl ShmPublisher {
     /// they already have), until all have it or `RELIABLE_RETRY_LIMIT` passes; while it
     /// waits, subscribers of dead processes are cleaned up so they stop counting.
     /// `fill` runs again for each repeat.
-    fn send_with(
+    fn send_with<F: FnMut(&mut [u8])>(
         &self,
         len: usize,
         header: impl Fn(&mut ShmHeader),
-        mut fill: impl FnMut(&mut [u8]),
+        mut payload: Payload<'_, F>,
     ) -> Result<(), PublishError> {
         serve_latched();
         let seq = self.next_seq();
@@ -422,9 +436,17 @@ impl ShmPublisher {
         loop {
             let expected = self.subscriber_count();
             let sample = self.ports.publisher.loan_slice_uninit(len).map_err(|e| self.perr(e))?;
-            // Zeroing is a memset of fresh memory, not a copy of payload; it keeps `fill` safe.
-            let mut sample = sample.write_from_fn(|_| 0u8);
-            fill(sample.payload_mut());
+            let mut sample = match &mut payload {
+                // One pass: the bytes are copied straight into the loan.
+                Payload::Bytes(b) => sample.write_from_slice(b),
+                // Zeroing is a memset of fresh memory, not a copy of payload; it keeps
+                // `fill` safe.
+                Payload::Fill(fill) => {
+                    let mut sample = sample.write_from_fn(|_| 0u8);
+                    fill(sample.payload_mut());
+                    sample
+                }
+            };
             let h = sample.user_header_mut();
             header(h);
             h.publisher_id = self.publisher_id;
@@ -461,7 +483,7 @@ impl ShmPublisher {
                         h.kind = kind::CLOUD;
                         h.cloud = meta;
                     },
-                    |buf| buf.copy_from_slice(&cloud.data),
+                    Payload::bytes(&cloud.data),
                 );
             }
             // Metadata too large for the fixed header: fall through to CDR.
@@ -469,13 +491,13 @@ impl ShmPublisher {
         let bytes = msg.to_cdr();
         note_copy(bytes.len()); // serialisation
         note_copy(bytes.len()); // into the loan
-        self.send_with(bytes.len(), |h| h.kind = kind::CDR, |buf| buf.copy_from_slice(&bytes))
+        self.send_with(bytes.len(), |h| h.kind = kind::CDR, Payload::bytes(&bytes))
     }
 
     /// Pre-encoded CDR (with its encapsulation header), sent as it is.
     pub fn publish_cdr(&self, cdr: &[u8]) -> Result<(), PublishError> {
         note_copy(cdr.len()); // into the loan
-        self.send_with(cdr.len(), |h| h.kind = kind::CDR, |buf| buf.copy_from_slice(cdr))
+        self.send_with(cdr.len(), |h| h.kind = kind::CDR, Payload::bytes(cdr))
     }
 
     pub fn publish_cloud_with(
@@ -492,7 +514,7 @@ impl ShmPublisher {
                 h.kind = kind::CLOUD;
                 h.cloud = m;
             },
-            fill,
+            Payload::Fill(fill),
         )
     }
 
