@@ -14,7 +14,8 @@
 //! [`inbox_path`] named by its tjy publisher id, before it sends anything. A subscriber
 //! learns a publisher's id from the header of the first sample it takes from it, and
 //! sends the publisher its eventfd with its iceoryx2 listener id as the datagram's bytes.
-//! The publisher collects offers after each send. It writes to eventfds instead of
+//! The publisher collects offers after a send that still needed iceoryx2's wake-up, and
+//! keeps only descriptors that are eventfds. It writes to eventfds instead of
 //! calling `notify()` only when every listener of the topic's event service has given it
 //! one; otherwise (a subscriber that has not taken a sample yet, another program's
 //! listener) it notifies through iceoryx2, which reaches every listener. Either way each
@@ -228,13 +229,22 @@ impl Inbox {
                 }
             }
             let cut = msg.msg_flags & (libc::MSG_CTRUNC | libc::MSG_TRUNC) != 0;
-            if n as usize == bytes.len() && fds.len() == 1 && !cut {
+            // Only an eventfd is ever written to: a descriptor of anything else (a file,
+            // a pipe) sent here by mistake is closed, not fed 8 bytes per message.
+            if n as usize == bytes.len() && fds.len() == 1 && !cut && is_eventfd(&fds[0]) {
                 f(u128::from_le_bytes(bytes), fds.pop().expect("one descriptor"));
             } else {
                 tracing::debug!(bytes = n, fds = fds.len(), "dropped a malformed wake-up offer");
             }
         }
     }
+}
+
+/// Whether `fd` is an eventfd (its `/proc/self/fd` link names it); false where that
+/// cannot be read.
+fn is_eventfd(fd: &OwnedFd) -> bool {
+    std::fs::read_link(format!("/proc/self/fd/{}", fd.as_raw_fd()))
+        .is_ok_and(|l| l.as_os_str().as_bytes() == b"anon_inode:[eventfd]")
 }
 
 impl Drop for Inbox {
@@ -318,6 +328,11 @@ mod tests {
         s.send_to(&[0u8; 16], &path).unwrap(); // the right length, no descriptor
         s.send_to(b"short", &path).unwrap();
         s.send_to(&[1u8; 40], &path).unwrap(); // too long: cut short on receipt
+                                               // A descriptor that is not an eventfd (a file's), offered as one would be.
+        let file = std::fs::File::create(dir.join("not_an_eventfd")).unwrap();
+        // SAFETY: the number stays owned by `file`, which outlives the wrapper.
+        let not_eventfd = WakeFd(unsafe { FileDescriptor::non_owning_new_unchecked(file.as_raw_fd()) });
+        not_eventfd.offer(&path, 8).unwrap();
         let wake = WakeFd::new().unwrap();
         wake.offer(&path, 9).unwrap();
         let mut got = Vec::new();
