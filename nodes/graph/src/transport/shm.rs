@@ -8,7 +8,7 @@
 //! Subscribers block on an iceoryx2 `WaitSet` attached to the topic's listener and to an
 //! eventfd of their own, which they hand to the topic's publishers: a publisher that holds
 //! one from every listener writes to those instead of sending iceoryx2's wake-up
-//! datagrams, ~10–40 µs sooner here ([`super::wake`]). On start the context removes the
+//! datagrams (p50 ~12 µs sooner here, `BENCHMARKS.md`; [`super::wake`]). On start the context removes the
 //! stale resources of nodes whose process died.
 
 use super::wake::{inbox_path, remove_stale_inboxes, ring, Inbox, WakeFd};
@@ -301,7 +301,8 @@ struct Ports {
 impl Ports {
     /// Wakes every listener of the topic: through the eventfds they offered when all of
     /// them have, otherwise (or if a write fails) through iceoryx2's event service, which
-    /// reaches them all. Then takes new offers and forgets those of listeners that left.
+    /// reaches them all, and then takes the offers waiting in the inbox (a listener without
+    /// an eventfd here is why it notified). Offers of listeners that left are dropped.
     fn wake(&self) -> Result<(), String> {
         let mut ids = [0u128; MAX_SUBSCRIBERS];
         let mut n = 0;
