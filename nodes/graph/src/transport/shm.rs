@@ -790,7 +790,7 @@ mod tests {
             for i in 0..4 {
                 // Each send after the subscriber has had time to take the last and block.
                 go_rx.recv().unwrap();
-                std::thread::sleep(Duration::from_millis(30));
+                std::thread::sleep(Duration::from_millis(100));
                 p.publish(&StringMsg { data: format!("m{i}") }).unwrap();
                 tx.send(p.wake_counts()).unwrap();
             }
@@ -811,14 +811,18 @@ mod tests {
             counts.push(rx.recv().unwrap());
         }
         // m0: no offer yet; m1: the offer arrives with it; m2, m3: through the eventfd.
-        assert_eq!(counts, vec![(0, 1), (0, 2), (1, 2), (2, 2)]);
+        // (Exactly so unless the subscriber took over 100 ms to block after a sample: then
+        // the eventfd takes over one send later.)
+        assert_eq!(counts[0], (0, 1));
+        assert!(counts[3].0 >= 1, "{counts:?}");
+        assert_eq!(counts[3].0 + counts[3].1, 4);
         // A newcomer that has not offered: the publisher falls back so that both wake.
         let mut b = ctx.subscriber::<StringMsg>("/wake_test", &qos).unwrap();
         go_tx.send(()).unwrap();
         assert_eq!(text(a.next_event(long).unwrap()), "m4");
         assert_eq!(text(b.next_event(long).unwrap()), "m4");
-        assert_eq!(rx.recv().unwrap(), (2, 3));
-        // Both have offered now (before they blocked); both eventfds are rung.
+        assert_eq!(rx.recv().unwrap(), (counts[3].0, counts[3].1 + 1), "the newcomer forced iceoryx2's wake-up");
+        // Nothing more for a (its wait times out).
         assert!(a.next_event(Duration::from_millis(50)).unwrap().is_none());
         go_tx.send(()).unwrap();
         assert_eq!(text(b.next_event(long).unwrap()), "m5");
@@ -826,8 +830,8 @@ mod tests {
         let last = rx.recv().unwrap();
         publisher.join().unwrap();
         remove_domain_files(&domain);
-        // b offered before its wait for m5; whether its offer was collected before m5
-        // depends on which send collected last, so m5 went either way.
-        assert!(last == (3, 3) || last == (2, 4), "{last:?}");
+        // b offers its eventfd only before it blocks, which it may not have done before m5
+        // was sent; either way m5 reached both.
+        assert_eq!(last.0 + last.1, 6, "{last:?}");
     }
 }
