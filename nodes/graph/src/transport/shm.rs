@@ -251,6 +251,7 @@ impl ShmContext {
             listener_id,
             root: self.root.clone(),
             domain: self.domain.clone(),
+            to_drain: (true, true),
             to_offer: Vec::new(),
             waitset,
             subscriber,
@@ -562,6 +563,9 @@ pub struct ShmSubscriber<T: RosMessage> {
     listener_id: u128,
     root: PathBuf,
     domain: String,
+    /// Which wake-up sources (listener, eventfd) to drain before the next wait: those
+    /// that woke the last one (each drain is a syscall or two per message).
+    to_drain: (bool, bool),
     /// Publishers seen for the first time, to be offered the eventfd before the next
     /// wait, with the tries made so far.
     to_offer: Vec<(u64, u32)>,
@@ -695,8 +699,15 @@ impl<T: RosMessage> ShmSubscriber<T> {
             if let Some(ev) = self.take()? {
                 return Ok(Some(ev));
             }
-            let _ = self.listener.try_wait(|_| {});
-            self.wake.drain();
+            // Drain what woke the last wait (both at first, or after a timeout): a source
+            // left undrained only wakes the next wait at once, which then drains it.
+            let (listener, wake) = std::mem::replace(&mut self.to_drain, (false, false));
+            if listener {
+                let _ = self.listener.try_wait(|_| {});
+            }
+            if wake {
+                self.wake.drain();
+            }
             if let Some(ev) = self.take()? {
                 return Ok(Some(ev));
             }
@@ -705,9 +716,19 @@ impl<T: RosMessage> ShmSubscriber<T> {
             if left.is_zero() {
                 return Ok(None);
             }
+            let mut fired = (false, false);
+            let (l, w) = (&self._attachment, &self._wake_attachment);
             self.waitset
-                .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, left)
+                .wait_and_process_once_with_timeout(
+                    |id| {
+                        fired.0 |= id.has_event_from(l);
+                        fired.1 |= id.has_event_from(w);
+                        CallbackProgression::Continue
+                    },
+                    left,
+                )
                 .map_err(|e| self.rerr(e))?;
+            self.to_drain = if fired == (false, false) { (true, true) } else { fired };
         }
     }
 }
