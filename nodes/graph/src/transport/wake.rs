@@ -19,7 +19,8 @@
 //! calling `notify()` only when every listener of the topic's event service has given it
 //! one; otherwise (a subscriber that has not taken a sample yet, another program's
 //! listener) it notifies through iceoryx2, which reaches every listener. Either way each
-//! subscriber gets a wake-up, and a subscriber drains both sources before it blocks.
+//! subscriber gets a wake-up, and before it blocks a subscriber drains whichever source
+//! woke it.
 //!
 //! Offers for listeners that are gone are dropped at the next collection, so a
 //! subscriber that died is not woken for ever; the inbox of a publisher that died is
@@ -29,6 +30,7 @@ use iceoryx2::prelude::{FileDescriptor, FileDescriptorBased, SynchronousMultiple
 use std::io;
 use std::os::fd::{AsRawFd, FromRawFd, OwnedFd, RawFd};
 use std::os::unix::ffi::OsStrExt;
+use std::os::unix::net::UnixDatagram;
 use std::path::{Path, PathBuf};
 
 /// The longest socket path `sockaddr_un` holds (with its terminating zero).
@@ -75,13 +77,7 @@ impl WakeFd {
     /// The OS error of the send (no inbox there, its queue full, the path too long).
     pub(super) fn offer(&self, path: &Path, listener_id: u128) -> io::Result<()> {
         let addr = sockaddr(path)?;
-        // SAFETY: a plain socket call; the result is checked and then owned.
-        let sock = unsafe { libc::socket(libc::AF_UNIX, libc::SOCK_DGRAM | libc::SOCK_CLOEXEC, 0) };
-        if sock < 0 {
-            return Err(io::Error::last_os_error());
-        }
-        // SAFETY: `sock` is fresh and owned here from now on.
-        let sock = unsafe { OwnedFd::from_raw_fd(sock) };
+        let sock = UnixDatagram::unbound()?;
         let mut bytes = listener_id.to_le_bytes();
         let mut iov = libc::iovec { iov_base: bytes.as_mut_ptr().cast(), iov_len: bytes.len() };
         // Room for one descriptor's control message, aligned as cmsghdr wants.
@@ -153,7 +149,7 @@ pub(super) fn inbox_path(root: &Path, domain: &str, publisher_id: u64) -> PathBu
 /// A publisher's inbox: a bound, non-blocking datagram socket, unlinked on drop.
 #[derive(Debug)]
 pub(super) struct Inbox {
-    sock: OwnedFd,
+    sock: UnixDatagram,
     path: PathBuf,
 }
 
@@ -161,30 +157,13 @@ impl Inbox {
     /// # Errors
     /// The OS error of creating or binding the socket (a path that is too long included).
     pub(super) fn bind(path: PathBuf) -> io::Result<Self> {
-        let addr = sockaddr(&path)?;
+        sockaddr(&path)?; // the length, named as `offer` names it
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir)?;
         }
         let _ = std::fs::remove_file(&path); // a leftover of a dead process with our id
-                                             // SAFETY: plain socket calls; results are checked, the fd owned at once.
-        let sock =
-            unsafe { libc::socket(libc::AF_UNIX, libc::SOCK_DGRAM | libc::SOCK_NONBLOCK | libc::SOCK_CLOEXEC, 0) };
-        if sock < 0 {
-            return Err(io::Error::last_os_error());
-        }
-        // SAFETY: `sock` is fresh.
-        let sock = unsafe { OwnedFd::from_raw_fd(sock) };
-        // SAFETY: `addr` is a valid sockaddr_un of the size given.
-        let r = unsafe {
-            libc::bind(
-                sock.as_raw_fd(),
-                std::ptr::from_ref(&addr).cast(),
-                std::mem::size_of::<libc::sockaddr_un>() as u32,
-            )
-        };
-        if r < 0 {
-            return Err(io::Error::last_os_error());
-        }
+        let sock = UnixDatagram::bind(&path)?;
+        sock.set_nonblocking(true)?;
         Ok(Self { sock, path })
     }
 
@@ -267,24 +246,12 @@ pub(super) fn remove_stale_inboxes(root: &Path, domain: &str) -> usize {
             continue;
         }
         let path = e.path();
-        if let Ok(addr) = sockaddr(&path) {
-            // SAFETY: plain socket calls on a fresh, owned descriptor.
-            let refused = unsafe {
-                let s = libc::socket(libc::AF_UNIX, libc::SOCK_DGRAM | libc::SOCK_CLOEXEC, 0);
-                if s < 0 {
-                    continue;
-                }
-                let s = OwnedFd::from_raw_fd(s);
-                let r = libc::connect(
-                    s.as_raw_fd(),
-                    std::ptr::from_ref(&addr).cast(),
-                    std::mem::size_of::<libc::sockaddr_un>() as u32,
-                );
-                r < 0 && io::Error::last_os_error().raw_os_error() == Some(libc::ECONNREFUSED)
-            };
-            if refused && std::fs::remove_file(&path).is_ok() {
-                removed += 1;
-            }
+        // A socket file nobody has bound any more refuses a connection.
+        let refused = UnixDatagram::unbound()
+            .and_then(|u| u.connect(&path))
+            .is_err_and(|e| e.kind() == io::ErrorKind::ConnectionRefused);
+        if refused && std::fs::remove_file(&path).is_ok() {
+            removed += 1;
         }
     }
     removed
