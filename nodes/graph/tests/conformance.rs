@@ -173,9 +173,12 @@ fn several_subscribers(backend: Backend) {
 }
 
 /// A late joiner on a latched topic (depth 3) gets the last 3 messages, then the live
-/// one. Over DDS it may get a few older ones before them, in order: RustDDS trims a
+/// one. Over DDS it may get some older ones before them, in order: RustDDS trims a
 /// durable writer's history only in its cache cleaning every 6 s (see
 /// `transport::dds::writer_qos`; `dds_latched_history_is_bounded` checks the bound).
+/// A cleaning that runs while the history is on its way (a loaded host stretches the
+/// test past 6 s) sends a GAP for what it trimmed, so the older ones need not be
+/// contiguous: `[0, 2, 3, 4, 5]` is what KEEP_LAST promises, `[0, 2, 4, 5]` is not.
 fn late_joiner_transient_local(backend: Backend) {
     let (ctx, topic) = context(backend, "latched");
     let node = ctx.node("pub").build().expect("node");
@@ -195,9 +198,12 @@ fn late_joiner_transient_local(backend: Backend) {
     let got = h.join().expect("subscriber thread");
     if backend == Backend::Dds {
         let ids: Vec<i32> = got.iter().map(|g| g.0).collect();
-        let first = ids.first().copied().unwrap_or(-1);
-        assert!((0..=2).contains(&first), "history starts at {first}: {ids:?}");
-        expect_in_order(&got, first..=5);
+        let older = ids.len().saturating_sub(4);
+        assert!(ids[..older].iter().all(|i| (0..2).contains(i)), "older history is 0 or 1: {ids:?}");
+        assert!(ids[..older].windows(2).all(|w| w[0] < w[1]), "older history in order: {ids:?}");
+        let mut want: Vec<i32> = ids[..older].to_vec();
+        want.extend([2, 3, 4, 5]);
+        expect_in_order(&got, want);
     } else {
         expect_in_order(&got, [2, 3, 4, 5]);
     }
