@@ -7,6 +7,7 @@ use serde_json::json;
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
+use tjy_graph::affinity::CpuSet;
 use tjy_graph::clock::wall_ns;
 use tjy_graph::{payload_copies, Backend, GraphContext, Qos};
 use tjy_msgs::{CloudLayout, Header, PointCloud2, RosMessage};
@@ -70,6 +71,14 @@ pub struct TransportArgs {
     /// (`publish_cloud_with`): over iceoryx2 that is one copy into shared memory.
     #[arg(long)]
     pub owned: bool,
+    /// Pin the publisher to these CPUs (`taskset -c` syntax: `1`, `0-1`); the subscriber
+    /// too unless `--sub-cpus` is given. On the publisher's CPU a subscriber is woken by
+    /// a context switch instead of by waking another CPU (`tjy_graph::affinity`).
+    #[arg(long)]
+    pub cpus: Option<String>,
+    /// Pin the subscriber to these CPUs.
+    #[arg(long)]
+    pub sub_cpus: Option<String>,
 }
 
 #[derive(Args, Debug)]
@@ -86,6 +95,8 @@ pub struct SubArgs {
     pub depth: usize,
     #[arg(long)]
     pub dds_all_interfaces: bool,
+    #[arg(long)]
+    pub cpus: Option<String>,
 }
 
 #[derive(Args, Debug)]
@@ -102,6 +113,9 @@ pub fn run(c: BenchCommand) -> Result<()> {
     match c {
         BenchCommand::Transport(a) => transport(a),
         BenchCommand::TransportSub(a) => {
+            if let Some(c) = &a.cpus {
+                CpuSet::parse(c)?.apply()?;
+            }
             let r = subscribe(
                 &bench_context(a.backend, None, a.dds_all_interfaces),
                 &a.topic,
@@ -197,21 +211,29 @@ fn transport(a: TransportArgs) -> Result<()> {
     let timeout = a.seconds + 60.0;
     let latency =
         tjy_graph::latency::request_or_warn((!a.no_cpu_dma_latency).then_some(a.cpu_dma_latency_us), "tjy bench");
+    let pub_cpus = a.cpus.as_deref().map(CpuSet::parse).transpose()?;
+    let sub_cpus = a.sub_cpus.as_deref().map(CpuSet::parse).transpose()?.or_else(|| pub_cpus.clone());
+    for set in pub_cpus.iter().chain(&sub_cpus) {
+        set.check_available()?;
+    }
 
     // The subscriber: another process, except in-process (which is the point of inproc).
     let mut child = None;
     let mut inproc_sub = None;
     if a.backend == Backend::Inproc {
-        let (c, t, d) = (ctx.clone(), topic.clone(), a.depth);
+        let (c, t, d, cpus) = (ctx.clone(), topic.clone(), a.depth, sub_cpus.clone());
         let (tx, rx) = std::sync::mpsc::channel();
-        inproc_sub =
-            Some(std::thread::spawn(move || subscribe_ready(&c, &t, count, timeout, d, tx).map_err(|e| e.to_string())));
+        inproc_sub = Some(std::thread::spawn(move || {
+            cpus.map(|s| s.apply()).transpose().map_err(|e| e.to_string())?;
+            subscribe_ready(&c, &t, count, timeout, d, tx).map_err(|e| e.to_string())
+        }));
         rx.recv().context("in-process subscriber did not start")?;
     } else {
         let mut c = Command::new(std::env::current_exe()?)
             .args(["bench", "transport-sub", "--backend", &a.backend.to_string(), "--topic", &topic])
             .args(["--expect", &count.to_string(), "--timeout", &timeout.to_string(), "--depth", &a.depth.to_string()])
             .args(if a.dds_all_interfaces { &["--dds-all-interfaces"][..] } else { &[][..] })
+            .args(sub_cpus.iter().flat_map(|s| ["--cpus".to_string(), s.to_string()]))
             .env("TJY_SHM_DOMAIN", &domain)
             .stdout(Stdio::piped())
             .spawn()
@@ -225,6 +247,9 @@ fn transport(a: TransportArgs) -> Result<()> {
         child = Some((c, lines));
     }
 
+    if let Some(set) = &pub_cpus {
+        set.apply()?;
+    }
     let node = ctx.node("tjy_bench_pub").build()?;
     let publisher = node.publisher::<PointCloud2>(&topic, Qos::reliable(a.depth))?;
     if !publisher.wait_for_subscribers(1, Duration::from_secs(20)) {
@@ -314,6 +339,8 @@ fn transport(a: TransportArgs) -> Result<()> {
         "malformed": sub["malformed"],
         "publish_call_p50_us": publish_p50,
         "cpu_dma_latency_us": latency.as_ref().map(|r| r.max_us()),
+        "cpuidle_driver": tjy_graph::latency::cpuidle_driver(),
+        "cpus": pub_cpus.map(|c| c.to_string()), "sub_cpus": sub_cpus.map(|c| c.to_string()),
         // iceoryx2: how the subscriber was woken for each send (eventfd, or iceoryx2's event).
         "wakeups": publisher.shm_wake_counts().map(|(e, i)| json!({"eventfd": e, "iceoryx2": i})),
     });

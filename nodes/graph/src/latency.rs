@@ -66,6 +66,15 @@ impl CpuLatencyRequest {
     }
 }
 
+/// The kernel's cpuidle driver (`haltpoll`, `intel_idle`, `acpi_idle`, ...), `None` where
+/// there is none. Without one, idle CPUs halt whatever is requested: the request binds
+/// nothing.
+pub fn cpuidle_driver() -> Option<String> {
+    let d = std::fs::read_to_string("/sys/devices/system/cpu/cpuidle/current_driver").ok()?;
+    let d = d.trim();
+    (!d.is_empty() && d != "none").then(|| d.to_string())
+}
+
 /// A request for `max_us` if one is asked for, or `None` with a warning that names what
 /// failed: callers run on without it (slower wake-ups, nothing else).
 pub fn request_or_warn(max_us: Option<u32>, who: &str) -> Option<CpuLatencyRequest> {
@@ -73,6 +82,14 @@ pub fn request_or_warn(max_us: Option<u32>, who: &str) -> Option<CpuLatencyReque
     match CpuLatencyRequest::new(us) {
         Ok(r) => {
             tracing::info!(who, max_us = us, "holding a CPU wake-up latency request ({CPU_DMA_LATENCY})");
+            if cpuidle_driver().is_none() {
+                tracing::warn!(
+                    who,
+                    "this kernel has no cpuidle driver: idle CPUs halt whatever the request says, so it \
+                     cannot shorten wake-ups here; pinning a subscriber to its publisher's CPU can \
+                     (launch files: `cpus`; `tjy bench transport --cpus`)"
+                );
+            }
             Some(r)
         }
         Err(e) => {

@@ -3,6 +3,7 @@
 //! [`Subscriber`]s over DDS (ROS 2 wire compatible), iceoryx2 (zero-copy shared memory)
 //! or in-process `Arc` hand-off, chosen per graph or per topic by the [`GraphContext`].
 
+pub mod affinity;
 pub mod alloc;
 pub mod bag;
 pub mod clock;

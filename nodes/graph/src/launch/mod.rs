@@ -189,6 +189,13 @@ pub struct NodeEntry {
     /// respawned), stop the graph.
     #[serde(default)]
     pub on_exit: OnExit,
+    /// Pin the node to these CPUs (`[1]`, `[0, 1]`; empty: wherever the kernel puts it).
+    /// A node started as a process is pinned before it runs; a node of a single-process
+    /// graph pins its own thread. A subscriber on its publisher's CPU is woken by a
+    /// context switch rather than by waking another CPU, which is most of a message's
+    /// latency on machines whose idle CPUs halt (`tjy_graph::affinity`).
+    #[serde(default)]
+    pub cpus: Vec<usize>,
 }
 
 /// A launch file, as written.
@@ -218,7 +225,8 @@ pub struct LaunchFile {
     /// While the graph runs, hold a Linux PM QoS request (`/dev/cpu_dma_latency`) that
     /// keeps idle CPUs within this wake-up latency, in µs (0: idle CPUs poll). It cuts the
     /// time a blocked subscriber takes to wake for a message (iceoryx2 p50 ~145 → ~50 µs
-    /// on the test VM) at the cost of busy idle cores. Needs write access to the device;
+    /// on the test VM) at the cost of busy idle cores; where the kernel has no cpuidle
+    /// driver it binds nothing (idle CPUs halt), and `cpus` is the lever. Needs write access to the device;
     /// without it the graph runs on with a warning. Unset: no request.
     #[serde(default)]
     pub cpu_dma_latency_us: Option<u32>,
@@ -505,6 +513,11 @@ pub fn parse_with(file: &Path, text: &str, kinds: &[NodeKind], over: &Overrides)
         let fq = r.fully_qualified_name();
         if !seen.insert(fq.clone()) {
             return Err(c.err(&at("name"), format!("duplicate node name {fq}")));
+        }
+        if !e.cpus.is_empty() {
+            crate::affinity::CpuSet::new(e.cpus.iter().copied())
+                .and_then(|set| set.check_available())
+                .map_err(|why| c.err(&at("cpus"), why.to_string()))?;
         }
         if !(e.respawn_delay_s >= 0.0 && e.respawn_delay_s <= 30.0) {
             return Err(c.err(&at("respawn_delay_s"), format!("{} is out of range [0, 30] s", e.respawn_delay_s)));

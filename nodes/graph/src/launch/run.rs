@@ -54,6 +54,8 @@ struct Proc {
     done: bool,
     /// `on_exit: shutdown`: once `done`, the graph stops.
     shuts_down: bool,
+    /// `cpus`: the affinity the child gets before it runs (made here, not after `fork`).
+    cpus: Option<libc::cpu_set_t>,
 }
 
 fn describe(s: ExitStatus) -> String {
@@ -88,9 +90,14 @@ impl Proc {
         c.envs(self.env.iter().map(|(k, v)| (k, v)));
         // SAFETY: only async-signal-safe calls between fork and exec: the child gets
         // SIGTERM when the launcher dies, so no node outlives its graph.
+        // `sched_setaffinity` is one system call as well.
+        let cpus = self.cpus;
         unsafe {
-            c.pre_exec(|| {
+            c.pre_exec(move || {
                 libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                if let Some(set) = &cpus {
+                    crate::affinity::apply_raw(set)?;
+                }
                 Ok(())
             });
         }
@@ -183,6 +190,7 @@ fn proc(name: &str, kind: &str, cmd: Vec<String>, respawn: bool, delay: f64) -> 
         restart_at: None,
         done: false,
         shuts_down: false,
+        cpus: None,
     }
 }
 
@@ -386,6 +394,8 @@ fn run_processes(launch: &Launch, exe: &Path, stop: &Stop) -> LaunchReport {
             ];
             let mut p = proc(&n.fully_qualified_name(), n.kind, cmd, n.entry.respawn, n.entry.respawn_delay_s);
             p.shuts_down = n.entry.on_exit == super::OnExit::Shutdown;
+            // Checked when the launch file was loaded.
+            p.cpus = crate::affinity::CpuSet::new(n.entry.cpus.iter().copied()).and_then(|c| c.to_raw()).ok();
             p
         })
         .collect();
@@ -469,6 +479,15 @@ pub fn run_single_node(kind: &NodeKind, r: &ResolvedNode, ctx: &crate::GraphCont
         last_exit: String::new(),
         killed_at_shutdown: false,
     };
+    if !r.entry.cpus.is_empty() {
+        // A thread of a composed graph (a process node was pinned before it ran).
+        match crate::affinity::CpuSet::new(r.entry.cpus.iter().copied()).and_then(|c| c.apply()) {
+            Ok(()) => {
+                tracing::info!(node = %name, cpus = %crate::affinity::CpuSet::allowed().map(|c| c.to_string()).unwrap_or_default(), "pinned")
+            }
+            Err(e) => tracing::warn!(node = %name, "{e}; running unpinned"),
+        }
+    }
     let mut backoff = 0.0f64;
     loop {
         rep.starts += 1;
@@ -578,6 +597,7 @@ fn bag_node(kind: &'static str, name: &str, params: serde_json::Value) -> Resolv
             respawn: false,
             respawn_delay_s: 0.5,
             on_exit: super::OnExit::Continue,
+            cpus: Vec::new(),
         },
         kind,
         params: crate::params::Params::from_mapping(mapping),

@@ -221,3 +221,33 @@ fn cpu_dma_latency_is_optional_and_checked() {
     let e = err(&format!("cpu_dma_latency_us: -5\n{GOOD}"));
     assert_eq!((e.line, e.key.as_str()), (Some(1), "cpu_dma_latency_us"), "{e}");
 }
+
+#[test]
+fn cpus_pin_a_node_and_a_missing_cpu_names_the_line() {
+    let last = *crate::affinity::CpuSet::allowed().unwrap().cpus().last().unwrap();
+    let text = format!(
+        "\
+transport: inproc
+composition: single_process
+nodes:
+  - node: test_talker
+    name: talker
+    params: {{ rate_hz: 100.0, topic: chatter, count: 5 }}
+    on_exit: shutdown
+    cpus: [{last}]
+  - node: test_listener
+    name: listener
+    params: {{ topic: chatter }}
+"
+    );
+    let l = parse(Path::new("g.launch.yaml"), &text, &kinds()).expect("valid");
+    assert_eq!(l.nodes[0].entry.cpus, vec![last]);
+    assert!(l.nodes[1].entry.cpus.is_empty());
+    let report = run(&l, &kinds(), Path::new("/nonexistent/tjy"), &Stop::new());
+    assert!(report.ok, "{report:?}");
+    let e = err("nodes:\n  - node: test_talker\n    name: a\n    cpus: [4095]\n");
+    assert_eq!((e.line, e.key.as_str()), (Some(4), "nodes[0].cpus"), "{e}");
+    assert!(e.what.contains("CPU 4095 is not one this process may run on"), "{e}");
+    let e = err("nodes:\n  - node: test_talker\n    name: a\n    cpus: [-1]\n");
+    assert!(e.key.contains("cpus"), "{e}");
+}
