@@ -26,10 +26,15 @@ fn tmpdir(tag: &str) -> PathBuf {
 /// Talker on `chatter` remapped to `/remapped`; the listener listens on `/remapped`, so
 /// every line it logs went through the remap.
 fn launch(tag: &str, transport: &str, composition: &str, domain: u32) -> Graph {
+    launch_with(tag, transport, composition, domain, "")
+}
+
+/// `launch`, with `listener_extra` (YAML lines, 4-space indented) added to the listener.
+fn launch_with(tag: &str, transport: &str, composition: &str, domain: u32, listener_extra: &str) -> Graph {
     let dir = tmpdir(tag);
     let out = dir.join("out.jsonl");
     let text = format!(
-        "transport: {transport}\ncomposition: {composition}\nshutdown_timeout_s: 1.5\nnodes:\n  - node: test_talker\n    name: talker\n    params: {{ rate_hz: 50.0 }}\n    remap: {{ chatter: /remapped }}\n    respawn: true\n    respawn_delay_s: 0.2\n  - node: test_listener\n    name: listener\n    namespace: /sink\n    params: {{ topic: /remapped, output: {} }}\n",
+        "transport: {transport}\ncomposition: {composition}\nshutdown_timeout_s: 1.5\nnodes:\n  - node: test_talker\n    name: talker\n    params: {{ rate_hz: 50.0 }}\n    remap: {{ chatter: /remapped }}\n    respawn: true\n    respawn_delay_s: 0.2\n  - node: test_listener\n    name: listener\n    namespace: /sink\n    params: {{ topic: /remapped, output: {} }}\n{listener_extra}",
         serde_json::to_string(&out.display().to_string()).unwrap()
     );
     let file = dir.join("g.launch.yaml");
@@ -205,6 +210,35 @@ fn killing_the_launcher_takes_its_nodes_with_it() {
     g.child.kill().expect("SIGKILL launcher");
     let _ = g.child.wait();
     wait_for("nodes to exit after the launcher died", Duration::from_secs(5), || !alive(talker) && !alive(listener));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `Cpus_allowed_list` of every thread of `pid`.
+fn thread_cpus(pid: u32) -> Vec<String> {
+    let tasks = std::fs::read_dir(format!("/proc/{pid}/task")).expect("tasks");
+    tasks
+        .filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("status")).ok())
+        .filter_map(|s| s.lines().find_map(|l| l.strip_prefix("Cpus_allowed_list:")).map(|v| v.trim().to_string()))
+        .collect()
+}
+
+#[test]
+fn a_process_node_runs_on_the_cpus_its_entry_names() {
+    // The last CPU this test may use: pinned there, every thread of the listener's
+    // process (any it starts inherits the affinity the launcher set) stays there.
+    let mine = std::fs::read_to_string("/proc/self/status").unwrap();
+    let allowed = mine.lines().find_map(|l| l.strip_prefix("Cpus_allowed_list:")).unwrap().trim().to_string();
+    let last: usize = allowed.rsplit([',', '-']).next().unwrap().parse().unwrap();
+    let g = launch_with("pinned", "iceoryx2", "processes", 68, &format!("    cpus: [{last}]\n"));
+    let dir = g.dir.clone();
+    wait_for("messages", Duration::from_secs(20), || read_log(&dir).frames.len() >= 10);
+    let log = read_log(&dir);
+    let (talker, listener) = (log.frames[0].0, log.listener_pids[0]);
+    let pinned = thread_cpus(listener);
+    assert!(!pinned.is_empty() && pinned.iter().all(|c| *c == last.to_string()), "listener threads: {pinned:?}");
+    assert!(thread_cpus(talker).iter().all(|c| *c == allowed), "the talker is not pinned");
+    let (_, report, stderr, dir) = terminate(g);
+    assert_eq!(report["ok"], true, "{report}\n{stderr}");
     std::fs::remove_dir_all(&dir).ok();
 }
 
