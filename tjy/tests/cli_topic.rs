@@ -148,5 +148,29 @@ fn bench_transport_over_iceoryx2_counts_copies_and_wakeups() {
         // The first sends wake through iceoryx2 and the rest through the eventfd (~28 of
         // 30 here; fewer if the subscriber is slow to take its first sample and block).
         assert!(e >= 1 && i >= 1, "{j}");
+        assert!(j["cpus"].is_null() && j["sub_cpus"].is_null(), "{j}");
     }
+}
+
+/// `--cpus` pins both processes (the JSON says where), and a CPU this process may not use
+/// is refused by name before anything runs.
+#[test]
+fn bench_transport_pins_to_the_cpus_asked_for() {
+    // The first CPU this test may use.
+    let me = std::fs::read_to_string("/proc/self/status").unwrap();
+    let allowed = me.lines().find_map(|l| l.strip_prefix("Cpus_allowed_list:")).unwrap().trim();
+    let first = allowed.split([',', '-']).next().unwrap().to_string();
+    let mut c = tjy();
+    c.args(["bench", "transport", "--backend", "iceoryx2", "--points", "1000", "--rate", "50", "--seconds", "0.3"]);
+    let out = c.args(["--cpus", &first]).output().expect("bench transport");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let j: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    assert_eq!(j["delivered"], j["sent"], "{j}");
+    assert_eq!((j["cpus"].as_str(), j["sub_cpus"].as_str()), (Some("0"), Some("0")), "{j}");
+    let out = tjy()
+        .args(["bench", "transport", "--backend", "inproc", "--cpus", "0", "--sub-cpus", "4095"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("CPU 4095 is not one this process may run on"), "{err}");
 }
