@@ -166,9 +166,9 @@ fn bench_transport_pins_to_the_cpus_asked_for() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let j: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
     assert_eq!(j["delivered"], j["sent"], "{j}");
-    assert_eq!((j["cpus"].as_str(), j["sub_cpus"].as_str()), (Some("0"), Some("0")), "{j}");
+    assert_eq!((j["cpus"].as_str(), j["sub_cpus"].as_str()), (Some(first.as_str()), Some(first.as_str())), "{j}");
     let out = tjy()
-        .args(["bench", "transport", "--backend", "inproc", "--cpus", "0", "--sub-cpus", "4095"])
+        .args(["bench", "transport", "--backend", "inproc", "--cpus", &first, "--sub-cpus", "4095"])
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);

@@ -394,8 +394,10 @@ fn run_processes(launch: &Launch, exe: &Path, stop: &Stop) -> LaunchReport {
             ];
             let mut p = proc(&n.fully_qualified_name(), n.kind, cmd, n.entry.respawn, n.entry.respawn_delay_s);
             p.shuts_down = n.entry.on_exit == super::OnExit::Shutdown;
-            // Checked when the launch file was loaded.
-            p.cpus = crate::affinity::CpuSet::new(n.entry.cpus.iter().copied()).and_then(|c| c.to_raw()).ok();
+            // Checked when the launch file was loaded; no `cpus`: not pinned.
+            p.cpus = (!n.entry.cpus.is_empty())
+                .then(|| crate::affinity::CpuSet::new(n.entry.cpus.iter().copied()).and_then(|c| c.to_raw()).ok())
+                .flatten();
             p
         })
         .collect();
@@ -481,10 +483,9 @@ pub fn run_single_node(kind: &NodeKind, r: &ResolvedNode, ctx: &crate::GraphCont
     };
     if !r.entry.cpus.is_empty() {
         // A thread of a composed graph (a process node was pinned before it ran).
-        match crate::affinity::CpuSet::new(r.entry.cpus.iter().copied()).and_then(|c| c.apply()) {
-            Ok(()) => {
-                tracing::info!(node = %name, cpus = %crate::affinity::CpuSet::allowed().map(|c| c.to_string()).unwrap_or_default(), "pinned")
-            }
+        let set = crate::affinity::CpuSet::new(r.entry.cpus.iter().copied());
+        match set.and_then(|c| c.apply().map(|()| c)) {
+            Ok(c) => tracing::info!(node = %name, cpus = %c, "pinned"),
             Err(e) => tracing::warn!(node = %name, "{e}; running unpinned"),
         }
     }
