@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Creates the Python venv that holds the independent interop peers (Cyclone DDS, rosbags,
-# mcap, laspy + lazrs for the LAS/LAZ reader tests, trimesh for the OBJ tests; and the npm
+# mcap, laspy + lazrs for the LAS/LAZ reader tests, trimesh for the OBJ tests; the Ouster
+# SDK in a venv of its own, .venv-ouster; and the npm
 # Khronos glTF validator) used by the DDS / CDR / MCAP interop tests. Idempotent: a stamp file keyed on the
 # requirement list lets repeat runs skip pip entirely.
 set -euo pipefail
@@ -36,6 +37,19 @@ want="$(printf '%s\n' "${requirements[@]}" | sha256sum | cut -d' ' -f1)"
 if [[ ! -f "$stamp" || "$(cat "$stamp")" != "$want" ]]; then
   "$venv/bin/python" -m pip install --quiet --disable-pip-version-check "${requirements[@]}"
   printf '%s\n' "$want" >"$stamp"
+fi
+
+# The Ouster SDK, the peer of the Ouster capture decoder (nodes/cloud/tests/ouster_peer.rs),
+# in a venv of its own: it pins rosbags 0.9.23, the CDR tests pin 0.11.9.
+ouster_venv="$repo_root/.venv-ouster"
+ouster_requirements=("ouster-sdk==1.0.1")
+if [[ ! -x "$ouster_venv/bin/python" ]]; then
+  python3 -m venv "$ouster_venv"
+fi
+ouster_want="$(printf '%s\n' "${ouster_requirements[@]}" | sha256sum | cut -d' ' -f1)"
+if [[ ! -f "$ouster_venv/.peers-stamp" || "$(cat "$ouster_venv/.peers-stamp")" != "$ouster_want" ]]; then
+  "$ouster_venv/bin/python" -m pip install --quiet --disable-pip-version-check "${ouster_requirements[@]}" >&2
+  printf '%s\n' "$ouster_want" >"$ouster_venv/.peers-stamp"
 fi
 
 # The Khronos glTF validator (npm), for the reconstructor's scene.glb test; the stamp

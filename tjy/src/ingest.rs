@@ -21,8 +21,8 @@ use tjy_msgs::{Header, PointCloud2, RosMessage};
 
 #[derive(Args, Debug)]
 pub struct IngestArgs {
-    /// Input files (.las .laz .pcd .ply .bin .npy; the format is read from the magic bytes,
-    /// else the extension), or with --drive, drive bags.
+    /// Input files (.las .laz .pcd .ply .bin .npy, Ouster .pcap/.pcapng captures; the format
+    /// is read from the magic bytes, else the extension), or with --drive, drive bags.
     #[arg(required = true)]
     pub inputs: Vec<PathBuf>,
     /// The inputs are drive recordings (IP-S2 scans, GNSS, IMU, odometry, /tf_static):
@@ -77,9 +77,62 @@ pub struct IngestArgs {
     /// Do not attach SemanticKITTI labels found beside the inputs.
     #[arg(long)]
     pub no_sidecar_labels: bool,
+    /// Metadata JSON of Ouster captures (default: NAME.json beside each NAME.pcap).
+    #[arg(long)]
+    pub ouster_meta: Option<PathBuf>,
+    /// Which returns of a dual-return Ouster profile become points: first, second or both.
+    #[arg(long, default_value = "first", value_parser = parse_returns)]
+    pub ouster_returns: tjy_cloud::io::ouster::Returns,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
+}
+
+fn parse_returns(s: &str) -> Result<tjy_cloud::io::ouster::Returns, String> {
+    use tjy_cloud::io::ouster::Returns;
+    match s {
+        "first" => Ok(Returns::First),
+        "second" => Ok(Returns::Second),
+        "both" => Ok(Returns::Both),
+        _ => Err(format!("'{s}': expected first, second or both")),
+    }
+}
+
+/// Whether a file starts as a pcap or pcapng capture.
+fn is_capture(p: &std::path::Path) -> bool {
+    use std::io::Read;
+    let mut head = [0u8; 4];
+    std::fs::File::open(p).and_then(|mut f| f.read_exact(&mut head)).is_ok() && tjy_cloud::io::ouster::is_capture(&head)
+}
+
+/// An Ouster capture: one cloud per frame, each with its time (ns), and its summary.
+fn read_capture(a: &IngestArgs, p: &std::path::Path) -> Result<(Vec<(Cloud, u64)>, serde_json::Value)> {
+    let meta = a.ouster_meta.clone().unwrap_or_else(|| tjy_cloud::io::ouster::default_metadata(p));
+    let (frames, stats, info) = tjy_cloud::io::ouster::read_frames(p, &meta, a.ouster_returns).with_context(|| {
+        format!("{}: reading it as an Ouster capture with metadata {}", p.display(), meta.display())
+    })?;
+    if frames.is_empty() {
+        bail!(
+            "{}: no {} lidar frame in the capture (metadata {}: {} packets of {} bytes expected on port {}): {}",
+            p.display(),
+            info.profile.name(),
+            meta.display(),
+            info.prod_line,
+            info.lidar_packet_bytes(),
+            info.udp_port_lidar.map_or("any".into(), |p| p.to_string()),
+            serde_json::to_string(&stats)?
+        );
+    }
+    let summary = json!({
+        "metadata": meta.display().to_string(),
+        "prod_line": info.prod_line,
+        "profile": info.profile.name(),
+        "columns": info.columns_per_frame,
+        "beams": info.pixels_per_column,
+        "frames": frames.len(),
+        "capture": stats,
+    });
+    Ok((frames, summary))
 }
 
 fn parse_origin(s: &str) -> Result<tjy_lidar_ingest::geo::MapOrigin, String> {
@@ -163,7 +216,29 @@ pub fn run(a: IngestArgs) -> Result<()> {
     let opts = ReadOptions { bin_columns: a.bin_columns, sidecar_labels: !a.no_sidecar_labels };
     let mut clouds = Vec::with_capacity(a.inputs.len());
     let mut per_input = Vec::new();
+    let needs_msg = a.to_bag.is_some() || a.publish.is_some();
+    let xyz = if a.xyz_f32 { XyzType::F32 } else { XyzType::F64 };
+    // Ouster captures give one message per frame (with --to-bag / --publish).
+    let mut frame_msgs: Vec<(PointCloud2, u64)> = Vec::new();
+    let captures = a.inputs.iter().filter(|p| !a.drive && is_capture(p)).count();
+    if needs_msg && captures > 0 && captures < a.inputs.len() {
+        bail!("--to-bag / --publish with Ouster captures writes one message per frame: give only captures, or convert the other files apart");
+    }
     for p in &a.inputs {
+        if !a.drive && is_capture(p) {
+            let (frames, summary) = read_capture(&a, p)?;
+            let points: usize = frames.iter().map(|(c, _)| c.len()).sum();
+            per_input.push(json!({"path": p.display().to_string(), "points": points, "fields": fields(&frames[0].0), "ouster": summary}));
+            for (c, stamp) in frames {
+                if needs_msg {
+                    let stamp = i64::try_from(stamp).unwrap_or(i64::MAX);
+                    frame_msgs
+                        .push((tjy_cloud::to_pointcloud2(&c, Header::new(stamp, &a.frame), xyz), stamp.max(0) as u64));
+                }
+                clouds.push(c);
+            }
+            continue;
+        }
         if a.drive {
             let (c, stats) = read_drive(p, a.map_origin, a.truth.as_deref())?;
             per_input.push(
@@ -183,19 +258,24 @@ pub fn run(a: IngestArgs) -> Result<()> {
         tjy_cloud::write(out, &cloud, enc)?;
     }
     let stamp_ns = tjy_graph::clock::wall_ns();
-    let needs_msg = a.to_bag.is_some() || a.publish.is_some();
-    let msg = needs_msg.then(|| {
-        let xyz = if a.xyz_f32 { XyzType::F32 } else { XyzType::F64 };
-        tjy_cloud::to_pointcloud2(&cloud, Header::new(stamp_ns, &a.frame), xyz)
-    });
-    if let (Some(dir), Some(msg)) = (&a.to_bag, &msg) {
+    let msgs = if !frame_msgs.is_empty() {
+        frame_msgs
+    } else if needs_msg {
+        vec![(tjy_cloud::to_pointcloud2(&cloud, Header::new(stamp_ns, &a.frame), xyz), stamp_ns.max(0) as u64)]
+    } else {
+        Vec::new()
+    };
+    let messages = msgs.len();
+    if let Some(dir) = &a.to_bag {
         let topic = a.topic.as_deref().context("--to-bag needs --topic")?;
         let mut w = BagWriter::create(dir, BagOptions::default())?;
-        w.write(topic, PointCloud2::DESCRIPTOR, stamp_ns.max(0) as u64, &msg.to_cdr())?;
+        for (msg, log_ns) in &msgs {
+            w.write(topic, PointCloud2::DESCRIPTOR, *log_ns, &msg.to_cdr())?;
+        }
         w.finish()?;
     }
-    if let (Some(topic), Some(msg)) = (&a.publish, msg) {
-        publish(&a, topic, msg)?;
+    if let Some(topic) = &a.publish {
+        publish(&a, topic, msgs.into_iter().map(|(m, _)| m).collect())?;
     }
     let bounds = cloud.bounds();
     if a.json {
@@ -209,6 +289,7 @@ pub fn run(a: IngestArgs) -> Result<()> {
             "out": a.out.as_ref().map(|p| p.display().to_string()),
             "bag": a.to_bag.as_ref().map(|p| p.display().to_string()),
             "topic": a.topic.clone().or(a.publish.clone()),
+            "messages": if needs_msg { json!(messages) } else { json!(null) },
         });
         println!("{v}");
     } else {
@@ -244,17 +325,21 @@ fn fields(c: &Cloud) -> Vec<String> {
     v
 }
 
-fn publish(a: &IngestArgs, topic: &str, msg: PointCloud2) -> Result<()> {
+/// Publishes the messages in order (reliable, transient local: the last 64 stay for late
+/// subscribers while the publisher lingers).
+fn publish(a: &IngestArgs, topic: &str, msgs: Vec<PointCloud2>) -> Result<()> {
     if !topic.starts_with('/') {
         bail!("topic '{topic}' must start with '/'");
     }
     let ctx = GraphContext::with_backend(a.transport);
     let node = ctx.node("tjy_ingest").build()?;
-    let publisher = node.publisher::<PointCloud2>(topic, Qos::transient_local(1))?;
+    let publisher = node.publisher::<PointCloud2>(topic, Qos::transient_local(msgs.len().clamp(1, 64)))?;
     if !publisher.wait_for_subscribers(1, Duration::from_secs_f64(a.wait.max(0.0))) {
         tracing::warn!("no subscriber on {topic} after {}s; publishing anyway (transient local)", a.wait);
     }
-    publisher.publish(msg)?;
+    for msg in msgs {
+        publisher.publish(msg)?;
+    }
     std::thread::sleep(Duration::from_secs_f64(a.linger.max(0.0)));
     Ok(())
 }

@@ -34,6 +34,17 @@ pub fn peer_python() -> PathBuf {
     p
 }
 
+/// The Ouster SDK's Python (`$TJY_OUSTER_PYTHON`, else `.venv-ouster`, which
+/// `scripts/setup_peers.sh` makes: the SDK pins another rosbags than the CDR tests).
+pub fn ouster_python() -> PathBuf {
+    if let Ok(p) = std::env::var("TJY_OUSTER_PYTHON") {
+        return PathBuf::from(p);
+    }
+    let p = workspace_root().join(".venv-ouster/bin/python");
+    assert!(p.exists(), "no Ouster SDK venv at {}: run ./scripts/test.sh (or scripts/setup_peers.sh)", p.display());
+    p
+}
+
 /// The shared real data (`../shared/data` beside the checkout), or `$TJY_DATA`.
 /// Looks upward from the workspace, so a clone one level deeper still finds it.
 pub fn data_dir() -> PathBuf {

@@ -29,6 +29,7 @@ pub mod kitti;
 pub mod las;
 pub mod lzf;
 pub mod npy;
+pub mod ouster;
 pub mod pcd;
 pub mod ply;
 #[cfg(target_os = "linux")]
