@@ -39,3 +39,47 @@ if [[ -x "$tjy" ]]; then
   "$tjy" ingest "$src" --ascii --out "$here/corpus/ply/tiny_ascii.ply" >/dev/null
   mv "$here/corpus/laz/tiny.laz" "$here/corpus/las/tiny.laz" && rmdir "$here/corpus/laz"
 fi
+# Ouster captures for the fuzz target's small sensor (8 beams, 32 columns, 4 per packet):
+# one whole frame per profile (the first byte picks it), one of them in IPv4 fragments,
+# and the real capture's metadata (first byte with bit 7 set).
+mkdir -p "$here/corpus/ouster"
+{ printf '\200'; cat "$data/bags/ouster/OS-0-32-U1_v2.2.0_1024x10.json"; } >"$here/corpus/ouster/meta.seed"
+python3 - "$here/corpus/ouster" <<'PY'
+import random, struct, sys
+out = sys.argv[1]
+rng = random.Random(1)
+# (packet header, column header, column footer, pixel bytes, packet footer) per profile.
+layouts = [(0, 16, 4, 12, 0), (32, 12, 0, 12, 32), (32, 12, 0, 16, 32), (32, 12, 0, 4, 32), (32, 12, 0, 8, 32)]
+
+def udp(payload, ident, frag=None):
+    eth = b"\0" * 12 + b"\x08\x00"
+    body = struct.pack(">HHHH", 7502, 7502, 8 + len(payload), 0) + payload
+    pieces = [(0, body)] if frag is None else [(o, body[o:o + frag]) for o in range(0, len(body), frag)]
+    frames = []
+    for o, part in pieces:
+        more = 0x2000 if o + len(part) < len(body) else 0
+        ip = struct.pack(">BBHHHBBH4s4s", 0x45, 0, 20 + len(part), ident, more | (o // 8), 64, 17, 0, b"\x7f\0\0\1", b"\x7f\0\0\1")
+        frames.append(eth + ip + part)
+    return frames
+
+for p, (ph, ch, cf, px, pf) in enumerate(layouts):
+    for frag in ([None, 160] if p == 2 else [None]):
+        recs = b""
+        for k in range(8):
+            pkt = bytearray(ph)
+            if ph:
+                struct.pack_into("<HH", pkt, 0, 1, 1)
+            for c in range(4):
+                mid = 4 * k + c
+                col = bytearray(struct.pack("<QH", 1000 * mid, mid))
+                col += struct.pack("<HI", 1, 0) if p == 0 else struct.pack("<H", 1)
+                col += bytes(rng.randrange(256) for _ in range(8 * px))
+                col += b"\xff" * cf
+                pkt += col
+            pkt += b"\0" * pf
+            for f in udp(bytes(pkt), k + 1, frag):
+                recs += struct.pack("<IIII", 1, k, len(f), len(f)) + f
+        head = struct.pack("<IHHiIII", 0xA1B2C3D4, 2, 4, 0, 0, 65535, 1)
+        name = f"profile{p}" + ("_frag" if frag else "")
+        open(f"{out}/{name}.seed", "wb").write(bytes([p]) + head + recs)
+PY

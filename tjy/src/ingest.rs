@@ -21,8 +21,9 @@ use tjy_msgs::{Header, PointCloud2, RosMessage};
 
 #[derive(Args, Debug)]
 pub struct IngestArgs {
-    /// Input files (.las .laz .pcd .ply .bin .npy, Ouster .pcap/.pcapng captures; the format
-    /// is read from the magic bytes, else the extension), or with --drive, drive bags.
+    /// Input files (.las .laz .pcd .ply .bin .npy; Ouster lidar packets in .pcap/.pcapng
+    /// captures or ROS 1 bags of ouster-ros; the format is read from the magic bytes, else
+    /// the extension), or with --drive, drive bags.
     #[arg(required = true)]
     pub inputs: Vec<PathBuf>,
     /// The inputs are drive recordings (IP-S2 scans, GNSS, IMU, odometry, /tf_static):
@@ -98,11 +99,20 @@ fn parse_returns(s: &str) -> Result<tjy_cloud::io::ouster::Returns, String> {
     }
 }
 
-/// Whether a file starts as a pcap or pcapng capture.
+/// Whether a file starts as a pcap or pcapng capture, or as a ROS 1 bag (Ouster
+/// packets in both cases).
 fn is_capture(p: &std::path::Path) -> bool {
+    let head = file_head(p);
+    tjy_cloud::io::ouster::is_capture(&head) || tjy_graph::bag::ros1::is_ros1_bag(&head)
+}
+
+fn file_head(p: &std::path::Path) -> Vec<u8> {
     use std::io::Read;
-    let mut head = [0u8; 4];
-    std::fs::File::open(p).and_then(|mut f| f.read_exact(&mut head)).is_ok() && tjy_cloud::io::ouster::is_capture(&head)
+    let mut head = Vec::new();
+    if let Ok(f) = std::fs::File::open(p) {
+        let _ = f.take(16).read_to_end(&mut head);
+    }
+    head
 }
 
 /// An Ouster capture: one cloud per frame, each with its time (ns), and its summary.
@@ -111,20 +121,89 @@ fn read_capture(a: &IngestArgs, p: &std::path::Path) -> Result<(Vec<(Cloud, u64)
     let (frames, stats, info) = tjy_cloud::io::ouster::read_frames(p, &meta, a.ouster_returns).with_context(|| {
         format!("{}: reading it as an Ouster capture with metadata {}", p.display(), meta.display())
     })?;
+    ouster_summary(p, &meta.display().to_string(), &info, frames, &stats)
+}
+
+/// A ROS 1 bag of ouster-ros packets (`*/PacketMsg` on a lidar packet topic), with the
+/// metadata from `--ouster-meta` or the bag's own metadata topic (a `std_msgs/String`).
+fn read_ros1_ouster(a: &IngestArgs, p: &std::path::Path) -> Result<(Vec<(Cloud, u64)>, serde_json::Value)> {
+    use tjy_cloud::io::ouster::{Decoder, SensorInfo};
+    use tjy_graph::bag::ros1::{ros1_bytes, Ros1Bag};
+    let bag = Ros1Bag::read(p)?;
+    let topics: Vec<String> = bag.connections.values().map(|c| format!("{} ({})", c.topic, c.msgtype)).collect();
+    let lidar: Vec<u32> = bag
+        .connections
+        .values()
+        .filter(|c| c.msgtype.ends_with("/PacketMsg") && c.topic.contains("lidar"))
+        .map(|c| c.id)
+        .collect();
+    if lidar.is_empty() {
+        bail!(
+            "{}: a ROS 1 bag without Ouster lidar packets (topics: {}); tjy ingest reads ROS 1 bags of ouster-ros packets",
+            p.display(),
+            topics.join(", ")
+        );
+    }
+    let (info, meta) = match &a.ouster_meta {
+        Some(m) => (SensorInfo::read(m)?, m.display().to_string()),
+        None => {
+            let conn = bag
+                .connections
+                .values()
+                .find(|c| c.msgtype == "std_msgs/String" && c.topic.ends_with("metadata"))
+                .with_context(|| {
+                    format!(
+                        "{}: no metadata topic in the bag (topics: {}); give --ouster-meta",
+                        p.display(),
+                        topics.join(", ")
+                    )
+                })?;
+            let msg = bag
+                .messages_of(conn.id)
+                .next()
+                .with_context(|| format!("{}: {} has no message", p.display(), conn.topic))?;
+            let text = ros1_bytes(&msg.data)
+                .and_then(|b| std::str::from_utf8(b).ok())
+                .with_context(|| format!("{}: {}: not a UTF-8 string message", p.display(), conn.topic))?;
+            let name = format!("{}:{}", p.display(), conn.topic);
+            (SensorInfo::parse(std::path::Path::new(&name), text)?, name)
+        }
+    };
+    let mut dec = Decoder::new(&info);
+    let mut malformed = 0usize;
+    for m in bag.messages.iter().filter(|m| lidar.contains(&m.conn)) {
+        match ros1_bytes(&m.data) {
+            Some(buf) => dec.push(buf, m.time_ns),
+            None => malformed += 1,
+        }
+    }
+    let (frames, mut stats) = dec.finish(p)?;
+    stats.captured = bag.messages.len();
+    stats.not_udp = malformed;
+    let clouds = tjy_cloud::io::ouster::frame_clouds(&frames, &info, a.ouster_returns);
+    ouster_summary(p, &meta, &info, clouds, &stats)
+}
+
+fn ouster_summary(
+    p: &std::path::Path,
+    meta: &str,
+    info: &tjy_cloud::io::ouster::SensorInfo,
+    frames: Vec<(Cloud, u64)>,
+    stats: &tjy_cloud::io::ouster::CaptureStats,
+) -> Result<(Vec<(Cloud, u64)>, serde_json::Value)> {
     if frames.is_empty() {
         bail!(
-            "{}: no {} lidar frame in the capture (metadata {}: {} packets of {} bytes expected on port {}): {}",
+            "{}: no {} lidar frame in it (metadata {meta}: {} packets of {} bytes expected on port {}): {}",
             p.display(),
             info.profile.name(),
-            meta.display(),
             info.prod_line,
             info.lidar_packet_bytes(),
             info.udp_port_lidar.map_or("any".into(), |p| p.to_string()),
-            serde_json::to_string(&stats)?
+            serde_json::to_string(stats)?
         );
     }
     let summary = json!({
-        "metadata": meta.display().to_string(),
+        "metadata": meta,
         "prod_line": info.prod_line,
         "profile": info.profile.name(),
         "columns": info.columns_per_frame,
@@ -226,7 +305,11 @@ pub fn run(a: IngestArgs) -> Result<()> {
     }
     for p in &a.inputs {
         if !a.drive && is_capture(p) {
-            let (frames, summary) = read_capture(&a, p)?;
+            let (frames, summary) = if tjy_graph::bag::ros1::is_ros1_bag(&file_head(p)) {
+                read_ros1_ouster(&a, p)?
+            } else {
+                read_capture(&a, p)?
+            };
             let points: usize = frames.iter().map(|(c, _)| c.len()).sum();
             per_input.push(json!({"path": p.display().to_string(), "points": points, "fields": fields(&frames[0].0), "ouster": summary}));
             for (c, stamp) in frames {

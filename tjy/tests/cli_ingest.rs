@@ -1,7 +1,8 @@
 //! `tjy ingest`: every real file in `shared/data/las`, `shared/data/pcd` (recursively) and
 //! `shared/data/kitti` goes to PLY with its point count and positions kept; several inputs
 //! concatenate; the cloud goes into a bag as one PointCloud2 and onto a topic that a late
-//! subscriber still receives; bad input is a named error and a non-zero exit.
+//! subscriber still receives; an Ouster capture becomes one organised PointCloud2 per
+//! frame; bad input is a named error and a non-zero exit.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -104,6 +105,79 @@ fn to_bag_writes_one_pointcloud2() {
     assert_eq!(back.xyz, direct.xyz);
     assert_eq!(back.intensity, direct.intensity);
     let _ = std::fs::remove_dir_all(&bag);
+}
+
+#[test]
+fn an_ouster_capture_becomes_one_organised_pointcloud2_per_frame() {
+    let d = tjy_graph::testing::data_dir().join("bags/ouster");
+    let pcap = d.join("OS-0-32-U1_v2.2.0_1024x10.pcap");
+    let bag = tmp("ouster_bag");
+    let ply = tmp("ouster.ply");
+    let _ = std::fs::remove_dir_all(&bag);
+    // The metadata is found beside the capture (NAME.json).
+    let v = ingest_json(&[
+        pcap.as_os_str(),
+        "--out".as_ref(),
+        ply.as_os_str(),
+        "--to-bag".as_ref(),
+        bag.as_os_str(),
+        "--topic".as_ref(),
+        "/ouster/points".as_ref(),
+        "--frame".as_ref(),
+        "os_sensor".as_ref(),
+    ]);
+    assert_eq!(v["points"].as_u64(), Some(32_768), "{v}");
+    assert_eq!(v["organised"]["width"].as_u64(), Some(1024));
+    assert_eq!(v["messages"].as_u64(), Some(1));
+    let o = &v["inputs"][0]["ouster"];
+    assert_eq!((o["profile"].as_str(), o["frames"].as_u64()), (Some("RNG19_RFL8_SIG16_NIR16_DUAL"), Some(1)), "{o}");
+    assert_eq!(o["capture"]["lidar_packets"].as_u64(), Some(64));
+    assert_eq!(tjy_cloud::read(&ply).expect("ply").len(), 32_768);
+    let r = tjy_graph::bag::BagReader::open(&bag).expect("bag");
+    let msgs: Vec<_> = r.messages().collect();
+    assert_eq!(msgs.len(), 1);
+    let msg = PointCloud2::from_cdr(&msgs[0].data).expect("decodes");
+    assert_eq!((msg.width, msg.height, msg.header.frame_id.as_str()), (1024, 32, "os_sensor"));
+    let names: Vec<&str> = msg.fields.iter().map(|f| f.name.as_str()).collect();
+    assert_eq!(names, ["x", "y", "z", "intensity", "t", "ring", "range", "reflectivity", "near_ir"]);
+    // Stamped with the capture's record time of the frame (2021-10-28), logged at it.
+    let stamp = msg.header.stamp.as_nanos();
+    assert!((1_635_000_000_000_000_000..1_636_000_000_000_000_000).contains(&stamp), "{stamp}");
+    assert_eq!(msgs[0].log_time_ns as i64, stamp);
+    let cloud = tjy_cloud::from_pointcloud2(&msg).expect("valid cloud");
+    let returns = cloud.xyz.iter().filter(|p| p[0].is_finite()).count();
+    assert!((20_000..32_768).contains(&returns), "{returns} points with a return");
+    // Another metadata than the capture's sensor: a named error, a failing exit.
+    let wrong = tmp("wrong_meta.json");
+    let text = std::fs::read_to_string(d.join("OS-0-32-U1_v2.2.0_1024x10.json")).expect("metadata");
+    std::fs::write(&wrong, text.replace("992137000142", "992137000999")).expect("write");
+    let out =
+        tjy().arg("ingest").arg(&pcap).arg("--ouster-meta").arg(&wrong).arg("--out").arg(&ply).output().expect("tjy");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("another sensor session") && err.contains("992137000999"), "{err}");
+    let _ = std::fs::remove_dir_all(&bag);
+}
+
+#[test]
+fn a_ros1_bag_of_ouster_packets_becomes_organised_frames() {
+    let bag = tjy_graph::testing::data_dir().join("bags/ouster/512x10_raw.bag");
+    let ply = tmp("ouster_ros1.ply");
+    // The metadata comes from the bag's own /os_node0/metadata topic.
+    let v = ingest_json(&[bag.as_os_str(), "--out".as_ref(), ply.as_os_str()]);
+    assert_eq!(v["points"].as_u64(), Some(65_536), "{v}");
+    assert_eq!((v["organised"]["width"].as_u64(), v["organised"]["height"].as_u64()), (Some(512), Some(128)));
+    let o = &v["inputs"][0]["ouster"];
+    assert_eq!((o["profile"].as_str(), o["prod_line"].as_str()), (Some("RNG15_RFL8_NIR8"), Some("OS-0-128")), "{o}");
+    assert!(o["metadata"].as_str().is_some_and(|m| m.ends_with(":/os_node0/metadata")), "{o}");
+    assert_eq!(o["capture"]["lidar_packets"].as_u64(), Some(32));
+    // A ROS 1 bag of anything else is refused by name.
+    let other = tmp("not_ouster.bag");
+    std::fs::write(&other, b"#ROSBAG V2.0\n").expect("write");
+    let out = tjy().arg("ingest").arg(&other).arg("--out").arg(&ply).output().expect("tjy");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("without Ouster lidar packets"), "{err}");
 }
 
 #[test]

@@ -2,7 +2,8 @@
 //! `.venv-ouster`; `tests/peers/ouster_sdk.py`): on the real OS-0-32 capture of
 //! `../shared/data/bags/ouster` (dual-return profile, firmware 2.2 metadata), and on the
 //! SDK's own re-encoding of its frame into every profile the decoder reads, with the
-//! SDK's nested metadata, Linux cooked framing and IPv4 fragments. Every channel of every
+//! SDK's nested metadata, Linux cooked framing and IPv4 fragments; and on the ROS 1 bag
+//! of ouster-ros packets beside it (an OS-0-128, low-data profile). Every channel of every
 //! pixel must be equal and every point within 1 µm of the SDK's XYZLut.
 
 mod common;
@@ -193,6 +194,29 @@ fn every_profile_the_sdk_encodes_decodes_as_the_sdk_decodes_it() {
         }
         compare(&what, &info, &frames, &sdk_frames(&pcap, &json, &dir));
     }
+}
+
+#[test]
+fn a_ros1_bag_of_ouster_ros_packets_decodes_as_the_sdk_decodes_it() {
+    use tjy_graph::bag::ros1::{ros1_bytes, Ros1Bag};
+    // An OS-0-128 in the low-data profile, 512 columns: lidar and IMU packets and the
+    // sensor's metadata on /os_node0/metadata.
+    let path = data().join("512x10_raw.bag");
+    let dir = scratch("ros1");
+    let bag = Ros1Bag::read(&path).expect("ROS 1 bag");
+    let conn = |topic: &str| bag.connections.values().find(|c| c.topic == topic).expect(topic).id;
+    let meta = bag.messages_of(conn("/os_node0/metadata")).next().expect("metadata message");
+    let text = std::str::from_utf8(ros1_bytes(&meta.data).expect("string")).expect("UTF-8");
+    let info = SensorInfo::parse(&path, text).expect("the bag's metadata");
+    assert_eq!((info.profile, info.pixels_per_column, info.columns_per_frame), (Profile::LowData, 128, 512));
+    let mut dec = tjy_cloud::io::ouster::Decoder::new(&info);
+    for m in bag.messages_of(conn("/os_node0/lidar_packets")) {
+        dec.push(ros1_bytes(&m.data).expect("packet"), m.time_ns);
+    }
+    let (frames, stats) = dec.finish(&path).expect("decode");
+    assert_eq!((stats.lidar_packets, stats.wrong_size, stats.frames), (32, 0, 1), "{stats:?}");
+    let returns = compare("ROS 1 bag", &info, &frames, &sdk_frames(&path, Path::new("-"), &dir));
+    assert!(returns > 25_000, "{returns} returns of 65,536 pixels");
 }
 
 #[test]

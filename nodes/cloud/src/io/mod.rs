@@ -7,6 +7,7 @@
 //! | PLY ascii, binary LE/BE | yes | ascii, binary LE | [`ply`] |
 //! | KITTI / nuScenes `.bin`, SemanticKITTI `.label` | yes | no | [`kitti`] |
 //! | NumPy `.npy` v1/v2/v3 | yes | no | [`npy`] |
+//! | Ouster lidar captures (pcap / pcapng + metadata JSON) | yes, one cloud per frame | no | [`ouster`] |
 //!
 //! The format is chosen by the file's magic bytes where it has one (`LASF`, `ply`,
 //! `\x93NUMPY`, a PCD header keyword), else by the extension (`.bin`).

@@ -206,9 +206,11 @@ impl SensorInfo {
                 });
             }
         }
-        let pixels_per_column = f.count("pixels_per_column", fmt_key)?;
-        let columns_per_packet = f.count("columns_per_packet", fmt_key)?;
-        let columns_per_frame = f.count("columns_per_frame", fmt_key)?;
+        // Bounds well above any sensor's (128 beams, 2048 columns), so that a corrupt
+        // file cannot size a frame of billions of pixels.
+        let pixels_per_column = f.count("pixels_per_column", fmt_key, 512)?;
+        let columns_per_frame = f.count("columns_per_frame", fmt_key, 8192)?;
+        let columns_per_packet = f.count("columns_per_packet", fmt_key, columns_per_frame)?;
         let window = match fmt.get("column_window") {
             None => (0, columns_per_frame - 1),
             Some(w) => {
@@ -361,13 +363,13 @@ impl<'a> Meta<'a> {
         self.v.get(key).and_then(Value::as_str)
     }
 
-    fn count(&self, key: &str, group: &str) -> Result<usize, IoError> {
+    fn count(&self, key: &str, group: &str, max: usize) -> Result<usize, IoError> {
         self.v
             .get(key)
             .and_then(Value::as_u64)
-            .filter(|&n| (1..=1 << 16).contains(&n))
+            .filter(|&n| (1..=max as u64).contains(&n))
             .map(|n| n as usize)
-            .ok_or_else(|| self.bad(&format!("{group}.{key}"), "a count from 1 to 65536"))
+            .ok_or_else(|| self.bad(&format!("{group}.{key}"), &format!("a count from 1 to {max}")))
     }
 
     fn numbers(&self, name: &str, key: &str, n: usize) -> Result<Vec<f64>, IoError> {
@@ -501,13 +503,11 @@ pub fn default_metadata(capture: &Path) -> PathBuf {
 /// this reader does not slice, or a capture whose every lidar packet belongs to another
 /// sensor session than `info`'s.
 pub fn read_capture(path: &Path, bytes: &[u8], info: &SensorInfo) -> Result<(Vec<Frame>, CaptureStats), IoError> {
-    let mut st = CaptureStats::default();
-    let mut asm = Assembler { info, open: BTreeMap::new(), order: Vec::new(), done: Vec::new() };
+    let mut dec = Decoder::new(info);
     let mut pool = IpDefragPool::<(), ()>::new();
-    let mut seen_ids: Option<(u32, u64)> = None;
     let mut on_frame =
-        |link: DataLink, data: &[u8], at: std::time::Duration, st: &mut CaptureStats| -> Result<(), IoError> {
-            st.captured += 1;
+        |link: DataLink, data: &[u8], at: std::time::Duration, dec: &mut Decoder<'_>| -> Result<(), IoError> {
+            dec.stats.captured += 1;
             let (port, whole);
             let payload: &[u8] = match udp_payload(link, data, &mut pool, path)? {
                 Udp::Whole(p, body) => {
@@ -515,43 +515,28 @@ pub fn read_capture(path: &Path, bytes: &[u8], info: &SensorInfo) -> Result<(Vec
                     body
                 }
                 Udp::Reassembled(p, body) => {
-                    st.reassembled += 1;
+                    dec.stats.reassembled += 1;
                     port = p;
                     whole = body;
                     &whole
                 }
                 Udp::Pending => return Ok(()),
                 Udp::NotUdp => {
-                    st.not_udp += 1;
+                    dec.stats.not_udp += 1;
                     return Ok(());
                 }
             };
-            st.datagrams += 1;
+            dec.stats.datagrams += 1;
             if info.udp_port_lidar.is_some_and(|p| p != port) {
-                st.other_port += 1;
+                dec.stats.other_port += 1;
                 return Ok(());
             }
-            if payload.len() != info.lidar_packet_bytes() {
-                if info.udp_port_lidar.is_some() {
-                    st.wrong_size += 1;
-                } else {
-                    st.other_port += 1;
-                }
+            if payload.len() != info.lidar_packet_bytes() && info.udp_port_lidar.is_none() {
+                // Without a lidar port, a datagram of another size is not taken for one.
+                dec.stats.other_port += 1;
                 return Ok(());
             }
-            if info.profile != Profile::Legacy {
-                let init = u32::from_le_bytes([payload[4], payload[5], payload[6], 0]);
-                let sn = u64::from_le_bytes([payload[7], payload[8], payload[9], payload[10], payload[11], 0, 0, 0]);
-                let init_bad = info.init_id.is_some_and(|i| i != init);
-                let sn_bad = info.prod_sn.is_some_and(|s| s != sn);
-                if init_bad || sn_bad {
-                    st.id_mismatch += 1;
-                    seen_ids.get_or_insert((init, sn));
-                    return Ok(());
-                }
-            }
-            st.lidar_packets += 1;
-            asm.packet(payload, u64::try_from(at.as_nanos()).unwrap_or(u64::MAX), st);
+            dec.push(payload, u64::try_from(at.as_nanos()).unwrap_or(u64::MAX));
             Ok(())
         };
     let total = bytes.len() as u64;
@@ -563,7 +548,7 @@ pub fn read_capture(path: &Path, bytes: &[u8], info: &SensorInfo) -> Result<(Vec
             let (next, block) = match parser.next_block(rest) {
                 Ok(x) => x,
                 Err(pcap_file::PcapError::IncompleteBuffer) => {
-                    st.truncated_at = Some(offset);
+                    dec.stats.truncated_at = Some(offset);
                     break;
                 }
                 Err(e) => return Err(corrupt(path, offset, &format!("pcapng block: {e}"))),
@@ -580,7 +565,7 @@ pub fn read_capture(path: &Path, bytes: &[u8], info: &SensorInfo) -> Result<(Vec
             let link = parser.interfaces().get(iface).map(|i| i.linktype).ok_or_else(|| {
                 corrupt(path, offset, &format!("packet of interface {iface}, which no interface block describes"))
             })?;
-            on_frame(link, data, at, &mut st)?;
+            on_frame(link, data, at, &mut dec)?;
         }
     } else {
         let (mut rest, parser) = PcapParser::new(bytes).map_err(|e| corrupt(path, 0, &format!("pcap header: {e}")))?;
@@ -590,33 +575,102 @@ pub fn read_capture(path: &Path, bytes: &[u8], info: &SensorInfo) -> Result<(Vec
             match parser.next_packet(rest) {
                 Ok((next, pkt)) => {
                     rest = next;
-                    on_frame(link, &pkt.data, pkt.timestamp, &mut st)?;
+                    on_frame(link, &pkt.data, pkt.timestamp, &mut dec)?;
                 }
                 Err(pcap_file::PcapError::IncompleteBuffer) => {
-                    st.truncated_at = Some(offset);
+                    dec.stats.truncated_at = Some(offset);
                     break;
                 }
                 Err(e) => return Err(corrupt(path, offset, &format!("pcap record: {e}"))),
             }
         }
     }
-    if st.lidar_packets == 0 && st.id_mismatch > 0 {
-        let (init, sn) = seen_ids.unwrap_or_default();
-        return Err(IoError::BadHeader {
-            path: path.to_path_buf(),
-            at: At::Byte(0),
-            what: format!(
-                "every lidar packet ({}) is from another sensor session than the metadata's: packets have initialization_id {init}, prod_sn {sn}; metadata {}, {}",
-                st.id_mismatch,
-                info.init_id.map_or("none".into(), |i| i.to_string()),
-                info.prod_sn.map_or("none".into(), |s| s.to_string()),
-            ),
-        });
+    dec.finish(path)
+}
+
+/// Turns lidar packets into frames, whatever carried them (a capture's UDP datagrams, a
+/// bag's packet messages): checks each packet's size and sensor session, and assembles
+/// its columns.
+pub struct Decoder<'a> {
+    info: &'a SensorInfo,
+    asm: Assembler<'a>,
+    /// What the packets held so far.
+    pub stats: CaptureStats,
+    seen_ids: Option<(u32, u64)>,
+}
+
+impl<'a> Decoder<'a> {
+    pub fn new(info: &'a SensorInfo) -> Self {
+        Self {
+            info,
+            asm: Assembler { info, open: BTreeMap::new(), order: Vec::new(), done: Vec::new() },
+            stats: CaptureStats::default(),
+            seen_ids: None,
+        }
     }
-    let frames = asm.finish();
-    st.frames = frames.len();
-    st.incomplete_frames = frames.iter().filter(|f| !f.complete).count();
-    Ok((frames, st))
+
+    /// One lidar packet (the UDP payload), recorded at `capture_ns` (ns since the epoch; 0:
+    /// unknown). A packet of another size than the profile's is counted, not decoded.
+    pub fn push(&mut self, payload: &[u8], capture_ns: u64) {
+        let info = self.info;
+        if payload.len() != info.lidar_packet_bytes() {
+            self.stats.wrong_size += 1;
+            return;
+        }
+        if info.profile != Profile::Legacy {
+            let init = u32::from_le_bytes([payload[4], payload[5], payload[6], 0]);
+            let sn = u64::from_le_bytes([payload[7], payload[8], payload[9], payload[10], payload[11], 0, 0, 0]);
+            let init_bad = info.init_id.is_some_and(|i| i != init);
+            let sn_bad = info.prod_sn.is_some_and(|s| s != sn);
+            if init_bad || sn_bad {
+                self.stats.id_mismatch += 1;
+                self.seen_ids.get_or_insert((init, sn));
+                return;
+            }
+        }
+        self.stats.lidar_packets += 1;
+        self.asm.packet(payload, capture_ns, &mut self.stats);
+    }
+
+    /// The frames, oldest first, and the counts.
+    ///
+    /// # Errors
+    /// [`IoError::BadHeader`] (naming `path`) when every lidar packet came from another
+    /// sensor session than the metadata's: its beam angles would place the points wrong.
+    pub fn finish(self, path: &Path) -> Result<(Vec<Frame>, CaptureStats), IoError> {
+        let (info, mut st) = (self.info, self.stats);
+        if st.lidar_packets == 0 && st.id_mismatch > 0 {
+            let (init, sn) = self.seen_ids.unwrap_or_default();
+            return Err(IoError::BadHeader {
+                path: path.to_path_buf(),
+                at: At::Byte(0),
+                what: format!(
+                    "every lidar packet ({}) is from another sensor session than the metadata's: packets have initialization_id {init}, prod_sn {sn}; metadata {}, {}",
+                    st.id_mismatch,
+                    info.init_id.map_or("none".into(), |i| i.to_string()),
+                    info.prod_sn.map_or("none".into(), |s| s.to_string()),
+                ),
+            });
+        }
+        let frames = self.asm.finish();
+        st.frames = frames.len();
+        st.incomplete_frames = frames.iter().filter(|f| !f.complete).count();
+        Ok((frames, st))
+    }
+}
+
+/// Clouds of frames, each with its time (ns since the epoch: when the capture recorded
+/// the frame, else the sensor's time of its first column).
+pub fn frame_clouds(frames: &[Frame], info: &SensorInfo, returns: Returns) -> Vec<(Cloud, u64)> {
+    let lut = info.xyz_lut();
+    frames
+        .iter()
+        .map(|f| {
+            let first_column = f.received.iter().position(|&r| r).map_or(0, |c| f.timestamp_ns[c]);
+            let stamp = if f.capture_ns > 0 { f.capture_ns } else { first_column };
+            (frame_cloud(f, &lut, returns), stamp)
+        })
+        .collect()
 }
 
 fn corrupt(path: &Path, offset: u64, what: &str) -> IoError {
@@ -875,14 +929,6 @@ pub fn read_frames(
     let info = SensorInfo::read(metadata)?;
     let bytes = std::fs::read(capture).map_err(|error| IoError::Io { path: capture.to_path_buf(), error })?;
     let (frames, stats) = read_capture(capture, &bytes, &info)?;
-    let lut = info.xyz_lut();
-    let clouds = frames
-        .iter()
-        .map(|f| {
-            let first_column = f.received.iter().position(|&r| r).map_or(0, |c| f.timestamp_ns[c]);
-            let stamp = if f.capture_ns > 0 { f.capture_ns } else { first_column };
-            (frame_cloud(f, &lut, returns), stamp)
-        })
-        .collect();
+    let clouds = frame_clouds(&frames, &info, returns);
     Ok((clouds, stats, info))
 }

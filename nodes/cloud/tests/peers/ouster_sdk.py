@@ -1,7 +1,8 @@
 """The Ouster SDK (ouster-sdk from PyPI) as the independent peer of tjy_cloud::io::ouster.
 
     ouster_sdk.py decode CAPTURE META OUT.json
-        Every frame the SDK reads from the capture: frame id, per-column timestamps and
+        Every frame the SDK reads from the capture (a pcap, or a ROS 1 bag of ouster-ros
+        packets with META "-": its metadata topic): frame id, per-column timestamps and
         status, the channels row-major (beam × column), and x, y, z per pixel from the
         SDK's XYZLut (first return; second too for a dual profile).
 
@@ -28,7 +29,8 @@ CHANNELS = ["RANGE", "REFLECTIVITY", "SIGNAL", "NEAR_IR", "RANGE2", "REFLECTIVIT
 
 
 def frames(capture, meta):
-    src = osdk.open_source(capture, meta=[meta])
+    # meta "-": the source carries its own (a ROS 1 bag of ouster-ros has a metadata topic).
+    src = osdk.open_source(capture) if meta == "-" else osdk.open_source(capture, meta=[meta])
     info = src.sensor_info[0]
     lut = core.XYZLut(info)
     for fs in src:

@@ -2,6 +2,7 @@
 
 mod direct;
 pub mod read;
+pub mod ros1;
 pub mod write;
 
 pub use read::{

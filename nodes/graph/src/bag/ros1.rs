@@ -1,0 +1,315 @@
+//! ROS 1 bags (format 2.0, `#ROSBAG V2.0`), read for the recordings robotics teams bring
+//! from ROS 1 (`tjy ingest` takes Ouster packet bags of ouster-ros). Read only; messages
+//! stay in ROS 1 serialisation, which the caller decodes.
+//!
+//! The file is a sequence of records, each a header of `name=value` fields (the `op`
+//! field gives its kind) and a data block: the bag header, chunks holding connection and
+//! message records, then the index (connections again, chunk infos, index data, which
+//! this reader does not need: it walks the chunks in file order). Chunks stored `none` or
+//! `lz4` (an LZ4 frame, as roslz4 writes) are read; `bz2` is refused by name. Every
+//! length is checked against the bytes that remain, so a truncated or corrupt file is an
+//! error naming its byte offset, never a panic or a huge allocation.
+
+use std::collections::BTreeMap;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+/// A topic of the bag (a ROS 1 connection).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Ros1Connection {
+    pub id: u32,
+    pub topic: String,
+    /// The message type, `package/Name` (ROS 1 spelling: no `msg/`).
+    pub msgtype: String,
+    pub md5sum: String,
+}
+
+/// One message: its connection, its record time (ns since the epoch) and its ROS 1
+/// serialised bytes.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Ros1Message {
+    pub conn: u32,
+    pub time_ns: u64,
+    pub data: Vec<u8>,
+}
+
+/// Why a ROS 1 bag could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum Ros1Error {
+    #[error("{path}: {error}")]
+    Io { path: PathBuf, error: std::io::Error },
+    #[error("{path}: not a ROS 1 bag (no '#ROSBAG V2.0' line at the start)")]
+    NotABag { path: PathBuf },
+    #[error("{path}: byte {at}: {what}")]
+    Corrupt { path: PathBuf, at: u64, what: String },
+    #[error("{path}: byte {at}: chunk compression '{compression}' is not read (none and lz4 are)")]
+    Compression { path: PathBuf, at: u64, compression: String },
+}
+
+const MAGIC: &[u8] = b"#ROSBAG V2.0\n";
+
+/// Whether `head` starts a ROS 1 bag.
+pub fn is_ros1_bag(head: &[u8]) -> bool {
+    head.starts_with(MAGIC)
+}
+
+/// A ROS 1 bag read whole: its connections and its messages in file order.
+#[derive(Debug, Clone, Default)]
+pub struct Ros1Bag {
+    pub connections: BTreeMap<u32, Ros1Connection>,
+    pub messages: Vec<Ros1Message>,
+}
+
+impl Ros1Bag {
+    /// Reads a bag file.
+    ///
+    /// # Errors
+    /// [`Ros1Error`] naming the file and the byte where it goes wrong.
+    pub fn read(path: &Path) -> Result<Self, Ros1Error> {
+        let bytes = std::fs::read(path).map_err(|error| Ros1Error::Io { path: path.to_path_buf(), error })?;
+        Self::parse(path, &bytes)
+    }
+
+    /// Parses a bag's bytes (`path` names it in errors).
+    ///
+    /// # Errors
+    /// As [`Ros1Bag::read`].
+    pub fn parse(path: &Path, bytes: &[u8]) -> Result<Self, Ros1Error> {
+        if !is_ros1_bag(bytes) {
+            return Err(Ros1Error::NotABag { path: path.to_path_buf() });
+        }
+        let mut bag = Ros1Bag::default();
+        let p = Parser { path };
+        p.records(bytes, MAGIC.len(), 0, &mut bag, true)?;
+        Ok(bag)
+    }
+
+    /// The messages of one connection, in file order.
+    pub fn messages_of(&self, conn: u32) -> impl Iterator<Item = &Ros1Message> {
+        self.messages.iter().filter(move |m| m.conn == conn)
+    }
+}
+
+struct Parser<'a> {
+    path: &'a Path,
+}
+
+impl Parser<'_> {
+    fn corrupt(&self, at: u64, what: impl Into<String>) -> Ros1Error {
+        Ros1Error::Corrupt { path: self.path.to_path_buf(), at, what: what.into() }
+    }
+
+    /// The records of `b` from `start`; `base` is `b`'s offset in the file (for errors).
+    fn records(&self, b: &[u8], start: usize, base: u64, bag: &mut Ros1Bag, top: bool) -> Result<(), Ros1Error> {
+        let mut at = start;
+        while at < b.len() {
+            let here = base + at as u64;
+            let (header, data, next) = self.record(b, at, here)?;
+            let fields = self.fields(header, here)?;
+            let op = fields
+                .get("op")
+                .and_then(|v| v.first().copied())
+                .ok_or_else(|| self.corrupt(here, "record without an op field"))?;
+            match op {
+                // Chunk: its records, after decompression.
+                0x05 if top => {
+                    let compression = text(fields.get("compression").copied().unwrap_or(&b"none"[..]));
+                    let size =
+                        u32_field(&fields, "size").ok_or_else(|| self.corrupt(here, "chunk without a size"))? as usize;
+                    let body = match compression.as_str() {
+                        "none" => data.to_vec(),
+                        "lz4" => {
+                            // The stated size bounds the output: no more is ever allocated.
+                            let mut out = Vec::with_capacity(size.min(data.len().saturating_mul(255)));
+                            let mut dec =
+                                lz4::Decoder::new(data).map_err(|e| self.corrupt(here, format!("lz4 chunk: {e}")))?;
+                            (&mut dec)
+                                .take(size as u64 + 1)
+                                .read_to_end(&mut out)
+                                .map_err(|e| self.corrupt(here, format!("lz4 chunk: {e}")))?;
+                            out
+                        }
+                        other => {
+                            return Err(Ros1Error::Compression {
+                                path: self.path.to_path_buf(),
+                                at: here,
+                                compression: other.into(),
+                            })
+                        }
+                    };
+                    if body.len() != size {
+                        return Err(
+                            self.corrupt(here, format!("chunk holds {} bytes, its header says {size}", body.len()))
+                        );
+                    }
+                    let data_at = here + (data.as_ptr() as usize - b[at..].as_ptr() as usize) as u64;
+                    self.records(&body, 0, data_at, bag, false)?;
+                }
+                // Connection.
+                0x07 => {
+                    let id =
+                        u32_field(&fields, "conn").ok_or_else(|| self.corrupt(here, "connection without a conn id"))?;
+                    let topic = fields.get("topic").map(|t| text(t)).unwrap_or_default();
+                    let info = self.fields(data, here)?;
+                    let msgtype = info
+                        .get("type")
+                        .map(|t| text(t))
+                        .ok_or_else(|| self.corrupt(here, format!("connection {id} ({topic}) without a type")))?;
+                    let md5sum = info.get("md5sum").map(|t| text(t)).unwrap_or_default();
+                    bag.connections.entry(id).or_insert(Ros1Connection { id, topic, msgtype, md5sum });
+                }
+                // Message data.
+                0x02 => {
+                    let conn =
+                        u32_field(&fields, "conn").ok_or_else(|| self.corrupt(here, "message without a conn id"))?;
+                    let time = fields
+                        .get("time")
+                        .filter(|t| t.len() == 8)
+                        .map(|t| u64::from(le32(&t[..4])) * 1_000_000_000 + u64::from(le32(&t[4..])))
+                        .ok_or_else(|| self.corrupt(here, "message without an 8-byte time"))?;
+                    bag.messages.push(Ros1Message { conn, time_ns: time, data: data.to_vec() });
+                }
+                // Bag header, index data, chunk info: nothing needed from them.
+                0x03 | 0x04 | 0x06 => {}
+                other => return Err(self.corrupt(here, format!("unknown record op 0x{other:02x}"))),
+            }
+            at = next;
+        }
+        Ok(())
+    }
+
+    /// The record at `at`: its header, its data and where the next one starts.
+    fn record<'b>(&self, b: &'b [u8], at: usize, here: u64) -> Result<(&'b [u8], &'b [u8], usize), Ros1Error> {
+        let take = |from: usize, what: &str| -> Result<(&'b [u8], usize), Ros1Error> {
+            let len = b
+                .get(from..from + 4)
+                .map(le32)
+                .ok_or_else(|| self.corrupt(here, format!("truncated: no {what} length")))?
+                as usize;
+            let end = (from + 4).checked_add(len).filter(|&e| e <= b.len()).ok_or_else(|| {
+                self.corrupt(here, format!("truncated: {what} of {len} bytes, {} left", b.len() - from - 4))
+            })?;
+            Ok((&b[from + 4..end], end))
+        };
+        let (header, after) = take(at, "record header")?;
+        let (data, next) = take(after, "record data")?;
+        Ok((header, data, next))
+    }
+
+    /// `name=value` fields, each prefixed by its length.
+    fn fields<'b>(&self, mut h: &'b [u8], here: u64) -> Result<BTreeMap<&'b str, &'b [u8]>, Ros1Error> {
+        let mut out = BTreeMap::new();
+        while !h.is_empty() {
+            let len = h.get(..4).map(le32).ok_or_else(|| self.corrupt(here, "truncated header field"))? as usize;
+            let f = h
+                .get(4..4 + len)
+                .ok_or_else(|| self.corrupt(here, format!("header field of {len} bytes, {} left", h.len() - 4)))?;
+            let eq = f.iter().position(|&c| c == b'=').ok_or_else(|| self.corrupt(here, "header field without '='"))?;
+            let name =
+                std::str::from_utf8(&f[..eq]).map_err(|_| self.corrupt(here, "header field name is not UTF-8"))?;
+            out.insert(name, &f[eq + 1..]);
+            h = &h[4 + len..];
+        }
+        Ok(out)
+    }
+}
+
+fn le32(b: &[u8]) -> u32 {
+    u32::from_le_bytes([b[0], b[1], b[2], b[3]])
+}
+
+fn u32_field(fields: &BTreeMap<&str, &[u8]>, name: &str) -> Option<u32> {
+    fields.get(name).filter(|v| v.len() == 4).map(|v| le32(v))
+}
+
+fn text(b: &[u8]) -> String {
+    String::from_utf8_lossy(b).into_owned()
+}
+
+/// A ROS 1 `uint8[]` or `string` field at the start of `b`: its bytes (`None` if the
+/// length runs past the end).
+pub fn ros1_bytes(b: &[u8]) -> Option<&[u8]> {
+    let len = b.get(..4).map(le32)? as usize;
+    b.get(4..4usize.checked_add(len)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn encode(fields: &[(&str, &[u8])]) -> Vec<u8> {
+        let mut h = Vec::new();
+        for (k, v) in fields {
+            let f = [k.as_bytes(), b"=", v].concat();
+            h.extend((f.len() as u32).to_le_bytes());
+            h.extend(f);
+        }
+        h
+    }
+
+    fn record(fields: &[(&str, &[u8])], data: &[u8]) -> Vec<u8> {
+        let h = encode(fields);
+        let mut r = (h.len() as u32).to_le_bytes().to_vec();
+        r.extend(h);
+        r.extend((data.len() as u32).to_le_bytes());
+        r.extend(data);
+        r
+    }
+
+    fn bag(compression: &str, chunk: &[u8], stored: &[u8]) -> Vec<u8> {
+        let mut b = MAGIC.to_vec();
+        b.extend(record(&[("op", &[3])], &[]));
+        b.extend(record(
+            &[("op", &[5]), ("compression", compression.as_bytes()), ("size", &(chunk.len() as u32).to_le_bytes())],
+            stored,
+        ));
+        b
+    }
+
+    fn chunk() -> Vec<u8> {
+        let info = encode(&[("type", b"std_msgs/String"), ("md5sum", b"992ce8a1687cec8c8bd883ec73ca41d1")]);
+        let conn = record(&[("op", &[7]), ("conn", &5u32.to_le_bytes()), ("topic", b"/chatter")], &info);
+        let mut time = 7u32.to_le_bytes().to_vec();
+        time.extend(9u32.to_le_bytes());
+        let msg = record(&[("op", &[2]), ("conn", &5u32.to_le_bytes()), ("time", &time)], b"\x02\0\0\0hi");
+        [conn, msg].concat()
+    }
+
+    #[test]
+    fn a_chunk_of_a_connection_and_a_message_reads_back() {
+        let c = chunk();
+        let b = Ros1Bag::parse(Path::new("t.bag"), &bag("none", &c, &c)).expect("bag");
+        assert_eq!(b.connections[&5].topic, "/chatter");
+        assert_eq!(b.connections[&5].msgtype, "std_msgs/String");
+        assert_eq!(b.messages, vec![Ros1Message { conn: 5, time_ns: 7_000_000_009, data: b"\x02\0\0\0hi".to_vec() }]);
+        assert_eq!(ros1_bytes(&b.messages[0].data), Some(&b"hi"[..]));
+    }
+
+    #[test]
+    fn lz4_chunks_read_and_bz2_is_refused_by_name() {
+        let c = chunk();
+        let mut enc = lz4::EncoderBuilder::new().build(Vec::new()).expect("encoder");
+        std::io::Write::write_all(&mut enc, &c).expect("compress");
+        let (z, res) = enc.finish();
+        res.expect("finish");
+        let b = Ros1Bag::parse(Path::new("t.bag"), &bag("lz4", &c, &z)).expect("lz4 bag");
+        assert_eq!(b.messages.len(), 1);
+        let e = Ros1Bag::parse(Path::new("t.bag"), &bag("bz2", &c, &c)).expect_err("bz2");
+        assert!(e.to_string().contains("'bz2'"), "{e}");
+    }
+
+    #[test]
+    fn every_truncation_is_a_named_error() {
+        let c = chunk();
+        let whole = bag("none", &c, &c);
+        for n in MAGIC.len() + 1..whole.len() {
+            match Ros1Bag::parse(Path::new("t.bag"), &whole[..n]) {
+                // Cut between records: a shorter bag.
+                Ok(b) => assert!(b.messages.is_empty(), "{n} bytes"),
+                Err(Ros1Error::Corrupt { at, .. }) => assert!(at < n as u64),
+                other => panic!("{n} bytes: {other:?}"),
+            }
+        }
+        assert!(matches!(Ros1Bag::parse(Path::new("t.bag"), b"#ROSBAG V1.2\n"), Err(Ros1Error::NotABag { .. })));
+    }
+}
