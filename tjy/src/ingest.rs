@@ -115,19 +115,66 @@ fn file_head(p: &std::path::Path) -> Vec<u8> {
     head
 }
 
-/// An Ouster capture: one cloud per frame, each with its time (ns), and its summary.
-fn read_capture(a: &IngestArgs, p: &std::path::Path) -> Result<(Vec<(Cloud, u64)>, serde_json::Value)> {
+/// Where the frames of Ouster inputs go as they are decoded: each becomes a message at
+/// once (into the bag as it is written, or kept for --publish), and its cloud is kept
+/// only when --out wants one file of everything. A long capture so streams into a bag in
+/// bounded memory.
+struct FrameSink<'a> {
+    a: &'a IngestArgs,
+    xyz: XyzType,
+    bag: Option<BagWriter>,
+    publish: Vec<PointCloud2>,
+    clouds: Vec<Cloud>,
+    frames: usize,
+    points: usize,
+    fields: Vec<String>,
+    error: Option<anyhow::Error>,
+}
+
+impl FrameSink<'_> {
+    fn take(&mut self, c: Cloud, stamp: u64) {
+        if self.error.is_some() {
+            return;
+        }
+        self.frames += 1;
+        self.points += c.len();
+        if self.fields.is_empty() {
+            self.fields = fields(&c);
+        }
+        let stamp = i64::try_from(stamp).unwrap_or(i64::MAX);
+        if self.bag.is_some() || self.a.publish.is_some() {
+            let msg = tjy_cloud::to_pointcloud2(&c, Header::new(stamp, &self.a.frame), self.xyz);
+            if let (Some(w), Some(topic)) = (&mut self.bag, self.a.topic.as_deref()) {
+                if let Err(e) = w.write(topic, PointCloud2::DESCRIPTOR, stamp.max(0) as u64, &msg.to_cdr()) {
+                    self.error = Some(e.into());
+                }
+            }
+            if self.a.publish.is_some() {
+                self.publish.push(msg);
+            }
+        }
+        if self.a.out.is_some() {
+            self.clouds.push(c);
+        }
+    }
+}
+
+/// An Ouster capture, its frames into `sink`; returns its summary.
+fn read_capture(a: &IngestArgs, p: &std::path::Path, sink: &mut FrameSink<'_>) -> Result<serde_json::Value> {
     let meta = a.ouster_meta.clone().unwrap_or_else(|| tjy_cloud::io::ouster::default_metadata(p));
-    let (frames, stats, info) = tjy_cloud::io::ouster::read_frames(p, &meta, a.ouster_returns).with_context(|| {
-        format!("{}: reading it as an Ouster capture with metadata {}", p.display(), meta.display())
-    })?;
-    ouster_summary(p, &meta.display().to_string(), &info, frames, &stats)
+    let before = sink.frames;
+    let (stats, info) =
+        tjy_cloud::io::ouster::read_frames_with(p, &meta, a.ouster_returns, &mut |c, t| sink.take(c, t)).with_context(
+            || format!("{}: reading it as an Ouster capture with metadata {}", p.display(), meta.display()),
+        )?;
+    ouster_summary(p, &meta.display().to_string(), &info, sink.frames - before, &stats)
 }
 
 /// A ROS 1 bag of ouster-ros packets (`*/PacketMsg` on a lidar packet topic), with the
-/// metadata from `--ouster-meta` or the bag's own metadata topic (a `std_msgs/String`).
-fn read_ros1_ouster(a: &IngestArgs, p: &std::path::Path) -> Result<(Vec<(Cloud, u64)>, serde_json::Value)> {
-    use tjy_cloud::io::ouster::{Decoder, SensorInfo};
+/// metadata from `--ouster-meta` or the bag's own metadata topic (a `std_msgs/String`);
+/// its frames into `sink`; returns its summary.
+fn read_ros1_ouster(a: &IngestArgs, p: &std::path::Path, sink: &mut FrameSink<'_>) -> Result<serde_json::Value> {
+    use tjy_cloud::io::ouster::{frame_cloud, frame_stamp, Decoder, SensorInfo};
     use tjy_graph::bag::ros1::{ros1_bytes, Ros1Bag};
     let bag = Ros1Bag::read(p)?;
     let topics: Vec<String> = bag.connections.values().map(|c| format!("{} ({})", c.topic, c.msgtype)).collect();
@@ -169,6 +216,8 @@ fn read_ros1_ouster(a: &IngestArgs, p: &std::path::Path) -> Result<(Vec<(Cloud, 
             (SensorInfo::parse(std::path::Path::new(&name), text)?, name)
         }
     };
+    let lut = info.xyz_lut();
+    let before = sink.frames;
     let mut dec = Decoder::new(&info);
     let mut malformed = 0usize;
     for m in bag.messages.iter().filter(|m| lidar.contains(&m.conn)) {
@@ -176,22 +225,27 @@ fn read_ros1_ouster(a: &IngestArgs, p: &std::path::Path) -> Result<(Vec<(Cloud, 
             Some(buf) => dec.push(buf, m.time_ns),
             None => malformed += 1,
         }
+        for f in dec.take_done() {
+            sink.take(frame_cloud(&f, &lut, a.ouster_returns), frame_stamp(&f));
+        }
     }
-    let (frames, mut stats) = dec.finish(p)?;
+    let (rest, mut stats) = dec.finish(p)?;
+    for f in rest {
+        sink.take(frame_cloud(&f, &lut, a.ouster_returns), frame_stamp(&f));
+    }
     stats.captured = bag.messages.len();
     stats.not_udp = malformed;
-    let clouds = tjy_cloud::io::ouster::frame_clouds(&frames, &info, a.ouster_returns);
-    ouster_summary(p, &meta, &info, clouds, &stats)
+    ouster_summary(p, &meta, &info, sink.frames - before, &stats)
 }
 
 fn ouster_summary(
     p: &std::path::Path,
     meta: &str,
     info: &tjy_cloud::io::ouster::SensorInfo,
-    frames: Vec<(Cloud, u64)>,
+    frames: usize,
     stats: &tjy_cloud::io::ouster::CaptureStats,
-) -> Result<(Vec<(Cloud, u64)>, serde_json::Value)> {
-    if frames.is_empty() {
+) -> Result<serde_json::Value> {
+    if frames == 0 {
         bail!(
             "{}: no {} lidar frame in it (metadata {meta}: {} packets of {} bytes expected on port {}): {}",
             p.display(),
@@ -202,16 +256,15 @@ fn ouster_summary(
             serde_json::to_string(stats)?
         );
     }
-    let summary = json!({
+    Ok(json!({
         "metadata": meta,
         "prod_line": info.prod_line,
         "profile": info.profile.name(),
         "columns": info.columns_per_frame,
         "beams": info.pixels_per_column,
-        "frames": frames.len(),
+        "frames": frames,
         "capture": stats,
-    });
-    Ok((frames, summary))
+    }))
 }
 
 fn parse_origin(s: &str) -> Result<tjy_lidar_ingest::geo::MapOrigin, String> {
@@ -297,29 +350,41 @@ pub fn run(a: IngestArgs) -> Result<()> {
     let mut per_input = Vec::new();
     let needs_msg = a.to_bag.is_some() || a.publish.is_some();
     let xyz = if a.xyz_f32 { XyzType::F32 } else { XyzType::F64 };
-    // Ouster captures give one message per frame (with --to-bag / --publish).
-    let mut frame_msgs: Vec<(PointCloud2, u64)> = Vec::new();
+    // Ouster inputs give one message per frame (with --to-bag / --publish), streamed.
     let captures = a.inputs.iter().filter(|p| !a.drive && is_capture(p)).count();
     if needs_msg && captures > 0 && captures < a.inputs.len() {
         bail!("--to-bag / --publish with Ouster captures writes one message per frame: give only captures, or convert the other files apart");
     }
+    let bag = match (&a.to_bag, captures > 0) {
+        (Some(dir), true) => {
+            a.topic.as_deref().context("--to-bag needs --topic")?;
+            Some(BagWriter::create(dir, BagOptions::default())?)
+        }
+        _ => None,
+    };
+    let mut sink = FrameSink {
+        a: &a,
+        xyz,
+        bag,
+        publish: Vec::new(),
+        clouds: Vec::new(),
+        frames: 0,
+        points: 0,
+        fields: Vec::new(),
+        error: None,
+    };
     for p in &a.inputs {
         if !a.drive && is_capture(p) {
-            let (frames, summary) = if tjy_graph::bag::ros1::is_ros1_bag(&file_head(p)) {
-                read_ros1_ouster(&a, p)?
+            let points0 = sink.points;
+            let summary = if tjy_graph::bag::ros1::is_ros1_bag(&file_head(p)) {
+                read_ros1_ouster(&a, p, &mut sink)?
             } else {
-                read_capture(&a, p)?
+                read_capture(&a, p, &mut sink)?
             };
-            let points: usize = frames.iter().map(|(c, _)| c.len()).sum();
-            per_input.push(json!({"path": p.display().to_string(), "points": points, "fields": fields(&frames[0].0), "ouster": summary}));
-            for (c, stamp) in frames {
-                if needs_msg {
-                    let stamp = i64::try_from(stamp).unwrap_or(i64::MAX);
-                    frame_msgs
-                        .push((tjy_cloud::to_pointcloud2(&c, Header::new(stamp, &a.frame), xyz), stamp.max(0) as u64));
-                }
-                clouds.push(c);
+            if let Some(e) = sink.error.take() {
+                return Err(e.context(format!("{}: writing its frames", p.display())));
             }
+            per_input.push(json!({"path": p.display().to_string(), "points": sink.points - points0, "fields": sink.fields, "ouster": summary}));
             continue;
         }
         if a.drive {
@@ -334,37 +399,36 @@ pub fn run(a: IngestArgs) -> Result<()> {
         per_input.push(json!({"path": p.display().to_string(), "points": c.len(), "fields": fields(&c)}));
         clouds.push(c);
     }
+    clouds.append(&mut sink.clouds);
     let mut cloud = Cloud::concat(clouds);
+    // Points of Ouster frames that went straight into messages (no --out).
+    let streamed = if a.out.is_none() { sink.points } else { 0 };
     let dropped = if a.drop_non_finite { cloud.remove_non_finite() } else { 0 };
     if let Some(out) = &a.out {
         let enc = if a.ascii { Encoding::Ascii } else { Encoding::Binary };
         tjy_cloud::write(out, &cloud, enc)?;
     }
     let stamp_ns = tjy_graph::clock::wall_ns();
-    let msgs = if !frame_msgs.is_empty() {
-        frame_msgs
-    } else if needs_msg {
-        vec![(tjy_cloud::to_pointcloud2(&cloud, Header::new(stamp_ns, &a.frame), xyz), stamp_ns.max(0) as u64)]
-    } else {
-        Vec::new()
-    };
-    let messages = msgs.len();
-    if let Some(dir) = &a.to_bag {
+    let messages = if captures > 0 { sink.frames } else { usize::from(needs_msg) };
+    let one =
+        (captures == 0 && needs_msg).then(|| tjy_cloud::to_pointcloud2(&cloud, Header::new(stamp_ns, &a.frame), xyz));
+    if let Some(w) = sink.bag.take() {
+        w.finish()?;
+    } else if let (Some(dir), Some(msg)) = (&a.to_bag, &one) {
         let topic = a.topic.as_deref().context("--to-bag needs --topic")?;
         let mut w = BagWriter::create(dir, BagOptions::default())?;
-        for (msg, log_ns) in &msgs {
-            w.write(topic, PointCloud2::DESCRIPTOR, *log_ns, &msg.to_cdr())?;
-        }
+        w.write(topic, PointCloud2::DESCRIPTOR, stamp_ns.max(0) as u64, &msg.to_cdr())?;
         w.finish()?;
     }
     if let Some(topic) = &a.publish {
-        publish(&a, topic, msgs.into_iter().map(|(m, _)| m).collect())?;
+        let msgs = if captures > 0 { std::mem::take(&mut sink.publish) } else { one.into_iter().collect() };
+        publish(&a, topic, msgs)?;
     }
     let bounds = cloud.bounds();
     if a.json {
         let v = json!({
-            "points": cloud.len(),
-            "fields": fields(&cloud),
+            "points": cloud.len() + streamed,
+            "fields": if cloud.is_empty() && !sink.fields.is_empty() { sink.fields.clone() } else { fields(&cloud) },
             "bounds": bounds.map(|(lo, hi)| json!({"min": lo, "max": hi})),
             "organised": cloud.organised.map(|o| json!({"width": o.width, "height": o.height})),
             "dropped_non_finite": dropped,

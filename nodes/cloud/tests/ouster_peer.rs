@@ -124,6 +124,22 @@ fn the_real_capture_decodes_as_the_sdk_decodes_it() {
     let returns = compare("real capture", &info, &frames, &sdk_frames(&capture, &meta, &dir));
     assert!(returns > 20_000, "{returns} first returns of 32,768 pixels");
 
+    // Read through a reader that returns 1,000 bytes at a time: records straddle every
+    // window, the frames are the same.
+    struct Trickle<'a>(&'a [u8]);
+    impl std::io::Read for Trickle<'_> {
+        fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+            let n = buf.len().min(self.0.len()).min(1000);
+            buf[..n].copy_from_slice(&self.0[..n]);
+            self.0 = &self.0[n..];
+            Ok(n)
+        }
+    }
+    let mut streamed = Vec::new();
+    tjy_cloud::io::ouster::read_capture_from(&capture, &mut Trickle(&bytes), &info, &mut |f| streamed.push(f))
+        .expect("streamed decode");
+    assert_eq!(streamed, frames);
+
     // The same packets as pcapng (Wireshark's format), written with pcap-file.
     let ng = dir.join("real.pcapng");
     to_pcapng(&bytes, &ng);

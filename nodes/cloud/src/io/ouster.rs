@@ -49,6 +49,7 @@ use pcap_file::pcapng::{Block, PcapNgParser};
 use pcap_file::DataLink;
 use serde_json::Value;
 use std::collections::BTreeMap;
+use std::io::Read;
 use std::path::{Path, PathBuf};
 
 /// A lidar data profile (`udp_profile_lidar`).
@@ -503,6 +504,36 @@ pub fn default_metadata(capture: &Path) -> PathBuf {
 /// this reader does not slice, or a capture whose every lidar packet belongs to another
 /// sensor session than `info`'s.
 pub fn read_capture(path: &Path, bytes: &[u8], info: &SensorInfo) -> Result<(Vec<Frame>, CaptureStats), IoError> {
+    let mut frames = Vec::new();
+    let stats = read_capture_with(path, bytes, info, &mut |f| frames.push(f))?;
+    Ok((frames, stats))
+}
+
+/// [`read_capture`] handing each frame to `sink` as soon as it is closed (at most two are
+/// held at once), so that a long capture streams in bounded memory.
+///
+/// # Errors
+/// As [`read_capture`].
+pub fn read_capture_with(
+    path: &Path,
+    bytes: &[u8],
+    info: &SensorInfo,
+    sink: &mut dyn FnMut(Frame),
+) -> Result<CaptureStats, IoError> {
+    read_capture_from(path, &mut &bytes[..], info, sink)
+}
+
+/// [`read_capture_with`] reading the capture from `reader` a window at a time (a few MB
+/// held, whatever the file's size).
+///
+/// # Errors
+/// As [`read_capture`], and [`IoError::Io`] when reading fails.
+pub fn read_capture_from(
+    path: &Path,
+    reader: &mut dyn Read,
+    info: &SensorInfo,
+    sink: &mut dyn FnMut(Frame),
+) -> Result<CaptureStats, IoError> {
     let mut dec = Decoder::new(info);
     let mut pool = IpDefragPool::<(), ()>::new();
     let mut on_frame =
@@ -537,55 +568,110 @@ pub fn read_capture(path: &Path, bytes: &[u8], info: &SensorInfo) -> Result<(Vec
                 return Ok(());
             }
             dec.push(payload, u64::try_from(at.as_nanos()).unwrap_or(u64::MAX));
+            for f in dec.take_done() {
+                sink(f);
+            }
             Ok(())
         };
-    let total = bytes.len() as u64;
-    if bytes.starts_with(&[0x0a, 0x0d, 0x0d, 0x0a]) {
-        let (mut rest, mut parser) =
-            PcapNgParser::new(bytes).map_err(|e| corrupt(path, 0, &format!("pcapng header: {e}")))?;
-        while !rest.is_empty() {
-            let offset = total - rest.len() as u64;
-            let (next, block) = match parser.next_block(rest) {
-                Ok(x) => x,
-                Err(pcap_file::PcapError::IncompleteBuffer) => {
-                    dec.stats.truncated_at = Some(offset);
+    let mut win = Window { reader, buf: Vec::new(), pos: 0, base: 0, eof: false, chunk: 64 << 10 };
+    win.more(path)?;
+    let incomplete = |e: &pcap_file::PcapError| matches!(e, pcap_file::PcapError::IncompleteBuffer);
+    if win.data().starts_with(&[0x0a, 0x0d, 0x0d, 0x0a]) {
+        let mut parser = loop {
+            match PcapNgParser::new(win.data()) {
+                Ok((rest, parser)) => {
+                    let used = win.data().len() - rest.len();
+                    win.pos += used;
+                    break parser;
+                }
+                Err(e) if incomplete(&e) && !win.eof => win.more(path)?,
+                Err(e) => return Err(corrupt(path, 0, &format!("pcapng header: {e}"))),
+            }
+        };
+        loop {
+            if win.data().is_empty() {
+                if win.eof {
                     break;
+                }
+                win.more(path)?;
+                continue;
+            }
+            let offset = win.offset();
+            let data = win.data();
+            let (rest, block) = match parser.next_block(data) {
+                Ok(x) => x,
+                Err(e) if incomplete(&e) => {
+                    if win.eof {
+                        dec.stats.truncated_at = Some(offset);
+                        break;
+                    }
+                    win.more(path)?;
+                    continue;
                 }
                 Err(e) => return Err(corrupt(path, offset, &format!("pcapng block: {e}"))),
             };
-            rest = next;
-            let (iface, data, at) = match &block {
-                Block::EnhancedPacket(p) => (p.interface_id as usize, &p.data[..], p.timestamp),
-                Block::SimplePacket(p) => (0, &p.data[..], std::time::Duration::ZERO),
+            let used = data.len() - rest.len();
+            let packet = match &block {
+                Block::EnhancedPacket(p) => Some((p.interface_id as usize, &p.data[..], p.timestamp)),
+                Block::SimplePacket(p) => Some((0, &p.data[..], std::time::Duration::ZERO)),
                 Block::Packet(p) => {
-                    (usize::from(p.interface_id), &p.data[..], std::time::Duration::from_micros(p.timestamp))
+                    Some((usize::from(p.interface_id), &p.data[..], std::time::Duration::from_micros(p.timestamp)))
                 }
-                _ => continue,
+                _ => None,
             };
-            let link = parser.interfaces().get(iface).map(|i| i.linktype).ok_or_else(|| {
-                corrupt(path, offset, &format!("packet of interface {iface}, which no interface block describes"))
-            })?;
-            on_frame(link, data, at, &mut dec)?;
+            if let Some((iface, data, at)) = packet {
+                let link = parser.interfaces().get(iface).map(|i| i.linktype).ok_or_else(|| {
+                    corrupt(path, offset, &format!("packet of interface {iface}, which no interface block describes"))
+                })?;
+                on_frame(link, data, at, &mut dec)?;
+            }
+            win.pos += used;
         }
     } else {
-        let (mut rest, parser) = PcapParser::new(bytes).map_err(|e| corrupt(path, 0, &format!("pcap header: {e}")))?;
-        let link = parser.header().datalink;
-        while !rest.is_empty() {
-            let offset = total - rest.len() as u64;
-            match parser.next_packet(rest) {
-                Ok((next, pkt)) => {
-                    rest = next;
-                    on_frame(link, &pkt.data, pkt.timestamp, &mut dec)?;
+        let parser = loop {
+            match PcapParser::new(win.data()) {
+                Ok((rest, parser)) => {
+                    let used = win.data().len() - rest.len();
+                    win.pos += used;
+                    break parser;
                 }
-                Err(pcap_file::PcapError::IncompleteBuffer) => {
-                    dec.stats.truncated_at = Some(offset);
+                Err(e) if incomplete(&e) && !win.eof => win.more(path)?,
+                Err(e) => return Err(corrupt(path, 0, &format!("pcap header: {e}"))),
+            }
+        };
+        let link = parser.header().datalink;
+        loop {
+            if win.data().is_empty() {
+                if win.eof {
                     break;
+                }
+                win.more(path)?;
+                continue;
+            }
+            let offset = win.offset();
+            let data = win.data();
+            match parser.next_packet(data) {
+                Ok((rest, pkt)) => {
+                    let used = data.len() - rest.len();
+                    on_frame(link, &pkt.data, pkt.timestamp, &mut dec)?;
+                    win.pos += used;
+                }
+                Err(e) if incomplete(&e) => {
+                    if win.eof {
+                        dec.stats.truncated_at = Some(offset);
+                        break;
+                    }
+                    win.more(path)?;
                 }
                 Err(e) => return Err(corrupt(path, offset, &format!("pcap record: {e}"))),
             }
         }
     }
-    dec.finish(path)
+    let (rest, stats) = dec.finish(path)?;
+    for f in rest {
+        sink(f);
+    }
+    Ok(stats)
 }
 
 /// Turns lidar packets into frames, whatever carried them (a capture's UDP datagrams, a
@@ -632,13 +718,25 @@ impl<'a> Decoder<'a> {
         self.asm.packet(payload, capture_ns, &mut self.stats);
     }
 
-    /// The frames, oldest first, and the counts.
+    /// The frames closed since the last call, oldest first: a frame closes when packets of
+    /// a third rotation arrive.
+    pub fn take_done(&mut self) -> Vec<Frame> {
+        let done = std::mem::take(&mut self.asm.done);
+        self.stats.frames += done.len();
+        self.stats.incomplete_frames += done.iter().filter(|f| !f.complete).count();
+        done
+    }
+
+    /// The frames not yet taken, oldest first (every frame still open is closed), and
+    /// the counts.
     ///
     /// # Errors
     /// [`IoError::BadHeader`] (naming `path`) when every lidar packet came from another
     /// sensor session than the metadata's: its beam angles would place the points wrong.
-    pub fn finish(self, path: &Path) -> Result<(Vec<Frame>, CaptureStats), IoError> {
-        let (info, mut st) = (self.info, self.stats);
+    pub fn finish(mut self, path: &Path) -> Result<(Vec<Frame>, CaptureStats), IoError> {
+        self.asm.close_all();
+        let frames = self.take_done();
+        let (info, st) = (self.info, self.stats);
         if st.lidar_packets == 0 && st.id_mismatch > 0 {
             let (init, sn) = self.seen_ids.unwrap_or_default();
             return Err(IoError::BadHeader {
@@ -652,25 +750,82 @@ impl<'a> Decoder<'a> {
                 ),
             });
         }
-        let frames = self.asm.finish();
-        st.frames = frames.len();
-        st.incomplete_frames = frames.iter().filter(|f| !f.complete).count();
         Ok((frames, st))
     }
 }
 
-/// Clouds of frames, each with its time (ns since the epoch: when the capture recorded
-/// the frame, else the sensor's time of its first column).
+/// Clouds of frames, each with its time ([`frame_stamp`]).
 pub fn frame_clouds(frames: &[Frame], info: &SensorInfo, returns: Returns) -> Vec<(Cloud, u64)> {
     let lut = info.xyz_lut();
-    frames
-        .iter()
-        .map(|f| {
-            let first_column = f.received.iter().position(|&r| r).map_or(0, |c| f.timestamp_ns[c]);
-            let stamp = if f.capture_ns > 0 { f.capture_ns } else { first_column };
-            (frame_cloud(f, &lut, returns), stamp)
-        })
-        .collect()
+    frames.iter().map(|f| (frame_cloud(f, &lut, returns), frame_stamp(f))).collect()
+}
+
+/// A frame's time (ns since the epoch): when the capture recorded its first packet, else
+/// the sensor's time of its first column.
+pub fn frame_stamp(f: &Frame) -> u64 {
+    let first_column = f.received.iter().position(|&r| r).map_or(0, |c| f.timestamp_ns[c]);
+    if f.capture_ns > 0 {
+        f.capture_ns
+    } else {
+        first_column
+    }
+}
+
+/// The part of a capture being parsed: `buf[pos..]` is unparsed, `buf[0]` is at file
+/// offset `base`.
+struct Window<'r> {
+    reader: &'r mut dyn Read,
+    buf: Vec<u8>,
+    pos: usize,
+    base: u64,
+    eof: bool,
+    /// Bytes the next read asks for: from 64 KiB, doubling to [`WINDOW`].
+    chunk: usize,
+}
+
+/// Bytes read at a time, at most.
+const WINDOW: usize = 4 << 20;
+/// A record (pcap) or block (pcapng) larger than this is corrupt: no capture holds one.
+const MAX_RECORD: usize = 64 << 20;
+
+impl Window<'_> {
+    fn data(&self) -> &[u8] {
+        &self.buf[self.pos..]
+    }
+
+    fn offset(&self) -> u64 {
+        self.base + self.pos as u64
+    }
+
+    /// Reads more: drops what was parsed, appends up to `chunk` bytes; at the end of the
+    /// input, sets `eof`.
+    fn more(&mut self, path: &Path) -> Result<(), IoError> {
+        if self.pos > 0 {
+            self.buf.drain(..self.pos);
+            self.base += self.pos as u64;
+            self.pos = 0;
+        }
+        if self.buf.len() > MAX_RECORD {
+            return Err(corrupt(path, self.base, &format!("a record of more than {} MiB", MAX_RECORD >> 20)));
+        }
+        let (have, want) = (self.buf.len(), self.chunk);
+        self.chunk = (self.chunk * 2).min(WINDOW);
+        self.buf.resize(have + want, 0);
+        let mut got = 0;
+        while got < want {
+            match self.reader.read(&mut self.buf[have + got..]) {
+                Ok(0) => break,
+                Ok(n) => got += n,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(error) => return Err(IoError::Io { path: path.to_path_buf(), error }),
+            }
+        }
+        self.buf.truncate(have + got);
+        if got == 0 {
+            self.eof = true;
+        }
+        Ok(())
+    }
 }
 
 fn corrupt(path: &Path, offset: u64, what: &str) -> IoError {
@@ -782,13 +937,12 @@ impl Assembler<'_> {
         self.done.push(f);
     }
 
-    fn finish(mut self) -> Vec<Frame> {
+    fn close_all(&mut self) {
         for id in std::mem::take(&mut self.order) {
             if let Some(f) = self.open.remove(&id) {
                 self.close(f);
             }
         }
-        self.done
     }
 
     fn packet(&mut self, p: &[u8], capture_ns: u64, st: &mut CaptureStats) {
@@ -915,9 +1069,8 @@ pub fn frame_cloud(frame: &Frame, lut: &(Vec<[f64; 3]>, Vec<[f64; 3]>), returns:
     cloud
 }
 
-/// Reads a capture and its metadata into one cloud per frame, each with its time (ns
-/// since the epoch: when the capture recorded the frame, else the sensor's time of its
-/// first column), and what the capture held.
+/// Reads a capture and its metadata into one cloud per frame, each with its time
+/// ([`frame_stamp`]), and what the capture held.
 ///
 /// # Errors
 /// As [`SensorInfo::read`] and [`read_capture`].
@@ -926,9 +1079,26 @@ pub fn read_frames(
     metadata: &Path,
     returns: Returns,
 ) -> Result<(Vec<(Cloud, u64)>, CaptureStats, SensorInfo), IoError> {
-    let info = SensorInfo::read(metadata)?;
-    let bytes = std::fs::read(capture).map_err(|error| IoError::Io { path: capture.to_path_buf(), error })?;
-    let (frames, stats) = read_capture(capture, &bytes, &info)?;
-    let clouds = frame_clouds(&frames, &info, returns);
+    let mut clouds = Vec::new();
+    let (stats, info) = read_frames_with(capture, metadata, returns, &mut |c, t| clouds.push((c, t)))?;
     Ok((clouds, stats, info))
+}
+
+/// [`read_frames`] handing each frame's cloud to `sink` as it is decoded (bounded memory
+/// whatever the capture's length).
+///
+/// # Errors
+/// As [`read_frames`].
+pub fn read_frames_with(
+    capture: &Path,
+    metadata: &Path,
+    returns: Returns,
+    sink: &mut dyn FnMut(Cloud, u64),
+) -> Result<(CaptureStats, SensorInfo), IoError> {
+    let info = SensorInfo::read(metadata)?;
+    let mut file = std::fs::File::open(capture).map_err(|error| IoError::Io { path: capture.to_path_buf(), error })?;
+    let lut = info.xyz_lut();
+    let stats =
+        read_capture_from(capture, &mut file, &info, &mut |f| sink(frame_cloud(&f, &lut, returns), frame_stamp(&f)))?;
+    Ok((stats, info))
 }
