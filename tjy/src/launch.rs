@@ -12,6 +12,7 @@ pub fn kinds() -> Vec<NodeKind> {
     let mut k = launch::test_nodes();
     k.push(tjy_drive_sim::node::kind());
     k.push(tjy_lidar_ingest::node::kind());
+    k.push(tjy_lidar_ingest::ouster::kind());
     k.push(tjy_segmenter::node::kind());
     k.push(tjy_fuser::node::kind());
     k.push(tjy_reconstructor::node::kind());

@@ -29,5 +29,6 @@ pub mod ingest;
 pub mod ins;
 pub mod node;
 pub mod offline;
+pub mod ouster;
 
 pub use ingest::{GeoPoint, Ingest, IngestConfig, IngestStats, Tile};
