@@ -110,7 +110,7 @@ fn set_recv_buffer(sock: &UdpSocket, bytes: usize) -> Option<usize> {
 
 struct Out<'a> {
     publisher: Publisher<PointCloud2>,
-    lut: (Vec<[f64; 3]>, Vec<[f64; 3]>),
+    lut: tjy_cloud::io::ouster::XyzLut,
     returns: Returns,
     xyz: XyzType,
     frame_id: &'a str,

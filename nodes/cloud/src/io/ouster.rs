@@ -310,7 +310,7 @@ impl SensorInfo {
 
     /// Each pixel's unit direction and offset (metres, sensor frame), row-major
     /// `pixels_per_column × columns_per_frame`: the point is `direction · range + offset`.
-    pub fn xyz_lut(&self) -> (Vec<[f64; 3]>, Vec<[f64; 3]>) {
+    pub fn xyz_lut(&self) -> XyzLut {
         let (w, h) = (self.columns_per_frame, self.pixels_per_column);
         let b = &self.beam_to_lidar;
         let (bx, bz) = (b[3], b[11]);
@@ -408,7 +408,7 @@ pub struct Frame {
     pub signal: Option<Vec<u16>>,
     pub near_ir: Vec<u16>,
     /// The second return of a dual profile: range, reflectivity, signal.
-    pub second: Option<(Vec<u32>, Vec<u16>, Option<Vec<u16>>)>,
+    pub second: Option<SecondReturn>,
     /// Whether every column of the metadata's column window arrived.
     pub complete: bool,
 }
@@ -438,6 +438,16 @@ impl Frame {
         self.received.iter().filter(|&&r| r).count()
     }
 }
+
+/// The second return of a dual profile: range (mm), reflectivity, signal (`None` for
+/// the low-data profile).
+pub type SecondReturn = (Vec<u32>, Vec<u16>, Option<Vec<u16>>);
+
+/// Per pixel, its direction and offset: [`SensorInfo::xyz_lut`].
+pub type XyzLut = (Vec<[f64; 3]>, Vec<[f64; 3]>);
+
+/// A frame's cloud and its time (ns since the epoch).
+pub type FrameCloud = (Cloud, u64);
 
 /// Which returns of a dual profile become points.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -552,7 +562,7 @@ pub fn read_capture_from(
                     &whole
                 }
                 Udp::Pending => return Ok(()),
-                Udp::NotUdp => {
+                Udp::Other => {
                     dec.stats.not_udp += 1;
                     return Ok(());
                 }
@@ -589,12 +599,8 @@ pub fn read_capture_from(
             }
         };
         loop {
-            if win.data().is_empty() {
-                if win.eof {
-                    break;
-                }
-                win.more(path)?;
-                continue;
+            if win.done(path)? {
+                break;
             }
             let offset = win.offset();
             let data = win.data();
@@ -641,12 +647,8 @@ pub fn read_capture_from(
         };
         let link = parser.header().datalink;
         loop {
-            if win.data().is_empty() {
-                if win.eof {
-                    break;
-                }
-                win.more(path)?;
-                continue;
+            if win.done(path)? {
+                break;
             }
             let offset = win.offset();
             let data = win.data();
@@ -755,7 +757,7 @@ impl<'a> Decoder<'a> {
 }
 
 /// Clouds of frames, each with its time ([`frame_stamp`]).
-pub fn frame_clouds(frames: &[Frame], info: &SensorInfo, returns: Returns) -> Vec<(Cloud, u64)> {
+pub fn frame_clouds(frames: &[Frame], info: &SensorInfo, returns: Returns) -> Vec<FrameCloud> {
     let lut = info.xyz_lut();
     frames.iter().map(|f| (frame_cloud(f, &lut, returns), frame_stamp(f))).collect()
 }
@@ -795,6 +797,17 @@ impl Window<'_> {
 
     fn offset(&self) -> u64 {
         self.base + self.pos as u64
+    }
+
+    /// Whether the input is used up; refills an empty window while more may come.
+    fn done(&mut self, path: &Path) -> Result<bool, IoError> {
+        while self.data().is_empty() {
+            if self.eof {
+                return Ok(true);
+            }
+            self.more(path)?;
+        }
+        Ok(false)
     }
 
     /// Reads more: drops what was parsed, appends up to `chunk` bytes; at the end of the
@@ -841,7 +854,7 @@ enum Udp<'a> {
     /// A fragment still waiting for the rest of its datagram.
     Pending,
     /// Not UDP over IP, or not parseable.
-    NotUdp,
+    Other,
 }
 
 /// Slices a link-layer frame down to its UDP datagram, through the fragment pool.
@@ -857,20 +870,20 @@ fn udp_payload<'a>(
         // whatever the ARPHRD type says (recorders, the Ouster SDK's among them, write 0).
         DataLink::LINUX_SLL => {
             if data.len() < 16 {
-                return Ok(Udp::NotUdp);
+                return Ok(Udp::Other);
             }
             SlicedPacket::from_ether_type(EtherType(u16::from_be_bytes([data[14], data[15]])), &data[16..])
         }
         DataLink::RAW | DataLink::IPV4 | DataLink::IPV6 => SlicedPacket::from_ip(data),
         DataLink::LINUX_SLL2 => {
             if data.len() < 20 {
-                return Ok(Udp::NotUdp);
+                return Ok(Udp::Other);
             }
             SlicedPacket::from_ether_type(EtherType(u16::from_be_bytes([data[0], data[1]])), &data[20..])
         }
         DataLink::NULL | DataLink::LOOP => {
             if data.len() < 4 {
-                return Ok(Udp::NotUdp);
+                return Ok(Udp::Other);
             }
             SlicedPacket::from_ip(&data[4..])
         }
@@ -881,10 +894,10 @@ fn udp_payload<'a>(
             })
         }
     };
-    let Ok(sliced) = sliced else { return Ok(Udp::NotUdp) };
-    let Some(ip) = sliced.net.as_ref().and_then(|n| n.ip_payload_ref()) else { return Ok(Udp::NotUdp) };
+    let Ok(sliced) = sliced else { return Ok(Udp::Other) };
+    let Some(ip) = sliced.net.as_ref().and_then(|n| n.ip_payload_ref()) else { return Ok(Udp::Other) };
     if ip.ip_number != IpNumber::UDP {
-        return Ok(Udp::NotUdp);
+        return Ok(Udp::Other);
     }
     if ip.fragmented {
         return Ok(match pool.process_sliced_packet(&sliced, (), ()) {
@@ -896,13 +909,13 @@ fn udp_payload<'a>(
                 pool.return_buf(whole);
                 Udp::Reassembled(port, body)
             }
-            Ok(Some(_)) | Err(_) => Udp::NotUdp,
+            Ok(Some(_)) | Err(_) => Udp::Other,
             Ok(None) => Udp::Pending,
         });
     }
     Ok(match &sliced.transport {
         Some(etherparse::TransportSlice::Udp(u)) => Udp::Whole(u.destination_port(), u.payload()),
-        _ => Udp::NotUdp,
+        _ => Udp::Other,
     })
 }
 
@@ -1006,10 +1019,11 @@ impl Assembler<'_> {
 
 /// A frame's points (see the module docs for the layout and attributes); `lut` is
 /// [`SensorInfo::xyz_lut`].
-pub fn frame_cloud(frame: &Frame, lut: &(Vec<[f64; 3]>, Vec<[f64; 3]>), returns: Returns) -> Cloud {
+pub fn frame_cloud(frame: &Frame, lut: &XyzLut, returns: Returns) -> Cloud {
     let (dirs, offs) = lut;
     let n = frame.width * frame.height;
-    let layers: Vec<(u8, &[u32], &[u16], Option<&Vec<u16>>)> = {
+    type Layer<'f> = (u8, &'f [u32], &'f [u16], Option<&'f Vec<u16>>);
+    let layers: Vec<Layer<'_>> = {
         let first = (1u8, &frame.range_mm[..], &frame.reflectivity[..], frame.signal.as_ref());
         let second = frame.second.as_ref().map(|(r, f, s)| (2u8, &r[..], &f[..], s.as_ref()));
         match (returns, second) {
@@ -1078,7 +1092,7 @@ pub fn read_frames(
     capture: &Path,
     metadata: &Path,
     returns: Returns,
-) -> Result<(Vec<(Cloud, u64)>, CaptureStats, SensorInfo), IoError> {
+) -> Result<(Vec<FrameCloud>, CaptureStats, SensorInfo), IoError> {
     let mut clouds = Vec::new();
     let (stats, info) = read_frames_with(capture, metadata, returns, &mut |c, t| clouds.push((c, t)))?;
     Ok((clouds, stats, info))
