@@ -376,15 +376,28 @@ pub fn run(a: IngestArgs) -> Result<()> {
     for p in &a.inputs {
         if !a.drive && is_capture(p) {
             let points0 = sink.points;
-            let summary = if tjy_graph::bag::ros1::is_ros1_bag(&file_head(p)) {
-                read_ros1_ouster(&a, p, &mut sink)?
+            let read = if tjy_graph::bag::ros1::is_ros1_bag(&file_head(p)) {
+                read_ros1_ouster(&a, p, &mut sink)
             } else {
-                read_capture(&a, p, &mut sink)?
+                read_capture(&a, p, &mut sink)
             };
-            if let Some(e) = sink.error.take() {
-                return Err(e.context(format!("{}: writing its frames", p.display())));
+            let failed = match (read, sink.error.take()) {
+                (Err(e), _) => Some(e),
+                (Ok(_), Some(e)) => Some(e.context(format!("{}: writing its frames", p.display()))),
+                (Ok(summary), None) => {
+                    per_input.push(json!({"path": p.display().to_string(), "points": sink.points - points0, "fields": sink.fields, "ouster": summary}));
+                    None
+                }
+            };
+            if let Some(e) = failed {
+                // The bag was begun for this run: a half-written one is removed, not left
+                // to be taken for a whole recording.
+                if let (Some(w), Some(dir)) = (sink.bag.take(), &a.to_bag) {
+                    drop(w);
+                    let _ = std::fs::remove_dir_all(dir);
+                }
+                return Err(e);
             }
-            per_input.push(json!({"path": p.display().to_string(), "points": sink.points - points0, "fields": sink.fields, "ouster": summary}));
             continue;
         }
         if a.drive {

@@ -151,12 +151,19 @@ fn an_ouster_capture_becomes_one_organised_pointcloud2_per_frame() {
     let wrong = tmp("wrong_meta.json");
     let text = std::fs::read_to_string(d.join("OS-0-32-U1_v2.2.0_1024x10.json")).expect("metadata");
     std::fs::write(&wrong, text.replace("992137000142", "992137000999")).expect("write");
-    let out =
-        tjy().arg("ingest").arg(&pcap).arg("--ouster-meta").arg(&wrong).arg("--out").arg(&ply).output().expect("tjy");
+    let _ = std::fs::remove_dir_all(&bag);
+    let out = tjy()
+        .arg("ingest")
+        .arg(&pcap)
+        .arg("--ouster-meta")
+        .arg(&wrong)
+        .args(["--to-bag".as_ref(), bag.as_os_str(), "--topic".as_ref(), "/ouster/points".as_ref()])
+        .output()
+        .expect("tjy");
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("another sensor session") && err.contains("992137000999"), "{err}");
-    let _ = std::fs::remove_dir_all(&bag);
+    assert!(!bag.exists(), "the half-written bag is removed");
 }
 
 #[test]
