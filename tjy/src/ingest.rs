@@ -175,65 +175,59 @@ fn read_capture(a: &IngestArgs, p: &std::path::Path, sink: &mut FrameSink<'_>) -
 /// its frames into `sink`; returns its summary.
 fn read_ros1_ouster(a: &IngestArgs, p: &std::path::Path, sink: &mut FrameSink<'_>) -> Result<serde_json::Value> {
     use tjy_cloud::io::ouster::{frame_cloud, frame_stamp, Decoder, SensorInfo};
-    use tjy_graph::bag::ros1::{ros1_bytes, Ros1Bag};
-    let bag = Ros1Bag::read(p)?;
-    let topics: Vec<String> = bag.connections.values().map(|c| format!("{} ({})", c.topic, c.msgtype)).collect();
-    let lidar: Vec<u32> = bag
-        .connections
-        .values()
-        .filter(|c| c.msgtype.ends_with("/PacketMsg") && c.topic.contains("lidar"))
-        .map(|c| c.id)
-        .collect();
-    if lidar.is_empty() {
+    use tjy_graph::bag::ros1::{ros1_bytes, Ros1Bag, Ros1Connection};
+    let is_lidar = |c: &Ros1Connection| c.msgtype.ends_with("/PacketMsg") && c.topic.contains("lidar");
+    let is_meta = |c: &Ros1Connection| c.msgtype == "std_msgs/String" && c.topic.ends_with("metadata");
+    // The bag is streamed twice (a chunk held at a time): the metadata first, which
+    // ouster-ros may record after the first packets, then the packets.
+    let mut meta_text: Option<(String, Option<String>)> = None;
+    let conns = Ros1Bag::stream(p, &mut |conns, conn, _, data| {
+        if meta_text.is_none() && conns.get(&conn).is_some_and(is_meta) && a.ouster_meta.is_none() {
+            let text = ros1_bytes(data).and_then(|b| std::str::from_utf8(b).ok()).map(str::to_string);
+            meta_text = Some((conns[&conn].topic.clone(), text));
+        }
+    })?;
+    let topics: Vec<String> = conns.values().map(|c| format!("{} ({})", c.topic, c.msgtype)).collect();
+    if !conns.values().any(is_lidar) {
         bail!(
             "{}: a ROS 1 bag without Ouster lidar packets (topics: {}); tjy ingest reads ROS 1 bags of ouster-ros packets",
             p.display(),
             topics.join(", ")
         );
     }
-    let (info, meta) = match &a.ouster_meta {
-        Some(m) => (SensorInfo::read(m)?, m.display().to_string()),
-        None => {
-            let conn = bag
-                .connections
-                .values()
-                .find(|c| c.msgtype == "std_msgs/String" && c.topic.ends_with("metadata"))
-                .with_context(|| {
-                    format!(
-                        "{}: no metadata topic in the bag (topics: {}); give --ouster-meta",
-                        p.display(),
-                        topics.join(", ")
-                    )
-                })?;
-            let msg = bag
-                .messages_of(conn.id)
-                .next()
-                .with_context(|| format!("{}: {} has no message", p.display(), conn.topic))?;
-            let text = ros1_bytes(&msg.data)
-                .and_then(|b| std::str::from_utf8(b).ok())
-                .with_context(|| format!("{}: {}: not a UTF-8 string message", p.display(), conn.topic))?;
-            let name = format!("{}:{}", p.display(), conn.topic);
-            (SensorInfo::parse(std::path::Path::new(&name), text)?, name)
+    let (info, meta) = match (&a.ouster_meta, meta_text) {
+        (Some(m), _) => (SensorInfo::read(m)?, m.display().to_string()),
+        (None, Some((topic, Some(text)))) => {
+            let name = format!("{}:{topic}", p.display());
+            (SensorInfo::parse(std::path::Path::new(&name), &text)?, name)
+        }
+        (None, Some((topic, None))) => bail!("{}: {topic}: not a UTF-8 string message", p.display()),
+        (None, None) => {
+            bail!("{}: no metadata topic in the bag (topics: {}); give --ouster-meta", p.display(), topics.join(", "))
         }
     };
     let lut = info.xyz_lut();
     let before = sink.frames;
     let mut dec = Decoder::new(&info);
-    let mut malformed = 0usize;
-    for m in bag.messages.iter().filter(|m| lidar.contains(&m.conn)) {
-        match ros1_bytes(&m.data) {
-            Some(buf) => dec.push(buf, m.time_ns),
+    let (mut messages, mut malformed) = (0usize, 0usize);
+    Ros1Bag::stream(p, &mut |conns, conn, time_ns, data| {
+        messages += 1;
+        if !conns.get(&conn).is_some_and(is_lidar) {
+            return;
+        }
+        match ros1_bytes(data) {
+            Some(buf) => dec.push(buf, time_ns),
             None => malformed += 1,
         }
         for f in dec.take_done() {
             sink.take(frame_cloud(&f, &lut, a.ouster_returns), frame_stamp(&f));
         }
-    }
+    })?;
     let (rest, mut stats) = dec.finish(p)?;
     for f in rest {
         sink.take(frame_cloud(&f, &lut, a.ouster_returns), frame_stamp(&f));
     }
-    stats.captured = bag.messages.len();
+    stats.captured = messages;
     stats.not_udp = malformed;
     ouster_summary(p, &meta, &info, sink.frames - before, &stats)
 }

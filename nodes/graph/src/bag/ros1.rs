@@ -6,7 +6,9 @@
 //! field gives its kind) and a data block: the bag header, chunks holding connection and
 //! message records, then the index (connections again, chunk infos, index data, which
 //! this reader does not need: it walks the chunks in file order). Chunks stored `none` or
-//! `lz4` (an LZ4 frame, as roslz4 writes) are read; `bz2` is refused by name. Every
+//! `lz4` (an LZ4 frame, as roslz4 writes) are read; `bz2` is refused by name.
+//! [`Ros1Bag::stream`] reads a record at a time (one chunk in memory), [`Ros1Bag::read`]
+//! the whole file. Every
 //! length is checked against the bytes that remain, so a truncated or corrupt file is an
 //! error naming its byte offset, never a panic or a huge allocation.
 
@@ -79,9 +81,82 @@ impl Ros1Bag {
             return Err(Ros1Error::NotABag { path: path.to_path_buf() });
         }
         let mut bag = Ros1Bag::default();
+        let mut messages = Vec::new();
         let p = Parser { path };
-        p.records(bytes, MAGIC.len(), 0, &mut bag, true)?;
+        p.records(
+            bytes,
+            MAGIC.len(),
+            0,
+            &mut bag.connections,
+            &mut |_, conn, time_ns, data| {
+                messages.push(Ros1Message { conn, time_ns, data: data.to_vec() });
+            },
+            true,
+        )?;
+        bag.messages = messages;
         Ok(bag)
+    }
+
+    /// Reads a bag file a record at a time (a chunk held at once, whatever the file's
+    /// size), handing each message to `on_msg` with the connections seen so far (a
+    /// message's connection always comes before it); returns every connection.
+    ///
+    /// # Errors
+    /// As [`Ros1Bag::read`].
+    pub fn stream(path: &Path, on_msg: &mut OnMessage<'_>) -> Result<BTreeMap<u32, Ros1Connection>, Ros1Error> {
+        use std::io::{Seek, SeekFrom};
+        let io = |error| Ros1Error::Io { path: path.to_path_buf(), error };
+        let file = std::fs::File::open(path).map_err(io)?;
+        let total = file.metadata().map_err(io)?.len();
+        let mut f = std::io::BufReader::with_capacity(1 << 20, file);
+        let mut magic = [0u8; 13];
+        if f.read_exact(&mut magic).is_err() || !is_ros1_bag(&magic) {
+            return Err(Ros1Error::NotABag { path: path.to_path_buf() });
+        }
+        let p = Parser { path };
+        let mut conns = BTreeMap::new();
+        let mut at = MAGIC.len() as u64;
+        while at < total {
+            let left = total - at;
+            let mut len = [0u8; 4];
+            if left < 4 {
+                return Err(p.corrupt(at, "truncated: no record header length"));
+            }
+            f.read_exact(&mut len).map_err(io)?;
+            let hlen = u64::from(le32(&len));
+            if 4 + hlen + 4 > left {
+                return Err(p.corrupt(at, format!("truncated: record header of {hlen} bytes, {} left", left - 4)));
+            }
+            let mut header = vec![0u8; hlen as usize];
+            f.read_exact(&mut header).map_err(io)?;
+            f.read_exact(&mut len).map_err(io)?;
+            let dlen = u64::from(le32(&len));
+            if 8 + hlen + dlen > left {
+                return Err(p.corrupt(at, format!("truncated: record data of {dlen} bytes, {} left", left - 8 - hlen)));
+            }
+            let fields = p.fields(&header, at)?;
+            let op = fields
+                .get("op")
+                .and_then(|v| v.first().copied())
+                .ok_or_else(|| p.corrupt(at, "record without an op field"))?;
+            if matches!(op, 0x02 | 0x05 | 0x07) {
+                let mut data = vec![0u8; dlen as usize];
+                f.read_exact(&mut data).map_err(io)?;
+                let data_at = at + 8 + hlen;
+                match op {
+                    0x05 => {
+                        let body = p.chunk(&fields, &data, at)?;
+                        p.records(&body, 0, data_at, &mut conns, on_msg, false)?;
+                    }
+                    0x07 => p.connection(&fields, &data, at, &mut conns)?,
+                    _ => p.message(&fields, &data, at, &conns, on_msg)?,
+                }
+            } else {
+                f.seek(SeekFrom::Current(dlen as i64)).map_err(io)?;
+            }
+            at += 8 + hlen + dlen;
+        }
+        Ok(conns)
     }
 
     /// The messages of one connection, in file order.
@@ -89,6 +164,10 @@ impl Ros1Bag {
         self.messages.iter().filter(move |m| m.conn == conn)
     }
 }
+
+/// What [`Ros1Bag::stream`] calls per message: the connections so far, the message's
+/// connection id, its record time (ns since the epoch) and its ROS 1 serialised bytes.
+pub type OnMessage<'a> = dyn FnMut(&BTreeMap<u32, Ros1Connection>, u32, u64, &[u8]) + 'a;
 
 struct Parser<'a> {
     path: &'a Path,
@@ -100,7 +179,15 @@ impl Parser<'_> {
     }
 
     /// The records of `b` from `start`; `base` is `b`'s offset in the file (for errors).
-    fn records(&self, b: &[u8], start: usize, base: u64, bag: &mut Ros1Bag, top: bool) -> Result<(), Ros1Error> {
+    fn records(
+        &self,
+        b: &[u8],
+        start: usize,
+        base: u64,
+        conns: &mut BTreeMap<u32, Ros1Connection>,
+        on_msg: &mut OnMessage<'_>,
+        top: bool,
+    ) -> Result<(), Ros1Error> {
         let mut at = start;
         while at < b.len() {
             let here = base + at as u64;
@@ -113,68 +200,85 @@ impl Parser<'_> {
             match op {
                 // Chunk: its records, after decompression.
                 0x05 if top => {
-                    let compression = text(fields.get("compression").copied().unwrap_or(&b"none"[..]));
-                    let size =
-                        u32_field(&fields, "size").ok_or_else(|| self.corrupt(here, "chunk without a size"))? as usize;
-                    let body = match compression.as_str() {
-                        "none" => data.to_vec(),
-                        "lz4" => {
-                            // The stated size bounds the output: no more is ever allocated.
-                            let mut out = Vec::with_capacity(size.min(data.len().saturating_mul(255)));
-                            let mut dec =
-                                lz4::Decoder::new(data).map_err(|e| self.corrupt(here, format!("lz4 chunk: {e}")))?;
-                            (&mut dec)
-                                .take(size as u64 + 1)
-                                .read_to_end(&mut out)
-                                .map_err(|e| self.corrupt(here, format!("lz4 chunk: {e}")))?;
-                            out
-                        }
-                        other => {
-                            return Err(Ros1Error::Compression {
-                                path: self.path.to_path_buf(),
-                                at: here,
-                                compression: other.into(),
-                            })
-                        }
-                    };
-                    if body.len() != size {
-                        return Err(
-                            self.corrupt(here, format!("chunk holds {} bytes, its header says {size}", body.len()))
-                        );
-                    }
+                    let body = self.chunk(&fields, data, here)?;
                     let data_at = here + (data.as_ptr() as usize - b[at..].as_ptr() as usize) as u64;
-                    self.records(&body, 0, data_at, bag, false)?;
+                    self.records(&body, 0, data_at, conns, on_msg, false)?;
                 }
-                // Connection.
-                0x07 => {
-                    let id =
-                        u32_field(&fields, "conn").ok_or_else(|| self.corrupt(here, "connection without a conn id"))?;
-                    let topic = fields.get("topic").map(|t| text(t)).unwrap_or_default();
-                    let info = self.fields(data, here)?;
-                    let msgtype = info
-                        .get("type")
-                        .map(|t| text(t))
-                        .ok_or_else(|| self.corrupt(here, format!("connection {id} ({topic}) without a type")))?;
-                    let md5sum = info.get("md5sum").map(|t| text(t)).unwrap_or_default();
-                    bag.connections.entry(id).or_insert(Ros1Connection { id, topic, msgtype, md5sum });
-                }
-                // Message data.
-                0x02 => {
-                    let conn =
-                        u32_field(&fields, "conn").ok_or_else(|| self.corrupt(here, "message without a conn id"))?;
-                    let time = fields
-                        .get("time")
-                        .filter(|t| t.len() == 8)
-                        .map(|t| u64::from(le32(&t[..4])) * 1_000_000_000 + u64::from(le32(&t[4..])))
-                        .ok_or_else(|| self.corrupt(here, "message without an 8-byte time"))?;
-                    bag.messages.push(Ros1Message { conn, time_ns: time, data: data.to_vec() });
-                }
+                0x07 => self.connection(&fields, data, here, conns)?,
+                0x02 => self.message(&fields, data, here, conns, on_msg)?,
                 // Bag header, index data, chunk info: nothing needed from them.
                 0x03 | 0x04 | 0x06 => {}
                 other => return Err(self.corrupt(here, format!("unknown record op 0x{other:02x}"))),
             }
             at = next;
         }
+        Ok(())
+    }
+
+    /// A chunk's records, decompressed.
+    fn chunk(&self, fields: &BTreeMap<&str, &[u8]>, data: &[u8], here: u64) -> Result<Vec<u8>, Ros1Error> {
+        let compression = text(fields.get("compression").copied().unwrap_or(&b"none"[..]));
+        let size = u32_field(fields, "size").ok_or_else(|| self.corrupt(here, "chunk without a size"))? as usize;
+        let body = match compression.as_str() {
+            "none" => data.to_vec(),
+            "lz4" => {
+                // The stated size bounds the output: no more is ever allocated.
+                let mut out = Vec::with_capacity(size.min(data.len().saturating_mul(255)));
+                let mut dec = lz4::Decoder::new(data).map_err(|e| self.corrupt(here, format!("lz4 chunk: {e}")))?;
+                (&mut dec)
+                    .take(size as u64 + 1)
+                    .read_to_end(&mut out)
+                    .map_err(|e| self.corrupt(here, format!("lz4 chunk: {e}")))?;
+                out
+            }
+            other => {
+                return Err(Ros1Error::Compression {
+                    path: self.path.to_path_buf(),
+                    at: here,
+                    compression: other.into(),
+                })
+            }
+        };
+        if body.len() != size {
+            return Err(self.corrupt(here, format!("chunk holds {} bytes, its header says {size}", body.len())));
+        }
+        Ok(body)
+    }
+
+    fn connection(
+        &self,
+        fields: &BTreeMap<&str, &[u8]>,
+        data: &[u8],
+        here: u64,
+        conns: &mut BTreeMap<u32, Ros1Connection>,
+    ) -> Result<(), Ros1Error> {
+        let id = u32_field(fields, "conn").ok_or_else(|| self.corrupt(here, "connection without a conn id"))?;
+        let topic = fields.get("topic").map(|t| text(t)).unwrap_or_default();
+        let info = self.fields(data, here)?;
+        let msgtype = info
+            .get("type")
+            .map(|t| text(t))
+            .ok_or_else(|| self.corrupt(here, format!("connection {id} ({topic}) without a type")))?;
+        let md5sum = info.get("md5sum").map(|t| text(t)).unwrap_or_default();
+        conns.entry(id).or_insert(Ros1Connection { id, topic, msgtype, md5sum });
+        Ok(())
+    }
+
+    fn message(
+        &self,
+        fields: &BTreeMap<&str, &[u8]>,
+        data: &[u8],
+        here: u64,
+        conns: &BTreeMap<u32, Ros1Connection>,
+        on_msg: &mut OnMessage<'_>,
+    ) -> Result<(), Ros1Error> {
+        let conn = u32_field(fields, "conn").ok_or_else(|| self.corrupt(here, "message without a conn id"))?;
+        let time = fields
+            .get("time")
+            .filter(|t| t.len() == 8)
+            .map(|t| u64::from(le32(&t[..4])) * 1_000_000_000 + u64::from(le32(&t[4..])))
+            .ok_or_else(|| self.corrupt(here, "message without an 8-byte time"))?;
+        on_msg(conns, conn, time, data);
         Ok(())
     }
 
@@ -296,6 +400,34 @@ mod tests {
         assert_eq!(b.messages.len(), 1);
         let e = Ros1Bag::parse(Path::new("t.bag"), &bag("bz2", &c, &c)).expect_err("bz2");
         assert!(e.to_string().contains("'bz2'"), "{e}");
+    }
+
+    #[test]
+    fn streaming_gives_what_reading_whole_gives_and_names_truncations() {
+        let c = chunk();
+        let whole = bag("none", &c, &c);
+        let dir = std::env::temp_dir().join(format!("tjy_ros1_{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let f = dir.join("t.bag");
+        for n in [whole.len(), whole.len() - 3, MAGIC.len() + 5] {
+            std::fs::write(&f, &whole[..n]).expect("write");
+            let mut got = Vec::new();
+            let streamed = Ros1Bag::stream(&f, &mut |conns, conn, time_ns, data| {
+                assert!(conns.contains_key(&conn), "a message before its connection");
+                got.push(Ros1Message { conn, time_ns, data: data.to_vec() });
+            });
+            match (Ros1Bag::parse(&f, &whole[..n]), streamed) {
+                (Ok(b), Ok(conns)) => {
+                    assert_eq!(b.messages, got);
+                    assert_eq!(b.connections, conns);
+                }
+                (Err(Ros1Error::Corrupt { at: a, .. }), Err(Ros1Error::Corrupt { at: b, .. })) => {
+                    assert_eq!(a, b, "{n} bytes")
+                }
+                (x, y) => panic!("{n} bytes: whole {x:?}, streamed {y:?}"),
+            }
+        }
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]
