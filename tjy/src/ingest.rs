@@ -99,20 +99,28 @@ fn parse_returns(s: &str) -> Result<tjy_cloud::io::ouster::Returns, String> {
     }
 }
 
-/// Whether a file starts as a pcap or pcapng capture, or as a ROS 1 bag (Ouster
-/// packets in both cases).
-fn is_capture(p: &std::path::Path) -> bool {
-    let head = file_head(p);
-    tjy_cloud::io::ouster::is_capture(&head) || tjy_graph::bag::ros1::is_ros1_bag(&head)
+/// Where an input's Ouster packets are, if it holds them: told by its first bytes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Packets {
+    /// A pcap or pcapng capture.
+    Capture,
+    /// A ROS 1 bag (of ouster-ros).
+    Ros1Bag,
 }
 
-fn file_head(p: &std::path::Path) -> Vec<u8> {
+fn packets_in(p: &std::path::Path) -> Option<Packets> {
     use std::io::Read;
     let mut head = Vec::new();
     if let Ok(f) = std::fs::File::open(p) {
         let _ = f.take(16).read_to_end(&mut head);
     }
-    head
+    if tjy_cloud::io::ouster::is_capture(&head) {
+        Some(Packets::Capture)
+    } else if tjy_graph::bag::ros1::is_ros1_bag(&head) {
+        Some(Packets::Ros1Bag)
+    } else {
+        None
+    }
 }
 
 /// Where the frames of Ouster inputs go as they are decoded: each becomes a message at
@@ -132,6 +140,11 @@ struct FrameSink<'a> {
 }
 
 impl FrameSink<'_> {
+    fn take_frame(&mut self, f: &tjy_cloud::io::ouster::Frame, lut: &tjy_cloud::io::ouster::XyzLut) {
+        let cloud = tjy_cloud::io::ouster::frame_cloud(f, lut, self.a.ouster_returns);
+        self.take(cloud, tjy_cloud::io::ouster::frame_stamp(f));
+    }
+
     fn take(&mut self, c: Cloud, stamp: u64) {
         if self.error.is_some() {
             return;
@@ -174,7 +187,7 @@ fn read_capture(a: &IngestArgs, p: &std::path::Path, sink: &mut FrameSink<'_>) -
 /// metadata from `--ouster-meta` or the bag's own metadata topic (a `std_msgs/String`);
 /// its frames into `sink`; returns its summary.
 fn read_ros1_ouster(a: &IngestArgs, p: &std::path::Path, sink: &mut FrameSink<'_>) -> Result<serde_json::Value> {
-    use tjy_cloud::io::ouster::{frame_cloud, frame_stamp, Decoder, SensorInfo};
+    use tjy_cloud::io::ouster::{Decoder, SensorInfo};
     use tjy_graph::bag::ros1::{ros1_bytes, Ros1Bag, Ros1Connection};
     let is_lidar = |c: &Ros1Connection| c.msgtype.ends_with("/PacketMsg") && c.topic.contains("lidar");
     let is_meta = |c: &Ros1Connection| c.msgtype == "std_msgs/String" && c.topic.ends_with("metadata");
@@ -220,12 +233,12 @@ fn read_ros1_ouster(a: &IngestArgs, p: &std::path::Path, sink: &mut FrameSink<'_
             None => malformed += 1,
         }
         for f in dec.take_done() {
-            sink.take(frame_cloud(&f, &lut, a.ouster_returns), frame_stamp(&f));
+            sink.take_frame(&f, &lut);
         }
     })?;
     let (rest, mut stats) = dec.finish(p)?;
     for f in rest {
-        sink.take(frame_cloud(&f, &lut, a.ouster_returns), frame_stamp(&f));
+        sink.take_frame(&f, &lut);
     }
     stats.captured = messages;
     stats.not_udp = malformed;
@@ -345,7 +358,9 @@ pub fn run(a: IngestArgs) -> Result<()> {
     let needs_msg = a.to_bag.is_some() || a.publish.is_some();
     let xyz = if a.xyz_f32 { XyzType::F32 } else { XyzType::F64 };
     // Ouster inputs give one message per frame (with --to-bag / --publish), streamed.
-    let captures = a.inputs.iter().filter(|p| !a.drive && is_capture(p)).count();
+    // What each input is, read once.
+    let kinds: Vec<Option<Packets>> = a.inputs.iter().map(|p| if a.drive { None } else { packets_in(p) }).collect();
+    let captures = kinds.iter().flatten().count();
     if needs_msg && captures > 0 && captures < a.inputs.len() {
         bail!("--to-bag / --publish with Ouster captures writes one message per frame: give only captures, or convert the other files apart");
     }
@@ -367,13 +382,12 @@ pub fn run(a: IngestArgs) -> Result<()> {
         fields: Vec::new(),
         error: None,
     };
-    for p in &a.inputs {
-        if !a.drive && is_capture(p) {
+    for (p, kind) in a.inputs.iter().zip(&kinds) {
+        if let Some(kind) = kind {
             let points0 = sink.points;
-            let read = if tjy_graph::bag::ros1::is_ros1_bag(&file_head(p)) {
-                read_ros1_ouster(&a, p, &mut sink)
-            } else {
-                read_capture(&a, p, &mut sink)
+            let read = match kind {
+                Packets::Ros1Bag => read_ros1_ouster(&a, p, &mut sink),
+                Packets::Capture => read_capture(&a, p, &mut sink),
             };
             let failed = match (read, sink.error.take()) {
                 (Err(e), _) => Some(e),

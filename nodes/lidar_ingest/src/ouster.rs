@@ -194,13 +194,8 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
             }
             Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
                 if last.elapsed() >= idle {
-                    // The sensor fell silent: publish what is held, start afresh.
-                    let held = std::mem::replace(&mut dec, Decoder::new(&info));
-                    let stats = held.stats.clone();
-                    if let Ok((frames, _)) = held.finish(Path::new(&p.metadata)) {
-                        out.send(frames)?;
-                    }
-                    dec.stats = stats;
+                    // The sensor fell silent: publish what is held.
+                    out.send(dec.flush())?;
                     last = Instant::now();
                 }
             }
@@ -208,9 +203,7 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
             Err(e) => return Err(format!("{name}: receiving on port {port}: {e}").into()),
         }
     }
-    if let Ok((frames, _)) = dec.finish(Path::new(&p.metadata)) {
-        out.send(frames)?;
-    }
+    out.send(dec.flush())?;
     tracing::info!(parent: node.span(), published = out.published, "stopped");
     Ok(())
 }

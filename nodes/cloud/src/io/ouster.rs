@@ -48,7 +48,6 @@ use pcap_file::pcap::PcapParser;
 use pcap_file::pcapng::{Block, PcapNgParser};
 use pcap_file::DataLink;
 use serde_json::Value;
-use std::collections::BTreeMap;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
@@ -691,7 +690,7 @@ impl<'a> Decoder<'a> {
     pub fn new(info: &'a SensorInfo) -> Self {
         Self {
             info,
-            asm: Assembler { info, open: BTreeMap::new(), order: Vec::new(), done: Vec::new() },
+            asm: Assembler { info, open: Vec::new(), done: Vec::new() },
             stats: CaptureStats::default(),
             seen_ids: None,
         }
@@ -729,6 +728,13 @@ impl<'a> Decoder<'a> {
         done
     }
 
+    /// Closes every open frame and returns the frames not yet taken, oldest first: what a
+    /// silent sensor has sent so far.
+    pub fn flush(&mut self) -> Vec<Frame> {
+        self.asm.close_all();
+        self.take_done()
+    }
+
     /// The frames not yet taken, oldest first (every frame still open is closed), and
     /// the counts.
     ///
@@ -736,8 +742,7 @@ impl<'a> Decoder<'a> {
     /// [`IoError::BadHeader`] (naming `path`) when every lidar packet came from another
     /// sensor session than the metadata's: its beam angles would place the points wrong.
     pub fn finish(mut self, path: &Path) -> Result<(Vec<Frame>, CaptureStats), IoError> {
-        self.asm.close_all();
-        let frames = self.take_done();
+        let frames = self.flush();
         let (info, st) = (self.info, self.stats);
         if st.lidar_packets == 0 && st.id_mismatch > 0 {
             let (init, sn) = self.seen_ids.unwrap_or_default();
@@ -868,25 +873,19 @@ fn udp_payload<'a>(
         DataLink::ETHERNET => SlicedPacket::from_ethernet(data),
         // Linux cooked headers are read by hand: the protocol field is an EtherType
         // whatever the ARPHRD type says (recorders, the Ouster SDK's among them, write 0).
-        DataLink::LINUX_SLL => {
-            if data.len() < 16 {
-                return Ok(Udp::Other);
-            }
-            SlicedPacket::from_ether_type(EtherType(u16::from_be_bytes([data[14], data[15]])), &data[16..])
-        }
+        DataLink::LINUX_SLL => match data.get(14..) {
+            Some([a, b, rest @ ..]) => SlicedPacket::from_ether_type(EtherType(u16::from_be_bytes([*a, *b])), rest),
+            _ => return Ok(Udp::Other),
+        },
         DataLink::RAW | DataLink::IPV4 | DataLink::IPV6 => SlicedPacket::from_ip(data),
-        DataLink::LINUX_SLL2 => {
-            if data.len() < 20 {
-                return Ok(Udp::Other);
-            }
-            SlicedPacket::from_ether_type(EtherType(u16::from_be_bytes([data[0], data[1]])), &data[20..])
-        }
-        DataLink::NULL | DataLink::LOOP => {
-            if data.len() < 4 {
-                return Ok(Udp::Other);
-            }
-            SlicedPacket::from_ip(&data[4..])
-        }
+        DataLink::LINUX_SLL2 => match data.get(20..) {
+            Some(rest) => SlicedPacket::from_ether_type(EtherType(u16::from_be_bytes([data[0], data[1]])), rest),
+            None => return Ok(Udp::Other),
+        },
+        DataLink::NULL | DataLink::LOOP => match data.get(4..) {
+            Some(rest) => SlicedPacket::from_ip(rest),
+            None => return Ok(Udp::Other),
+        },
         other => {
             return Err(IoError::Unsupported {
                 path: path.to_path_buf(),
@@ -923,38 +922,36 @@ fn udp_payload<'a>(
 /// rotation can overtake the last ones of this one); a third closes the oldest.
 struct Assembler<'a> {
     info: &'a SensorInfo,
-    open: BTreeMap<u16, Frame>,
-    /// Open frame ids, oldest first.
-    order: Vec<u16>,
+    /// Open frames, oldest first.
+    open: Vec<Frame>,
     done: Vec<Frame>,
 }
 
 impl Assembler<'_> {
     fn frame(&mut self, id: u16) -> &mut Frame {
-        if !self.open.contains_key(&id) {
-            if self.order.len() >= 2 {
-                let old = self.order.remove(0);
-                if let Some(f) = self.open.remove(&old) {
-                    self.close(f);
+        let at = match self.open.iter().position(|f| f.frame_id == id) {
+            Some(at) => at,
+            None => {
+                if self.open.len() >= 2 {
+                    let old = self.open.remove(0);
+                    self.close(old);
                 }
+                self.open.push(Frame::new(id, self.info));
+                self.open.len() - 1
             }
-            self.order.push(id);
-            self.open.insert(id, Frame::new(id, self.info));
-        }
-        self.open.entry(id).or_insert_with(|| Frame::new(id, self.info))
+        };
+        &mut self.open[at]
     }
 
+    /// Only columns of the window are ever received ([`Assembler::packet`]).
     fn close(&mut self, mut f: Frame) {
-        let cols = (0..f.width).filter(|&c| f.received[c] && self.info.in_window(c)).count();
-        f.complete = cols == self.info.window_columns();
+        f.complete = f.columns() == self.info.window_columns();
         self.done.push(f);
     }
 
     fn close_all(&mut self) {
-        for id in std::mem::take(&mut self.order) {
-            if let Some(f) = self.open.remove(&id) {
-                self.close(f);
-            }
+        for f in std::mem::take(&mut self.open) {
+            self.close(f);
         }
     }
 
