@@ -83,3 +83,35 @@ for p, (ph, ch, cf, px, pf) in enumerate(layouts):
         name = f"profile{p}" + ("_frag" if frag else "")
         open(f"{out}/{name}.seed", "wb").write(bytes([p]) + head + recs)
 PY
+# ROS 1 bags (the first byte 0xff: the input as it is, magic line included): small bags
+# written by the independent `rosbags` writer in each chunk compression (when the peer
+# venv exists), and the head of the real ouster-ros bag.
+mkdir -p "$here/corpus/ros1"
+{ printf '\377'; head -c "$max" "$data/bags/ouster/512x10_raw.bag"; } >"$here/corpus/ros1/ouster.head"
+py="$here/../.venv/bin/python"
+if [[ -x "$py" ]]; then
+  "$py" - "$here/corpus/ros1" <<'PY'
+import sys
+from pathlib import Path
+from rosbags.rosbag1 import Writer
+from rosbags.typesys import Stores, get_typestore
+ts = get_typestore(Stores.ROS1_NOETIC)
+String = ts.types['std_msgs/msg/String']
+out = Path(sys.argv[1])
+for name, fmt in [('none', None), ('bz2', Writer.CompressionFormat.BZ2), ('lz4', Writer.CompressionFormat.LZ4)]:
+    tmp = out / f'{name}.tmp'
+    tmp.unlink(missing_ok=True)
+    w = Writer(tmp)
+    if fmt is not None:
+        w.set_compression(fmt)
+    w.chunk_threshold = 64
+    w.open()
+    a = w.add_connection('/a', String.__msgtype__, typestore=ts)
+    b = w.add_connection('/b', String.__msgtype__, typestore=ts)
+    for i in range(6):
+        w.write(a if i % 2 else b, 10**9 * i + 7, ts.serialize_ros1(String(data=f'm{i}'), a.msgtype))
+    w.close()
+    (out / f'{name}.bag.seed').write_bytes(b'\xff' + tmp.read_bytes())
+    tmp.unlink()
+PY
+fi

@@ -10,6 +10,7 @@ pub mod pointcloud;
 #[cfg(feature = "random")]
 pub mod random;
 pub mod registry;
+pub mod ros1;
 pub mod shm;
 pub mod types;
 

@@ -50,6 +50,31 @@ pub enum BagCommand {
     /// Record topics into a new bag folder (MCAP, profile ros2, + metadata.yaml) until
     /// Ctrl-C, SIGTERM or --duration.
     Record(RecordArgs),
+    /// Convert a ROS 1 bag (`.bag`, format 2.0; chunks none, bz2 or lz4) into a new ROS 2
+    /// bag folder (MCAP + metadata.yaml): every message rewritten as CDR along the
+    /// definition the bag carries (`Header.seq` dropped), with its record time.
+    Convert(ConvertArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct ConvertArgs {
+    /// The ROS 1 bag.
+    pub src: PathBuf,
+    /// The new bag folder (must not exist).
+    pub dst: PathBuf,
+    /// Only these topics (repeatable; default: all).
+    #[arg(long = "topic")]
+    pub topics: Vec<String>,
+    /// Count and skip messages that do not match their definition (and topics whose
+    /// definition cannot be read) instead of stopping at the first.
+    #[arg(long)]
+    pub skip_malformed: bool,
+    /// Chunk compression of the output: zstd, lz4 or none.
+    #[arg(long, default_value = "zstd")]
+    pub compression: BagCompression,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Args, Debug)]
@@ -826,6 +851,30 @@ pub fn run(c: BagCommand) -> Result<()> {
         BagCommand::Play(a) => {
             let ctx = GraphContext::with_backend(a.transport);
             play_with(a, ctx, Stop::from_signals())
+        }
+        BagCommand::Convert(a) => {
+            let opts = tjy_graph::bag::from_ros1::ConvertOptions {
+                topics: a.topics,
+                skip_malformed: a.skip_malformed,
+                bag: tjy_graph::bag::BagOptions { compression: a.compression, ..Default::default() },
+            };
+            let s = tjy_graph::bag::from_ros1::convert_ros1(&a.src, &a.dst, &opts).map_err(anyhow::Error::new)?;
+            if a.json {
+                println!("{}", serde_json::to_string(&s)?);
+            } else {
+                println!("{} → {}: {} messages, {} skipped", s.src.display(), s.dst.display(), s.messages, s.skipped);
+                for (name, t) in &s.topics {
+                    let latched = if t.latched { "  latched" } else { "" };
+                    println!("  {name:<40} {:<40} {:>8} msgs{latched}", t.msgtype, t.messages);
+                    if let Some(e) = &t.first_error {
+                        println!("    {} skipped; first: {e}", t.skipped);
+                    }
+                }
+            }
+            if s.skipped > 0 {
+                eprintln!("tjy bag convert: {} message(s) skipped (see the topics above)", s.skipped);
+            }
+            Ok(())
         }
         BagCommand::Info(a) => {
             let info = match tjy_graph::bag::info(&a.bag, a.scan) {

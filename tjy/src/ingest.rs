@@ -199,6 +199,7 @@ fn read_ros1_ouster(a: &IngestArgs, p: &std::path::Path, sink: &mut FrameSink<'_
             let text = ros1_bytes(data).and_then(|b| std::str::from_utf8(b).ok()).map(str::to_string);
             meta_text = Some((conns[&conn].topic.clone(), text));
         }
+        std::ops::ControlFlow::Continue(())
     })?;
     let topics: Vec<String> = conns.values().map(|c| format!("{} ({})", c.topic, c.msgtype)).collect();
     if !conns.values().any(is_lidar) {
@@ -226,7 +227,7 @@ fn read_ros1_ouster(a: &IngestArgs, p: &std::path::Path, sink: &mut FrameSink<'_
     Ros1Bag::stream(p, &mut |conns, conn, time_ns, data| {
         messages += 1;
         if !conns.get(&conn).is_some_and(is_lidar) {
-            return;
+            return std::ops::ControlFlow::Continue(());
         }
         match ros1_bytes(data) {
             Some(buf) => dec.push(buf, time_ns),
@@ -235,6 +236,7 @@ fn read_ros1_ouster(a: &IngestArgs, p: &std::path::Path, sink: &mut FrameSink<'_
         for f in dec.take_done() {
             sink.take_frame(&f, &lut);
         }
+        std::ops::ControlFlow::Continue(())
     })?;
     let (rest, mut stats) = dec.finish(p)?;
     for f in rest {

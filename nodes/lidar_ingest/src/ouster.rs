@@ -5,9 +5,12 @@
 //!
 //! The sensor's metadata JSON (beam angles, data profile: saved from the sensor's HTTP API
 //! or by the Ouster SDK) is a file; this node does not configure the sensor. Each cloud
-//! is stamped with the node clock's time of its rotation's first packet (receive time,
-//! like ouster-ros's `TIME_FROM_ROS_TIME`); the per-column sensor time is in the `t`
-//! field. A rotation is published when packets of the rotation after next arrive, or
+//! is stamped (`timestamp_mode`) with the node clock's time of its rotation's first
+//! packet (`ros_time`, the default: receive time, like ouster-ros's `TIME_FROM_ROS_TIME`),
+//! or with the sensor's own time of its first column (`sensor`, for a sensor synchronised
+//! by PTP or a GNSS sync pulse, as ouster-ros's `TIME_FROM_PTP_1588` /
+//! `TIME_FROM_SYNC_PULSE_IN`; `sensor_time_offset_s` shifts it, e.g. −37 s for a PTP
+//! grandmaster on TAI). The per-column sensor time is in the `t` field either way. A rotation is published when packets of the rotation after next arrive, or
 //! when the sensor falls silent for `idle_flush_s` (so at most two rotations are held).
 //! Datagrams that are not lidar packets of the metadata's profile (another profile,
 //! another sensor session, a truncated datagram) are counted, logged and skipped; the
@@ -18,7 +21,9 @@ use serde::{Deserialize, Serialize};
 use std::net::UdpSocket;
 use std::path::Path;
 use std::time::{Duration, Instant};
-use tjy_cloud::io::ouster::{frame_cloud, frame_stamp, CaptureStats, Decoder, Frame, Returns, SensorInfo};
+use tjy_cloud::io::ouster::{
+    frame_cloud, frame_stamp, sensor_stamp, CaptureStats, Decoder, Frame, Returns, SensorInfo,
+};
 use tjy_cloud::XyzType;
 use tjy_graph::launch::{NodeKind, RunError, Stop};
 use tjy_graph::{Node, Publisher, Qos};
@@ -44,6 +49,9 @@ fn rcvbuf() -> usize {
 }
 fn idle() -> f64 {
     0.5
+}
+fn ros_time() -> String {
+    "ros_time".into()
 }
 
 /// Params of the `ouster_driver` node.
@@ -75,6 +83,14 @@ pub struct OusterDriverParams {
     /// Seconds without packets after which the rotations held are published.
     #[serde(default = "idle")]
     pub idle_flush_s: f64,
+    /// The clouds' stamp: `ros_time` (the node clock when the rotation's first packet
+    /// arrived) or `sensor` (the sensor's time of the rotation's first column).
+    #[serde(default = "ros_time")]
+    pub timestamp_mode: String,
+    /// Seconds added to the sensor's time in `sensor` mode (−37 for a PTP grandmaster
+    /// that serves TAI, to stamp in UTC).
+    #[serde(default)]
+    pub sensor_time_offset_s: f64,
 }
 
 fn parse_returns(s: &str) -> Option<Returns> {
@@ -114,6 +130,8 @@ struct Out<'a> {
     returns: Returns,
     xyz: XyzType,
     frame_id: &'a str,
+    /// `Some(offset_ns)`: stamp with the sensor's time plus the offset.
+    sensor_time: Option<i64>,
     published: u64,
 }
 
@@ -121,7 +139,10 @@ impl Out<'_> {
     fn send(&mut self, frames: Vec<Frame>) -> Result<(), RunError> {
         for f in frames {
             let cloud = frame_cloud(&f, &self.lut, self.returns);
-            let stamp = i64::try_from(frame_stamp(&f)).unwrap_or(i64::MAX);
+            let stamp = match self.sensor_time {
+                Some(offset) => i64::try_from(sensor_stamp(&f)).unwrap_or(i64::MAX).saturating_add(offset),
+                None => i64::try_from(frame_stamp(&f)).unwrap_or(i64::MAX),
+            };
             let msg = tjy_cloud::to_pointcloud2(&cloud, Header::new(stamp, self.frame_id), self.xyz);
             self.publisher.publish(msg)?;
             self.published += 1;
@@ -138,6 +159,20 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
     if !(p.idle_flush_s > 0.0 && p.idle_flush_s <= 60.0) {
         return Err(format!("{name}: idle_flush_s {} is out of range (0, 60]", p.idle_flush_s).into());
     }
+    let sensor_time = match p.timestamp_mode.as_str() {
+        "ros_time" => None,
+        "sensor" if p.sensor_time_offset_s.is_finite() && p.sensor_time_offset_s.abs() <= 86_400.0 => {
+            Some((p.sensor_time_offset_s * 1e9).round() as i64)
+        }
+        "sensor" => {
+            return Err(format!(
+                "{name}: sensor_time_offset_s {} is out of range [-86400, 86400]",
+                p.sensor_time_offset_s
+            )
+            .into())
+        }
+        other => return Err(format!("{name}: timestamp_mode '{other}': expected ros_time or sensor").into()),
+    };
     let info = SensorInfo::read(Path::new(&p.metadata)).map_err(|e| format!("{name}: metadata: {e}"))?;
     let port = if p.port != 0 { p.port } else { info.udp_port_lidar.unwrap_or(7502) };
     let sock = UdpSocket::bind((p.bind.as_str(), port)).map_err(|e| format!("{name}: bind {}:{port}: {e}", p.bind))?;
@@ -158,6 +193,7 @@ fn run(node: &Node, stop: &Stop) -> Result<(), RunError> {
         returns,
         xyz: if p.xyz_f32 { XyzType::F32 } else { XyzType::F64 },
         frame_id: &p.frame_id,
+        sensor_time,
         published: 0,
     };
     tracing::info!(

@@ -768,14 +768,21 @@ pub fn frame_clouds(frames: &[Frame], info: &SensorInfo, returns: Returns) -> Ve
 }
 
 /// A frame's time (ns since the epoch): when the capture recorded its first packet, else
-/// the sensor's time of its first column.
+/// the sensor's time of its first column ([`sensor_stamp`]).
 pub fn frame_stamp(f: &Frame) -> u64 {
-    let first_column = f.received.iter().position(|&r| r).map_or(0, |c| f.timestamp_ns[c]);
     if f.capture_ns > 0 {
         f.capture_ns
     } else {
-        first_column
+        sensor_stamp(f)
     }
+}
+
+/// The sensor's own time of a frame's first received column (ns; 0 when no column
+/// arrived): on the sensor's clock, which is the epoch's time when the sensor is
+/// synchronised by PTP (TAI, not UTC, on most grandmasters) or by a GNSS sync pulse, and
+/// the time since its boot otherwise.
+pub fn sensor_stamp(f: &Frame) -> u64 {
+    f.received.iter().position(|&r| r).map_or(0, |c| f.timestamp_ns[c])
 }
 
 /// The part of a capture being parsed: `buf[pos..]` is unparsed, `buf[0]` is at file

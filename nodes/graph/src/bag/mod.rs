@@ -1,6 +1,7 @@
 //! MCAP bags (profile `ros2`, `ros2msg` schemas, `cdr` messages), as rosbag2 writes them.
 
 mod direct;
+pub mod from_ros1;
 pub mod read;
 pub mod ros1;
 pub mod write;

@@ -5,15 +5,18 @@
 //! The file is a sequence of records, each a header of `name=value` fields (the `op`
 //! field gives its kind) and a data block: the bag header, chunks holding connection and
 //! message records, then the index (connections again, chunk infos, index data, which
-//! this reader does not need: it walks the chunks in file order). Chunks stored `none` or
-//! `lz4` (an LZ4 frame, as roslz4 writes) are read; `bz2` is refused by name.
+//! this reader does not need: it walks the chunks in file order). Chunks stored `none`,
+//! `bz2` (rosbag's `--bz2`, one bzip2 stream per chunk) or `lz4` (an LZ4 frame, as roslz4
+//! writes) are read; any other compression is refused by name.
 //! [`Ros1Bag::stream`] reads a record at a time (one chunk in memory), [`Ros1Bag::read`]
-//! the whole file. Every
+//! the whole file; both accept the same files and give the same messages or the same
+//! error. Every
 //! length is checked against the bytes that remain, so a truncated or corrupt file is an
 //! error naming its byte offset, never a panic or a huge allocation.
 
 use std::collections::BTreeMap;
 use std::io::Read;
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 
 /// A topic of the bag (a ROS 1 connection).
@@ -24,6 +27,13 @@ pub struct Ros1Connection {
     /// The message type, `package/Name` (ROS 1 spelling: no `msg/`).
     pub msgtype: String,
     pub md5sum: String,
+    /// The full message definition (the `.msg` text, then each type it uses after a
+    /// separator and `MSG: pkg/Name`).
+    pub definition: String,
+    /// The recording node (`callerid`), when the bag says.
+    pub callerid: String,
+    /// A latched topic (`latching=1`): ROS 2 offers such topics transient local.
+    pub latching: bool,
 }
 
 /// One message: its connection, its record time (ns since the epoch) and its ROS 1
@@ -44,11 +54,15 @@ pub enum Ros1Error {
     NotABag { path: PathBuf },
     #[error("{path}: byte {at}: {what}")]
     Corrupt { path: PathBuf, at: u64, what: String },
-    #[error("{path}: byte {at}: chunk compression '{compression}' is not read (none and lz4 are)")]
+    #[error("{path}: byte {at}: chunk compression '{compression}' is not read (none, bz2 and lz4 are)")]
     Compression { path: PathBuf, at: u64, compression: String },
 }
 
 const MAGIC: &[u8] = b"#ROSBAG V2.0\n";
+
+/// The largest chunk read (rosbag closes a chunk past 768 KiB, so only a single message
+/// larger than this would need more): a corrupt size cannot make the reader allocate more.
+pub const MAX_CHUNK: usize = 1 << 30;
 
 /// Whether `head` starts a ROS 1 bag.
 pub fn is_ros1_bag(head: &[u8]) -> bool {
@@ -82,7 +96,7 @@ impl Ros1Bag {
         }
         let mut bag = Ros1Bag::default();
         let mut messages = Vec::new();
-        let p = Parser { path };
+        let p = Parser { path, stopped: std::cell::Cell::new(false) };
         p.records(
             bytes,
             MAGIC.len(),
@@ -90,6 +104,7 @@ impl Ros1Bag {
             &mut bag.connections,
             &mut |_, conn, time_ns, data| {
                 messages.push(Ros1Message { conn, time_ns, data: data.to_vec() });
+                ControlFlow::Continue(())
             },
             true,
         )?;
@@ -99,24 +114,39 @@ impl Ros1Bag {
 
     /// Reads a bag file a record at a time (a chunk held at once, whatever the file's
     /// size), handing each message to `on_msg` with the connections seen so far (a
-    /// message's connection always comes before it); returns every connection.
+    /// message's connection always comes before it); returns every connection. `on_msg`
+    /// returning `Break` stops the reading there (the connections so far are returned).
     ///
     /// # Errors
     /// As [`Ros1Bag::read`].
     pub fn stream(path: &Path, on_msg: &mut OnMessage<'_>) -> Result<BTreeMap<u32, Ros1Connection>, Ros1Error> {
-        use std::io::{Seek, SeekFrom};
         let io = |error| Ros1Error::Io { path: path.to_path_buf(), error };
         let file = std::fs::File::open(path).map_err(io)?;
         let total = file.metadata().map_err(io)?.len();
-        let mut f = std::io::BufReader::with_capacity(1 << 20, file);
+        Self::stream_from(path, std::io::BufReader::with_capacity(1 << 20, file), total, on_msg)
+    }
+
+    /// As [`Ros1Bag::stream`], from any reader of the bag's `total` bytes (`path` names it
+    /// in errors).
+    ///
+    /// # Errors
+    /// As [`Ros1Bag::read`].
+    pub fn stream_from<R: Read + std::io::Seek>(
+        path: &Path,
+        mut f: R,
+        total: u64,
+        on_msg: &mut OnMessage<'_>,
+    ) -> Result<BTreeMap<u32, Ros1Connection>, Ros1Error> {
+        use std::io::SeekFrom;
+        let io = |error| Ros1Error::Io { path: path.to_path_buf(), error };
         let mut magic = [0u8; 13];
         if f.read_exact(&mut magic).is_err() || !is_ros1_bag(&magic) {
             return Err(Ros1Error::NotABag { path: path.to_path_buf() });
         }
-        let p = Parser { path };
+        let p = Parser { path, stopped: std::cell::Cell::new(false) };
         let mut conns = BTreeMap::new();
         let mut at = MAGIC.len() as u64;
-        while at < total {
+        while at < total && !p.stopped.get() {
             let left = total - at;
             let mut len = [0u8; 4];
             if left < 4 {
@@ -139,6 +169,9 @@ impl Ros1Bag {
                 .get("op")
                 .and_then(|v| v.first().copied())
                 .ok_or_else(|| p.corrupt(at, "record without an op field"))?;
+            if !matches!(op, 0x02..=0x07) {
+                return Err(p.corrupt(at, format!("unknown record op 0x{op:02x}")));
+            }
             if matches!(op, 0x02 | 0x05 | 0x07) {
                 let mut data = vec![0u8; dlen as usize];
                 f.read_exact(&mut data).map_err(io)?;
@@ -167,10 +200,12 @@ impl Ros1Bag {
 
 /// What [`Ros1Bag::stream`] calls per message: the connections so far, the message's
 /// connection id, its record time (ns since the epoch) and its ROS 1 serialised bytes.
-pub type OnMessage<'a> = dyn FnMut(&BTreeMap<u32, Ros1Connection>, u32, u64, &[u8]) + 'a;
+pub type OnMessage<'a> = dyn FnMut(&BTreeMap<u32, Ros1Connection>, u32, u64, &[u8]) -> ControlFlow<()> + 'a;
 
 struct Parser<'a> {
     path: &'a Path,
+    /// The caller's `on_msg` asked to stop.
+    stopped: std::cell::Cell<bool>,
 }
 
 impl Parser<'_> {
@@ -189,7 +224,7 @@ impl Parser<'_> {
         top: bool,
     ) -> Result<(), Ros1Error> {
         let mut at = start;
-        while at < b.len() {
+        while at < b.len() && !self.stopped.get() {
             let here = base + at as u64;
             let (header, data, next) = self.record(b, at, here)?;
             let fields = self.fields(header, here)?;
@@ -219,17 +254,19 @@ impl Parser<'_> {
     fn chunk(&self, fields: &BTreeMap<&str, &[u8]>, data: &[u8], here: u64) -> Result<Vec<u8>, Ros1Error> {
         let compression = text(fields.get("compression").copied().unwrap_or(&b"none"[..]));
         let size = u32_field(fields, "size").ok_or_else(|| self.corrupt(here, "chunk without a size"))? as usize;
+        if size > MAX_CHUNK {
+            return Err(self.corrupt(here, format!("chunk of {size} bytes (at most {MAX_CHUNK} are read)")));
+        }
         let body = match compression.as_str() {
             "none" => data.to_vec(),
+            // The stated size bounds the output: no more than one byte past it is ever
+            // decoded, whatever the stream claims.
             "lz4" => {
-                // The stated size bounds the output: no more is ever allocated.
-                let mut out = Vec::with_capacity(size.min(data.len().saturating_mul(255)));
-                let mut dec = lz4::Decoder::new(data).map_err(|e| self.corrupt(here, format!("lz4 chunk: {e}")))?;
-                (&mut dec)
-                    .take(size as u64 + 1)
-                    .read_to_end(&mut out)
-                    .map_err(|e| self.corrupt(here, format!("lz4 chunk: {e}")))?;
-                out
+                let dec = lz4::Decoder::new(data).map_err(|e| self.corrupt(here, format!("lz4 chunk: {e}")))?;
+                self.inflate(dec, size, data.len().saturating_mul(255), here, "lz4")?
+            }
+            "bz2" => {
+                self.inflate(bzip2::read::BzDecoder::new(data), size, data.len().saturating_mul(64), here, "bz2")?
             }
             other => {
                 return Err(Ros1Error::Compression {
@@ -243,6 +280,16 @@ impl Parser<'_> {
             return Err(self.corrupt(here, format!("chunk holds {} bytes, its header says {size}", body.len())));
         }
         Ok(body)
+    }
+
+    /// Up to `size + 1` bytes of a decompressing reader (`most`: what `size` can
+    /// plausibly be, to bound the first allocation).
+    fn inflate(&self, dec: impl Read, size: usize, most: usize, here: u64, what: &str) -> Result<Vec<u8>, Ros1Error> {
+        let mut out = Vec::with_capacity(size.min(most));
+        dec.take(size as u64 + 1)
+            .read_to_end(&mut out)
+            .map_err(|e| self.corrupt(here, format!("{what} chunk: {e}")))?;
+        Ok(out)
     }
 
     fn connection(
@@ -260,7 +307,10 @@ impl Parser<'_> {
             .map(|t| text(t))
             .ok_or_else(|| self.corrupt(here, format!("connection {id} ({topic}) without a type")))?;
         let md5sum = info.get("md5sum").map(|t| text(t)).unwrap_or_default();
-        conns.entry(id).or_insert(Ros1Connection { id, topic, msgtype, md5sum });
+        let definition = info.get("message_definition").map(|t| text(t)).unwrap_or_default();
+        let callerid = info.get("callerid").map(|t| text(t)).unwrap_or_default();
+        let latching = info.get("latching").is_some_and(|t| t.first() == Some(&b'1'));
+        conns.entry(id).or_insert(Ros1Connection { id, topic, msgtype, md5sum, definition, callerid, latching });
         Ok(())
     }
 
@@ -278,7 +328,9 @@ impl Parser<'_> {
             .filter(|t| t.len() == 8)
             .map(|t| u64::from(le32(&t[..4])) * 1_000_000_000 + u64::from(le32(&t[4..])))
             .ok_or_else(|| self.corrupt(here, "message without an 8-byte time"))?;
-        on_msg(conns, conn, time, data);
+        if on_msg(conns, conn, time, data).is_break() {
+            self.stopped.set(true);
+        }
         Ok(())
     }
 
@@ -390,7 +442,7 @@ mod tests {
     }
 
     #[test]
-    fn lz4_chunks_read_and_bz2_is_refused_by_name() {
+    fn lz4_and_bz2_chunks_read_and_others_are_refused_by_name() {
         let c = chunk();
         let mut enc = lz4::EncoderBuilder::new().build(Vec::new()).expect("encoder");
         std::io::Write::write_all(&mut enc, &c).expect("compress");
@@ -398,8 +450,16 @@ mod tests {
         res.expect("finish");
         let b = Ros1Bag::parse(Path::new("t.bag"), &bag("lz4", &c, &z)).expect("lz4 bag");
         assert_eq!(b.messages.len(), 1);
-        let e = Ros1Bag::parse(Path::new("t.bag"), &bag("bz2", &c, &c)).expect_err("bz2");
-        assert!(e.to_string().contains("'bz2'"), "{e}");
+        let mut enc = bzip2::write::BzEncoder::new(Vec::new(), bzip2::Compression::best());
+        std::io::Write::write_all(&mut enc, &c).expect("compress");
+        let z = enc.finish().expect("finish");
+        let b = Ros1Bag::parse(Path::new("t.bag"), &bag("bz2", &c, &z)).expect("bz2 bag");
+        assert_eq!(b.messages.len(), 1);
+        // A corrupt stream is an error naming the chunk, never a short read taken as whole.
+        let e = Ros1Bag::parse(Path::new("t.bag"), &bag("bz2", &c, &z[..z.len() / 2])).expect_err("cut bz2");
+        assert!(e.to_string().contains("bz2 chunk") || e.to_string().contains("holds"), "{e}");
+        let e = Ros1Bag::parse(Path::new("t.bag"), &bag("zstd", &c, &c)).expect_err("zstd");
+        assert!(e.to_string().contains("'zstd'"), "{e}");
     }
 
     #[test]
@@ -415,6 +475,7 @@ mod tests {
             let streamed = Ros1Bag::stream(&f, &mut |conns, conn, time_ns, data| {
                 assert!(conns.contains_key(&conn), "a message before its connection");
                 got.push(Ros1Message { conn, time_ns, data: data.to_vec() });
+                ControlFlow::Continue(())
             });
             match (Ros1Bag::parse(&f, &whole[..n]), streamed) {
                 (Ok(b), Ok(conns)) => {
