@@ -115,3 +115,22 @@ for name, fmt in [('none', None), ('bz2', Writer.CompressionFormat.BZ2), ('lz4',
     tmp.unlink()
 PY
 fi
+# ROS 1 messages for the transcoder (the first byte picks the definition: 0 test_pkg/All,
+# 1 sensor_msgs/PointCloud2, 2 test_pkg/Deep; see fuzz_targets/ros1_cdr.rs).
+mkdir -p "$here/corpus/ros1_cdr"
+python3 - "$here/corpus/ros1_cdr" <<'PY'
+import struct, sys
+out = sys.argv[1]
+def s(t): return struct.pack('<I', len(t)) + t
+hdr = struct.pack('<III', 7, 100, 5) + s(b'map')
+inner = lambda k: bytes([k]) + struct.pack('<d', k / 2) + s(b'in%d' % k)
+all_ = (hdr + b'\xfe\xc8\x01' + struct.pack('<hQfd', -3, 2**63, 1.5, -2.0) + struct.pack('<IIii', 9, 10, -1, 11)
+        + s(b'odd') + struct.pack('<3d', 1, 2, 3) + struct.pack('<I', 3) + b'\x01\x02\x03'
+        + struct.pack('<I', 2) + s(b'') + s(b'xyz') + struct.pack('<I', 1) + inner(4) + inner(0) + inner(1)
+        + struct.pack('<I', 2) + struct.pack('<ii', 5, -5))
+fields = b''.join(s(n) + struct.pack('<IBI', 4 * k, 7, 1) for k, n in enumerate([b'x', b'y', b'z']))
+pc = hdr + struct.pack('<II', 1, 2) + struct.pack('<I', 3) + fields + b'\x00' + struct.pack('<II', 12, 24) + struct.pack('<I', 24) + bytes(range(24)) + b'\x01'
+deep = struct.pack('<I', 1) + struct.pack('<I', 1) + struct.pack('<I', 2) + s(b'a') + s(b'bc') + b'\x03' + struct.pack('<d', 0.25)
+for k, (name, body) in enumerate([('all', all_), ('pointcloud2', pc), ('deep', deep)]):
+    open(f'{out}/{name}.seed', 'wb').write(bytes([k]) + body)
+PY

@@ -14,6 +14,7 @@
 //! - `std_msgs/Header` loses its `seq` (ROS 2's has none); `time` and `duration` become
 //!   `builtin_interfaces/Time` and `Duration`, the same 8 bytes;
 //! - ROS 1 `byte` is `int8` and `char` is `uint8`, which is what ROS 2 calls them;
+//! - a `bool` is any byte in ROS 1 (non-zero is true) and 0 or 1 in CDR: it becomes 0 or 1;
 //! - a message without fields is one byte, as rosidl gives it one
 //!   (`structure_needs_at_least_one_member`);
 //! - field names are written in lower case, as ROS 2 requires (its ports of ROS 1 types
@@ -366,6 +367,13 @@ impl<'a> Transcode<'a> {
             }
         };
         match ty.base {
+            // ROS 1 reads any non-zero byte as true; CDR allows only 0 and 1.
+            BaseType::Primitive(Primitive::Bool) => {
+                let block = self.take(count)?;
+                for &b in block {
+                    self.out.write_raw(&[u8::from(b != 0)]);
+                }
+            }
             // Numbers: one aligned block copy (both are little-endian).
             BaseType::Primitive(p) if p != Primitive::String => {
                 if count > 0 {
@@ -399,6 +407,11 @@ impl<'a> Transcode<'a> {
                 self.out.write_u32(n as u32 + 1);
                 self.out.write_raw(s);
                 self.out.write_raw(&[0]);
+                Ok(())
+            }
+            BaseType::Primitive(Primitive::Bool) => {
+                let b = self.take(1)?[0];
+                self.out.write_raw(&[u8::from(b != 0)]);
                 Ok(())
             }
             BaseType::Primitive(p) => {
@@ -576,6 +589,11 @@ MSG: test_pkg/Empty
         huge[at..at + 4].copy_from_slice(&u32::MAX.to_le_bytes());
         let e = t.to_cdr(&huge).expect_err("huge count");
         assert!(e.path.ends_with(".data") && e.what.contains("elements"), "{e}");
+        // A ROS 1 bool of any non-zero byte is true: CDR's 1 (found by the ros1_cdr fuzzer).
+        let b = Ros1Type::new("a/B", "bool x\nbool[] xs\n").expect("def");
+        let cdr = b.to_cdr(&[16, 2, 0, 0, 0, 0, 200]).expect("bools");
+        assert_eq!(cdr[4..], [1, 0, 0, 0, 2, 0, 0, 0, 0, 1]);
+        assert!(Schema::parse(b.ros2_name(), b.ros2_text()).expect("text").decode(&cdr).is_ok());
         assert!(Ros1Type::new("a/B", "wstring w\n").is_err());
         assert!(Ros1Type::new("a/B", "int32[<=3] v\n").is_err());
     }
