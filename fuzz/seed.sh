@@ -116,7 +116,8 @@ for name, fmt in [('none', None), ('bz2', Writer.CompressionFormat.BZ2), ('lz4',
 PY
 fi
 # ROS 1 messages for the transcoder (the first byte picks the definition: 0 test_pkg/All,
-# 1 sensor_msgs/PointCloud2, 2 test_pkg/Deep; see fuzz_targets/ros1_cdr.rs).
+# 1 sensor_msgs/PointCloud2, 2 visualization_msgs/Marker, 3 test_pkg/Deep; see
+# fuzz_targets/ros1_cdr.rs).
 mkdir -p "$here/corpus/ros1_cdr"
 python3 - "$here/corpus/ros1_cdr" <<'PY'
 import struct, sys
@@ -131,6 +132,9 @@ all_ = (hdr + b'\xfe\xc8\x01' + struct.pack('<hQfd', -3, 2**63, 1.5, -2.0) + str
 fields = b''.join(s(n) + struct.pack('<IBI', 4 * k, 7, 1) for k, n in enumerate([b'x', b'y', b'z']))
 pc = hdr + struct.pack('<II', 1, 2) + struct.pack('<I', 3) + fields + b'\x00' + struct.pack('<II', 12, 24) + struct.pack('<I', 24) + bytes(range(24)) + b'\x01'
 deep = struct.pack('<I', 1) + struct.pack('<I', 1) + struct.pack('<I', 2) + s(b'a') + s(b'bc') + b'\x03' + struct.pack('<d', 0.25)
-for k, (name, body) in enumerate([('all', all_), ('pointcloud2', pc), ('deep', deep)]):
+marker = (hdr + s(b'ns') + struct.pack('<iii', 3, 2, 0) + struct.pack('<7d', 1, 2, 3, 0, 0, 0, 1) + struct.pack('<3d', 1, 1, 1)
+          + struct.pack('<4f', 1, 0, 0, 1) + struct.pack('<ii', 1, 0) + b'\x01' + struct.pack('<I', 2) + struct.pack('<6d', 0, 0, 0, 1, 1, 1)
+          + struct.pack('<I', 1) + struct.pack('<4f', 0, 1, 0, 1) + s(b'hello') + s(b'package://m.dae') + b'\x00')
+for k, (name, body) in enumerate([('all', all_), ('pointcloud2', pc), ('marker', marker), ('deep', deep)]):
     open(f'{out}/{name}.seed', 'wb').write(bytes([k]) + body)
 PY

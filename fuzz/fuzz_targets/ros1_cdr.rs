@@ -8,6 +8,7 @@ use libfuzzer_sys::fuzz_target;
 use std::sync::OnceLock;
 use tjy_msgs::dynamic::Schema;
 use tjy_msgs::ros1::Ros1Type;
+use tjy_msgs::RosMessage;
 
 const SEP: &str = "================================================================================\n";
 
@@ -33,6 +34,21 @@ fn definitions() -> &'static [(Ros1Type, Schema)] {
                      MSG: sensor_msgs/PointField\nuint8 INT8=1\nstring name\nuint32 offset\nuint8 datatype\nuint32 count\n"
                 ),
             ),
+            // ROS 1's Marker: tjy's ROS 2 Marker has more fields, so it is migrated.
+            (
+                "visualization_msgs/Marker",
+                format!(
+                    "uint8 ARROW=0\nHeader header\nstring ns\nint32 id\nint32 type\nint32 action\n\
+                     geometry_msgs/Pose pose\ngeometry_msgs/Vector3 scale\nstd_msgs/ColorRGBA color\n\
+                     duration lifetime\nbool frame_locked\ngeometry_msgs/Point[] points\n\
+                     std_msgs/ColorRGBA[] colors\nstring text\nstring mesh_resource\n\
+                     bool mesh_use_embedded_materials\n{header}{SEP}MSG: geometry_msgs/Pose\nPoint position\n\
+                     Quaternion orientation\n{SEP}MSG: geometry_msgs/Point\nfloat64 x\nfloat64 y\nfloat64 z\n\
+                     {SEP}MSG: geometry_msgs/Quaternion\nfloat64 x\nfloat64 y\nfloat64 z\nfloat64 w\n\
+                     {SEP}MSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z\n\
+                     {SEP}MSG: std_msgs/ColorRGBA\nfloat32 r\nfloat32 g\nfloat32 b\nfloat32 a\n"
+                ),
+            ),
             ("test_pkg/Deep", format!("Deep2[] a\n{SEP}MSG: test_pkg/Deep2\nDeep3[] b\nfloat64 x\n{SEP}MSG: test_pkg/Deep3\nstring[] c\nint8 y\n")),
         ];
         texts
@@ -51,6 +67,10 @@ fuzz_target!(|data: &[u8]| {
     let defs = definitions();
     let (t, ros2) = &defs[pick as usize % defs.len()];
     if let Ok(cdr) = t.to_cdr(msg) {
+        if pick as usize % defs.len() == 2 {
+            // The migrated Marker decodes as tjy's own type.
+            assert!(tjy_msgs::Marker::from_cdr(&cdr).is_ok());
+        }
         if let Err(e) = ros2.decode(&cdr) {
             // A ROS 1 string need not be UTF-8 (copied as it is); nothing else may fail.
             assert!(matches!(e.kind, tjy_msgs::CdrErrorKind::InvalidUtf8), "{e}");

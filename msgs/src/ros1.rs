@@ -22,8 +22,14 @@
 //!
 //! The ROS 2 schema text ([`Ros1Type::ros2_text`]) is this crate's own definition where
 //! it defines the type and its wire form is the converted one (so `sensor_msgs/msg/Imu`
-//! decodes by its ROS 2 field names, `CameraInfo.k` rather than ROS 1's `K`), else the
-//! ROS 1 definition rewritten in ROS 2 terms.
+//! decodes by its ROS 2 field names, `CameraInfo.k` rather than ROS 1's `K`). Where this
+//! crate defines the type with other fields (ROS 2 added `texture`, `uv_coordinates` and
+//! `mesh_file` to `visualization_msgs/Marker`), the message is migrated to that
+//! definition: fields matched by (lower-case) name, those ROS 2 added given their default
+//! (zero, empty, or the definition's own), those it removed dropped; this needs every
+//! field of both to be of one kind (numbers, strings, messages alike in turn), else the
+//! type keeps its ROS 1 layout. Any other type is the ROS 1 definition rewritten in ROS 2
+//! terms.
 //!
 //! Every length is checked against the bytes left before anything is allocated, and an
 //! error names the field path and the byte offset in the ROS 1 message.
@@ -59,6 +65,9 @@ pub struct Ros1Type {
     header: Option<usize>,
     ros2_name: String,
     ros2_text: String,
+    /// This crate's ROS 2 definition, when messages are migrated to it; and the ROS 1
+    /// layout in CDR terms, which they are decoded by first.
+    migrate: Option<(Schema, Schema)>,
 }
 
 /// `pkg/Name` → `pkg/msg/Name`.
@@ -134,8 +143,18 @@ impl Ros1Type {
         }
         let min_size: Vec<usize> = min_size.into_iter().map(|s| s.unwrap_or(0)).collect();
         let ros2_name = ros2_name(&schema.root().name);
-        let mut me = Self { schema, min_size, header, ros2_name, ros2_text: String::new() };
-        me.ros2_text = me.registry_text().unwrap_or_else(|| me.converted_text());
+        let mut me = Self { schema, min_size, header, ros2_name, ros2_text: String::new(), migrate: None };
+        me.ros2_text = match me.registry_text() {
+            Some(Ok(text)) => text,
+            Some(Err(target)) => {
+                let converted = me.converted_text();
+                let own = Schema::parse(&me.ros2_name, &converted)?;
+                let text = crate::registry::by_name(&me.ros2_name).map(|e| e.descriptor.schema_text());
+                me.migrate = Some((target, own));
+                text.unwrap_or(converted)
+            }
+            None => me.converted_text(),
+        };
         Ok(me)
     }
 
@@ -166,17 +185,52 @@ impl Ros1Type {
         if t.pos != ros1.len() {
             return Err(t.error(format!("{} bytes left over after the message", ros1.len() - t.pos)));
         }
-        Ok(w.into_inner())
+        let cdr = w.into_inner();
+        let Some((target, own)) = &self.migrate else { return Ok(cdr) };
+        let root = self.schema.root().short_name().to_string();
+        let value = own.decode(&cdr).map_err(|e| Ros1DecodeError {
+            path: root.clone(),
+            offset: 0,
+            what: format!("migrating to the ROS 2 definition: {e}"),
+        })?;
+        let mut out = crate::cdr::CdrWriter::with_header(cdr.len() + 64);
+        encode_message(target, target.root_index(), Some(&value), &mut out);
+        Ok(out.into_inner())
     }
 
-    /// This crate's ROS 2 definition of the type, when it has one whose wire form is the
-    /// converted ROS 1 one.
-    fn registry_text(&self) -> Option<String> {
+    /// This crate's ROS 2 definition of the type: `Ok(text)` when its wire form is the
+    /// converted ROS 1 one, `Err(schema)` when messages can be migrated to it.
+    fn registry_text(&self) -> Option<Result<String, Schema>> {
         let entry = crate::registry::by_name(&self.ros2_name)?;
         let text = entry.descriptor.schema_text();
         let ros2 = Schema::parse(&self.ros2_name, &text).ok()?;
-        let same = self.same_wire(self.schema.root_index(), &ros2, ros2.root_index());
-        same.then_some(text)
+        if self.same_wire(self.schema.root_index(), &ros2, ros2.root_index()) {
+            return Some(Ok(text));
+        }
+        let migratable = self.same_kinds(self.schema.root_index(), &ros2, ros2.root_index(), 0);
+        migratable.then_some(Err(ros2))
+    }
+
+    /// Whether type `a` of this schema migrates to type `b` of `other`: every field of
+    /// `b` that `a` also has (by lower-case name) is of the same kind, recursively.
+    fn same_kinds(&self, a: usize, other: &Schema, b: usize, depth: usize) -> bool {
+        if depth > crate::dynamic::MAX_NESTING {
+            return false;
+        }
+        let ta = &self.schema.types()[a];
+        other.types()[b].fields.iter().all(|fb| {
+            let Some(fa) = ta.fields.iter().find(|f| f.name.to_ascii_lowercase() == fb.name) else { return true };
+            let seq = |k: ArrayKind| !matches!(k, ArrayKind::Single);
+            seq(fa.ty.array) == seq(fb.ty.array)
+                && match (fa.ty.base, fb.ty.base) {
+                    (BaseType::Primitive(p), BaseType::Primitive(q)) => {
+                        (p == Primitive::String) == (q == Primitive::String)
+                            && (p == Primitive::Bool) == (q == Primitive::Bool)
+                    }
+                    (BaseType::Message(i), BaseType::Message(j)) => self.same_kinds(i, other, j, depth + 1),
+                    _ => false,
+                }
+        })
     }
 
     /// Whether type `a` of this schema, converted, is laid out on the wire as type `b`
@@ -596,5 +650,93 @@ MSG: test_pkg/Empty
         assert!(Schema::parse(b.ros2_name(), b.ros2_text()).expect("text").decode(&cdr).is_ok());
         assert!(Ros1Type::new("a/B", "wstring w\n").is_err());
         assert!(Ros1Type::new("a/B", "int32[<=3] v\n").is_err());
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// Migration: a decoded value written along another definition
+// ---------------------------------------------------------------------------------------
+
+/// Writes type `index` of `schema` from `value` (a decoded struct; `None`: the defaults).
+fn encode_message(schema: &Schema, index: usize, value: Option<&Value>, out: &mut crate::cdr::CdrWriter) {
+    let t = &schema.types()[index];
+    if t.fields.is_empty() {
+        out.write_raw(&[0]);
+        return;
+    }
+    for f in &t.fields {
+        let v = value.and_then(|v| v.field(&f.name)).or(f.default.as_ref());
+        encode_field(schema, &f.ty, v, out);
+    }
+}
+
+fn encode_field(schema: &Schema, ty: &FieldType, v: Option<&Value>, out: &mut crate::cdr::CdrWriter) {
+    let single = |v: Option<&Value>, out: &mut crate::cdr::CdrWriter| match ty.base {
+        BaseType::Message(i) => encode_message(schema, i, v, out),
+        BaseType::Primitive(p) => encode_primitive(p, v, out),
+    };
+    // The elements given: an array, or the bytes of a `uint8[]`.
+    let items: Vec<Option<Value>> = match v {
+        Some(Value::Array(a)) => a.iter().cloned().map(Some).collect(),
+        Some(Value::Bytes(b)) => b.iter().map(|&x| Some(Value::U64(x.into()))).collect(),
+        _ => Vec::new(),
+    };
+    match ty.array {
+        ArrayKind::Single => single(v, out),
+        ArrayKind::Fixed(n) => {
+            for k in 0..n {
+                single(items.get(k).and_then(Option::as_ref), out);
+            }
+        }
+        ArrayKind::Unbounded | ArrayKind::Bounded(_) => {
+            let n = match ty.array {
+                ArrayKind::Bounded(b) => items.len().min(b),
+                _ => items.len(),
+            };
+            out.write_u32(n as u32);
+            for item in items.iter().take(n) {
+                single(item.as_ref(), out);
+            }
+        }
+    }
+}
+
+fn encode_primitive(p: Primitive, v: Option<&Value>, out: &mut crate::cdr::CdrWriter) {
+    let int = || match v {
+        Some(Value::I64(i)) => *i as i128,
+        Some(Value::U64(u)) => *u as i128,
+        Some(Value::F64(f)) => *f as i128,
+        Some(Value::Bool(b)) => i128::from(*b),
+        _ => 0,
+    };
+    let float = || match v {
+        Some(Value::F64(f)) => *f,
+        Some(Value::I64(i)) => *i as f64,
+        Some(Value::U64(u)) => *u as f64,
+        _ => 0.0,
+    };
+    let mut put = |bytes: &[u8]| {
+        out.align(bytes.len());
+        out.write_raw(bytes);
+    };
+    match p {
+        Primitive::Bool => put(&[u8::from(matches!(v, Some(Value::Bool(true))) || int() != 0)]),
+        Primitive::Byte | Primitive::Char | Primitive::Uint8 => put(&[int() as u8]),
+        Primitive::Int8 => put(&(int() as i8).to_le_bytes()),
+        Primitive::Int16 => put(&(int() as i16).to_le_bytes()),
+        Primitive::Uint16 => put(&(int() as u16).to_le_bytes()),
+        Primitive::Int32 => put(&(int() as i32).to_le_bytes()),
+        Primitive::Uint32 => put(&(int() as u32).to_le_bytes()),
+        Primitive::Int64 => put(&(int() as i64).to_le_bytes()),
+        Primitive::Uint64 => put(&(int() as u64).to_le_bytes()),
+        Primitive::Float32 => put(&(float() as f32).to_le_bytes()),
+        Primitive::Float64 => put(&float().to_le_bytes()),
+        Primitive::String | Primitive::WString => {
+            let s = match v {
+                Some(Value::String(s)) => s.as_str(),
+                _ => "",
+            };
+            out.write_str(s);
+        }
     }
 }

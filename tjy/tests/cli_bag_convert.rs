@@ -3,7 +3,9 @@
 //! - a bag written by rosbags' rosbag1 writer holding random messages of all 164 types of
 //!   its ROS 1 Noetic typestore converts to the very CDR bytes `rosbags-convert
 //!   --dst-typestore ros2_jazzy` writes, for every type rosbags does not migrate (those
-//!   whose ROS 2 definition gained or lost fields: they keep their ROS 1 layout here);
+//!   whose ROS 2 definition gained or lost fields; of those, the ones tjy defines, `Marker`
+//!   and `MarkerArray`, are migrated to its definitions with the same bytes, the others
+//!   keep their ROS 1 layout);
 //! - every converted message, of every type, decodes by the schema text we wrote through
 //!   mcap-ros2-support's decoder to the values rosbags reads from the ROS 1 message;
 //! - the real ouster-ros bag converts to what rosbags-convert gives;
@@ -105,6 +107,13 @@ fn every_noetic_type_converts_as_rosbags_converts_it() {
         let n_migrated = c["migrated"].as_array().map_or(0, Vec::len) as u64;
         assert_eq!(c["identical"].as_u64().expect("identical") + n_migrated, topics, "{c}");
         assert!(n_migrated <= 10, "{c}");
+        // Types tjy defines are migrated to its definitions as rosbags migrates them (the
+        // bytes are the same: Marker, MarkerArray); only the others keep their ROS 1 layout.
+        for t in c["migrated"].as_array().into_iter().flatten() {
+            let name = t.as_str().and_then(|t| t.strip_prefix("/t/")).expect("topic").replacen('/', "/msg/", 1);
+            assert!(tjy_msgs::registry::by_name(&name).is_none(), "{name} is tjy's and differs from rosbags': {c}");
+        }
+        assert!(c["identical"].as_u64() >= Some(topics - 6), "{c}");
         // Our own reader takes the converted bag whole.
         let info = tjy().args(["bag", "info"]).arg(&ours).arg("--json").output().expect("info");
         assert!(info.status.success(), "{}", String::from_utf8_lossy(&info.stderr));
