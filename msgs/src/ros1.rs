@@ -598,9 +598,23 @@ MSG: test_pkg/Empty
         let def = "Header header\nfloat64[9] K\nstring distortion_model\n\
             ================================================================================\nMSG: std_msgs/Header\n\
             uint32 seq\ntime stamp\nstring frame_id\n";
-        // Not CameraInfo's layout: the converted text is used.
+        // Not CameraInfo's layout but its fields by name: migrated to tjy's CameraInfo.
         let t = Ros1Type::new("sensor_msgs/CameraInfo", def).expect("def");
-        assert!(t.ros2_text().starts_with("std_msgs/Header header\nfloat64[9] k\n"), "{}", t.ros2_text());
+        assert_eq!(t.ros2_text(), crate::CameraInfo::DESCRIPTOR.schema_text());
+        let mut b = [1u32, 2, 3, 3].iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>();
+        b.extend(b"cam");
+        for k in 0..9 {
+            b.extend(f64::from(k).to_le_bytes());
+        }
+        b.extend(5u32.to_le_bytes());
+        b.extend(b"plumb");
+        let m = crate::CameraInfo::from_cdr(&t.to_cdr(&b).expect("migrated")).expect("typed decode");
+        assert_eq!((m.header.frame_id.as_str(), m.k[8], m.distortion_model.as_str()), ("cam", 8.0, "plumb"));
+        assert_eq!((m.width, m.d.len()), (0, 0), "fields ROS 1 did not have take their defaults");
+        // A field of another kind (a string where tjy has numbers): the ROS 1 layout stays.
+        let odd = "string k\n";
+        let t = Ros1Type::new("sensor_msgs/CameraInfo", odd).expect("def");
+        assert_eq!(t.ros2_text(), "string k\n");
         let imu = "Header header\ngeometry_msgs/Quaternion orientation\nfloat64[9] orientation_covariance\n\
             geometry_msgs/Vector3 angular_velocity\nfloat64[9] angular_velocity_covariance\n\
             geometry_msgs/Vector3 linear_acceleration\nfloat64[9] linear_acceleration_covariance\n\
