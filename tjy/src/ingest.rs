@@ -22,8 +22,9 @@ use tjy_msgs::{Header, PointCloud2, RosMessage};
 #[derive(Args, Debug)]
 pub struct IngestArgs {
     /// Input files (.las .laz .pcd .ply .bin .npy; Ouster lidar packets in .pcap/.pcapng
-    /// captures or ROS 1 bags of ouster-ros; the format is read from the magic bytes, else
-    /// the extension), or with --drive, drive bags.
+    /// captures or ROS 1 bags of ouster-ros; the PointCloud2 messages of a ROS 1 bag, an
+    /// .mcap file or a rosbag2 folder, one cloud each; the format is read from the magic
+    /// bytes, else the extension), or with --drive, drive bags.
     #[arg(required = true)]
     pub inputs: Vec<PathBuf>,
     /// The inputs are drive recordings (IP-S2 scans, GNSS, IMU, odometry, /tf_static):
@@ -38,9 +39,14 @@ pub struct IngestArgs {
     /// by (scanner, scan, ray). Makes labelled laser clouds for training the segmenter.
     #[arg(long, requires = "drive")]
     pub truth: Option<PathBuf>,
-    /// Output file: .ply, .pcd, .las or .laz.
+    /// Output file: .ply, .pcd, .las or .laz. With `{}` in its name (`frames/{}.pcd`), each
+    /// frame or bag message is written to a file of its own as it is read (`{}` becomes
+    /// its index, 000000 on), instead of one file of everything.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// The sensor_msgs/PointCloud2 topic of bag inputs (default: the bag's only one).
+    #[arg(long)]
+    pub bag_topic: Option<String>,
     /// Write PLY/PCD output as text instead of binary.
     #[arg(long)]
     pub ascii: bool,
@@ -104,12 +110,17 @@ fn parse_returns(s: &str) -> Result<tjy_cloud::io::ouster::Returns, String> {
 enum Packets {
     /// A pcap or pcapng capture.
     Capture,
-    /// A ROS 1 bag (of ouster-ros).
+    /// A ROS 1 bag (of ouster-ros packets, or of PointCloud2 messages).
     Ros1Bag,
+    /// An MCAP bag (a `.mcap` file or a rosbag2 folder) of PointCloud2 messages.
+    Mcap,
 }
 
 fn packets_in(p: &std::path::Path) -> Option<Packets> {
     use std::io::Read;
+    if p.is_dir() && p.join("metadata.yaml").exists() {
+        return Some(Packets::Mcap);
+    }
     let mut head = Vec::new();
     if let Ok(f) = std::fs::File::open(p) {
         let _ = f.take(16).read_to_end(&mut head);
@@ -118,6 +129,8 @@ fn packets_in(p: &std::path::Path) -> Option<Packets> {
         Some(Packets::Capture)
     } else if tjy_graph::bag::ros1::is_ros1_bag(&head) {
         Some(Packets::Ros1Bag)
+    } else if head.starts_with(b"\x89MCAP0\r\n") {
+        Some(Packets::Mcap)
     } else {
         None
     }
@@ -166,10 +179,121 @@ impl FrameSink<'_> {
                 self.publish.push(msg);
             }
         }
-        if self.a.out.is_some() {
-            self.clouds.push(c);
+        match self.a.out.as_deref().and_then(per_frame_path) {
+            Some(path) => {
+                let path = path(self.frames - 1);
+                let enc = if self.a.ascii { Encoding::Ascii } else { Encoding::Binary };
+                if let Err(e) = tjy_cloud::write(&path, &c, enc) {
+                    self.error = Some(anyhow::Error::new(e).context(format!("writing {}", path.display())));
+                }
+            }
+            None if self.a.out.is_some() => self.clouds.push(c),
+            None => {}
         }
     }
+}
+
+/// `--out` with `{}`: the file of frame `k`.
+fn per_frame_path(out: &std::path::Path) -> Option<impl Fn(usize) -> PathBuf + '_> {
+    let s = out.to_str()?;
+    s.contains("{}").then(move || move |k: usize| PathBuf::from(s.replacen("{}", &format!("{k:06}"), 1)))
+}
+
+/// The PointCloud2 topic to read of a bag with these (topic, type) pairs.
+fn cloud_topic(a: &IngestArgs, p: &std::path::Path, topics: &[(String, String)]) -> Result<String> {
+    let is_cloud = |t: &str| t == "sensor_msgs/msg/PointCloud2" || t == "sensor_msgs/PointCloud2";
+    let clouds: Vec<&str> = topics.iter().filter(|(_, t)| is_cloud(t)).map(|(n, _)| n.as_str()).collect();
+    let all = || topics.iter().map(|(n, t)| format!("{n} ({t})")).collect::<Vec<_>>().join(", ");
+    match (&a.bag_topic, clouds.as_slice()) {
+        (Some(t), _) if clouds.contains(&t.as_str()) => Ok(t.clone()),
+        (Some(t), _) => bail!("{}: no PointCloud2 topic {t} (topics: {})", p.display(), all()),
+        (None, [one]) => Ok((*one).to_string()),
+        (None, []) => bail!("{}: a bag without PointCloud2 messages (topics: {})", p.display(), all()),
+        (None, many) => {
+            bail!("{}: several PointCloud2 topics ({}): choose one with --bag-topic", p.display(), many.join(", "))
+        }
+    }
+}
+
+/// A PointCloud2 message's cloud and stamp (its header's, else the bag's record time).
+fn bag_cloud(msg: &PointCloud2, record_ns: u64) -> Result<(Cloud, u64), tjy_msgs::PointCloudError> {
+    let c = tjy_cloud::from_pointcloud2(msg)?;
+    let stamp = u64::try_from(msg.header.stamp.as_nanos()).ok().filter(|&s| s > 0).unwrap_or(record_ns);
+    Ok((c, stamp))
+}
+
+/// The PointCloud2 messages of an MCAP bag into `sink`, one cloud each; returns its
+/// summary.
+fn read_mcap_clouds(a: &IngestArgs, p: &std::path::Path, sink: &mut FrameSink<'_>) -> Result<serde_json::Value> {
+    let reader = tjy_graph::bag::BagReader::open(p)?;
+    let topics: Vec<(String, String)> = reader.topics().into_iter().map(|t| (t.name, t.type_name)).collect();
+    let topic = cloud_topic(a, p, &topics)?;
+    let (before, mut malformed) = (sink.frames, 0usize);
+    let mut stream = reader.messages();
+    for m in &mut stream {
+        if *m.topic != *topic {
+            continue;
+        }
+        match PointCloud2::from_cdr(&m.data)
+            .map_err(|e| e.to_string())
+            .and_then(|msg| bag_cloud(&msg, m.log_time_ns).map_err(|e| e.to_string()))
+        {
+            Ok((c, stamp)) => sink.take(c, stamp),
+            Err(e) => {
+                malformed += 1;
+                tracing::warn!(bag = %p.display(), topic, log_time_ns = m.log_time_ns, "skipped a malformed PointCloud2: {e}");
+            }
+        }
+        if sink.error.is_some() {
+            break;
+        }
+    }
+    let damage = stream.damage();
+    if !damage.is_empty() {
+        tracing::warn!(bag = %p.display(), "the bag is damaged; every intact message was read: {damage:?}");
+    }
+    Ok(json!({"topic": topic, "clouds": sink.frames - before, "malformed": malformed, "damaged": !damage.is_empty()}))
+}
+
+/// The PointCloud2 messages of a ROS 1 bag (`conns`: every connection, from a first
+/// pass), each rewritten as CDR along the bag's own definition, into `sink`.
+fn read_ros1_clouds(
+    a: &IngestArgs,
+    p: &std::path::Path,
+    conns: &std::collections::BTreeMap<u32, tjy_graph::bag::ros1::Ros1Connection>,
+    sink: &mut FrameSink<'_>,
+) -> Result<serde_json::Value> {
+    use tjy_graph::bag::ros1::Ros1Bag;
+    let topics: Vec<(String, String)> = conns.values().map(|c| (c.topic.clone(), c.msgtype.clone())).collect();
+    let topic = cloud_topic(a, p, &topics)?;
+    let mut types: std::collections::HashMap<u32, tjy_msgs::ros1::Ros1Type> = std::collections::HashMap::new();
+    for c in conns.values().filter(|c| c.topic == topic) {
+        let t = tjy_msgs::ros1::Ros1Type::new(&c.msgtype, &c.definition)
+            .with_context(|| format!("{}: {topic}: its message definition", p.display()))?;
+        types.insert(c.id, t);
+    }
+    let (before, mut malformed) = (sink.frames, 0usize);
+    Ros1Bag::stream(p, &mut |_, conn, time_ns, data| {
+        let Some(t) = types.get(&conn) else { return std::ops::ControlFlow::Continue(()) };
+        let cloud = t
+            .to_cdr(data)
+            .map_err(|e| e.to_string())
+            .and_then(|cdr| PointCloud2::from_cdr(&cdr).map_err(|e| e.to_string()))
+            .and_then(|msg| bag_cloud(&msg, time_ns).map_err(|e| e.to_string()));
+        match cloud {
+            Ok((c, stamp)) => sink.take(c, stamp),
+            Err(e) => {
+                malformed += 1;
+                tracing::warn!(bag = %p.display(), topic, time_ns, "skipped a malformed PointCloud2: {e}");
+            }
+        }
+        if sink.error.is_some() {
+            std::ops::ControlFlow::Break(())
+        } else {
+            std::ops::ControlFlow::Continue(())
+        }
+    })?;
+    Ok(json!({"topic": topic, "clouds": sink.frames - before, "malformed": malformed}))
 }
 
 /// An Ouster capture, its frames into `sink`; returns its summary.
@@ -202,12 +326,9 @@ fn read_ros1_ouster(a: &IngestArgs, p: &std::path::Path, sink: &mut FrameSink<'_
         std::ops::ControlFlow::Continue(())
     })?;
     let topics: Vec<String> = conns.values().map(|c| format!("{} ({})", c.topic, c.msgtype)).collect();
-    if !conns.values().any(is_lidar) {
-        bail!(
-            "{}: a ROS 1 bag without Ouster lidar packets (topics: {}); tjy ingest reads ROS 1 bags of ouster-ros packets",
-            p.display(),
-            topics.join(", ")
-        );
+    if !conns.values().any(is_lidar) || a.bag_topic.is_some() {
+        // Not Ouster packets: the bag's PointCloud2 messages.
+        return read_ros1_clouds(a, p, &conns, sink);
     }
     let (info, meta) = match (&a.ouster_meta, meta_text) {
         (Some(m), _) => (SensorInfo::read(m)?, m.display().to_string()),
@@ -364,7 +485,11 @@ pub fn run(a: IngestArgs) -> Result<()> {
     let kinds: Vec<Option<Packets>> = a.inputs.iter().map(|p| if a.drive { None } else { packets_in(p) }).collect();
     let captures = kinds.iter().flatten().count();
     if needs_msg && captures > 0 && captures < a.inputs.len() {
-        bail!("--to-bag / --publish with Ouster captures writes one message per frame: give only captures, or convert the other files apart");
+        bail!("--to-bag / --publish with Ouster captures or bags writes one message per frame: give only those, or convert the other files apart");
+    }
+    let per_frame = a.out.as_deref().and_then(per_frame_path).is_some();
+    if per_frame && captures < a.inputs.len() {
+        bail!("--out with {{}} writes one file per frame of Ouster captures or bags: give only those");
     }
     let bag = match (&a.to_bag, captures > 0) {
         (Some(dir), true) => {
@@ -390,12 +515,14 @@ pub fn run(a: IngestArgs) -> Result<()> {
             let read = match kind {
                 Packets::Ros1Bag => read_ros1_ouster(&a, p, &mut sink),
                 Packets::Capture => read_capture(&a, p, &mut sink),
+                Packets::Mcap => read_mcap_clouds(&a, p, &mut sink),
             };
             let failed = match (read, sink.error.take()) {
                 (Err(e), _) => Some(e),
                 (Ok(_), Some(e)) => Some(e.context(format!("{}: writing its frames", p.display()))),
                 (Ok(summary), None) => {
-                    per_input.push(json!({"path": p.display().to_string(), "points": sink.points - points0, "fields": sink.fields, "ouster": summary}));
+                    let key = if *kind == Packets::Mcap || summary.get("clouds").is_some() { "bag" } else { "ouster" };
+                    per_input.push(json!({"path": p.display().to_string(), "points": sink.points - points0, "fields": sink.fields, key: summary}));
                     None
                 }
             };
@@ -425,9 +552,9 @@ pub fn run(a: IngestArgs) -> Result<()> {
     clouds.append(&mut sink.clouds);
     let mut cloud = Cloud::concat(clouds);
     // Points of Ouster frames that went straight into messages (no --out).
-    let streamed = if a.out.is_none() { sink.points } else { 0 };
+    let streamed = if a.out.is_none() || per_frame { sink.points } else { 0 };
     let dropped = if a.drop_non_finite { cloud.remove_non_finite() } else { 0 };
-    if let Some(out) = &a.out {
+    if let Some(out) = a.out.as_ref().filter(|_| !per_frame) {
         let enc = if a.ascii { Encoding::Ascii } else { Encoding::Binary };
         tjy_cloud::write(out, &cloud, enc)?;
     }

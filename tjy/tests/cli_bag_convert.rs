@@ -184,3 +184,67 @@ fn bad_input_is_named_and_leaves_nothing_behind() {
     let out = convert(&bad, &dst, &[]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("exist"));
 }
+
+/// A ROS 1 bag written by rosbags: 3 PointCloud2 messages of known points on /points, the
+/// same on /points2, and an IMU topic.
+fn cloud_bag(path: &Path) {
+    let script = "import sys\nimport numpy as np\nfrom rosbags.rosbag1 import Writer\n\
+        from rosbags.typesys import Stores, get_typestore\nts = get_typestore(Stores.ROS1_NOETIC)\nT = ts.types\n\
+        w = Writer(sys.argv[1]); w.open()\n\
+        a = w.add_connection('/points', 'sensor_msgs/msg/PointCloud2', typestore=ts)\n\
+        b = w.add_connection('/points2', 'sensor_msgs/msg/PointCloud2', typestore=ts)\n\
+        i = w.add_connection('/imu', 'sensor_msgs/msg/Imu', typestore=ts)\n\
+        F = [T['sensor_msgs/msg/PointField'](name=n, offset=4 * k, datatype=7, count=1) for k, n in enumerate(['x', 'y', 'z', 'intensity'])]\n\
+        for k in range(3):\n\
+        \x20   pts = np.array([[k, j, 0.5 * j, 10 * k + j] for j in range(100)], dtype=np.float32)\n\
+        \x20   st = T['builtin_interfaces/msg/Time'](sec=100 + k, nanosec=0)\n\
+        \x20   h = T['std_msgs/msg/Header'](seq=k, stamp=st, frame_id='velodyne')\n\
+        \x20   m = T['sensor_msgs/msg/PointCloud2'](header=h, height=1, width=100, fields=F, is_bigendian=False, point_step=16, row_step=1600, data=pts.view(np.uint8).reshape(-1), is_dense=True)\n\
+        \x20   raw = ts.serialize_ros1(m, 'sensor_msgs/msg/PointCloud2')\n\
+        \x20   w.write(a, (100 + k) * 10**9, raw); w.write(b, (100 + k) * 10**9, raw)\n\
+        w.close()\n";
+    let st = Command::new(python()).arg("-c").arg(script).arg(path).status().expect("python");
+    assert!(st.success());
+}
+
+fn ingest(args: &[&std::ffi::OsStr]) -> std::process::Output {
+    tjy().arg("ingest").args(args).output().expect("tjy ingest")
+}
+
+#[test]
+fn the_clouds_of_a_bag_ingest_from_ros1_and_from_its_conversion_alike() {
+    let src = tmp("clouds.bag");
+    cloud_bag(&src);
+    // Two PointCloud2 topics: which one must be said.
+    let out = ingest(&[src.as_os_str(), "--out".as_ref(), tmp("x.ply").as_os_str()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("/points, /points2") && err.contains("--bag-topic"), "{err}");
+    let all = tmp("all.ply");
+    let out = ingest(&[
+        src.as_os_str(),
+        "--bag-topic".as_ref(),
+        "/points".as_ref(),
+        "--out".as_ref(),
+        all.as_os_str(),
+        "--json".as_ref(),
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let s: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    assert_eq!((s["points"].as_u64(), s["inputs"][0]["bag"]["clouds"].as_u64()), (Some(300), Some(3)), "{s}");
+    let c = tjy_cloud::read(&all).expect("ply");
+    assert_eq!(c.xyz[150], [1.0, 50.0, 25.0]);
+    assert_eq!(c.intensity.as_ref().map(|i| i[150]), Some(60.0));
+    // One file per message, from the converted ROS 2 bag: the same points.
+    let ros2 = tmp("clouds_ros2");
+    assert!(convert(&src, &ros2, &["--topic", "/points"]).status.success());
+    let dir = tmp("frames");
+    std::fs::create_dir_all(&dir).expect("dir");
+    let pattern = dir.join("{}.pcd");
+    let out = ingest(&[ros2.as_os_str(), "--out".as_ref(), pattern.as_os_str(), "--json".as_ref()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    for k in 0..3 {
+        let f = tjy_cloud::read(&dir.join(format!("{k:06}.pcd"))).expect("frame file");
+        assert_eq!(f.xyz, c.xyz[100 * k..100 * (k + 1)].to_vec(), "frame {k}");
+    }
+    assert!(!dir.join("000003.pcd").exists());
+}
