@@ -479,6 +479,94 @@ impl<'a> Transcode<'a> {
     }
 }
 
+// ---------------------------------------------------------------------------------------
+// Migration: a decoded value written along another definition
+// ---------------------------------------------------------------------------------------
+
+/// Writes type `index` of `schema` from `value` (a decoded struct; `None`: the defaults).
+fn encode_message(schema: &Schema, index: usize, value: Option<&Value>, out: &mut crate::cdr::CdrWriter) {
+    let t = &schema.types()[index];
+    if t.fields.is_empty() {
+        out.write_raw(&[0]);
+        return;
+    }
+    for f in &t.fields {
+        let v = value.and_then(|v| v.field(&f.name)).or(f.default.as_ref());
+        encode_field(schema, &f.ty, v, out);
+    }
+}
+
+fn encode_field(schema: &Schema, ty: &FieldType, v: Option<&Value>, out: &mut crate::cdr::CdrWriter) {
+    let single = |v: Option<&Value>, out: &mut crate::cdr::CdrWriter| match ty.base {
+        BaseType::Message(i) => encode_message(schema, i, v, out),
+        BaseType::Primitive(p) => encode_primitive(p, v, out),
+    };
+    // The elements given: an array, or the bytes of a `uint8[]`.
+    let items: Vec<Option<Value>> = match v {
+        Some(Value::Array(a)) => a.iter().cloned().map(Some).collect(),
+        Some(Value::Bytes(b)) => b.iter().map(|&x| Some(Value::U64(x.into()))).collect(),
+        _ => Vec::new(),
+    };
+    match ty.array {
+        ArrayKind::Single => single(v, out),
+        ArrayKind::Fixed(n) => {
+            for k in 0..n {
+                single(items.get(k).and_then(Option::as_ref), out);
+            }
+        }
+        ArrayKind::Unbounded | ArrayKind::Bounded(_) => {
+            let n = match ty.array {
+                ArrayKind::Bounded(b) => items.len().min(b),
+                _ => items.len(),
+            };
+            out.write_u32(n as u32);
+            for item in items.iter().take(n) {
+                single(item.as_ref(), out);
+            }
+        }
+    }
+}
+
+fn encode_primitive(p: Primitive, v: Option<&Value>, out: &mut crate::cdr::CdrWriter) {
+    let int = || match v {
+        Some(Value::I64(i)) => *i as i128,
+        Some(Value::U64(u)) => *u as i128,
+        Some(Value::F64(f)) => *f as i128,
+        Some(Value::Bool(b)) => i128::from(*b),
+        _ => 0,
+    };
+    let float = || match v {
+        Some(Value::F64(f)) => *f,
+        Some(Value::I64(i)) => *i as f64,
+        Some(Value::U64(u)) => *u as f64,
+        _ => 0.0,
+    };
+    let mut put = |bytes: &[u8]| {
+        out.align(bytes.len());
+        out.write_raw(bytes);
+    };
+    match p {
+        Primitive::Bool => put(&[u8::from(matches!(v, Some(Value::Bool(true))) || int() != 0)]),
+        Primitive::Byte | Primitive::Char | Primitive::Uint8 => put(&[int() as u8]),
+        Primitive::Int8 => put(&(int() as i8).to_le_bytes()),
+        Primitive::Int16 => put(&(int() as i16).to_le_bytes()),
+        Primitive::Uint16 => put(&(int() as u16).to_le_bytes()),
+        Primitive::Int32 => put(&(int() as i32).to_le_bytes()),
+        Primitive::Uint32 => put(&(int() as u32).to_le_bytes()),
+        Primitive::Int64 => put(&(int() as i64).to_le_bytes()),
+        Primitive::Uint64 => put(&(int() as u64).to_le_bytes()),
+        Primitive::Float32 => put(&(float() as f32).to_le_bytes()),
+        Primitive::Float64 => put(&float().to_le_bytes()),
+        Primitive::String | Primitive::WString => {
+            let s = match v {
+                Some(Value::String(s)) => s.as_str(),
+                _ => "",
+            };
+            out.write_str(s);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -664,93 +752,5 @@ MSG: test_pkg/Empty
         assert!(Schema::parse(b.ros2_name(), b.ros2_text()).expect("text").decode(&cdr).is_ok());
         assert!(Ros1Type::new("a/B", "wstring w\n").is_err());
         assert!(Ros1Type::new("a/B", "int32[<=3] v\n").is_err());
-    }
-}
-
-// ---------------------------------------------------------------------------------------
-// Migration: a decoded value written along another definition
-// ---------------------------------------------------------------------------------------
-
-/// Writes type `index` of `schema` from `value` (a decoded struct; `None`: the defaults).
-fn encode_message(schema: &Schema, index: usize, value: Option<&Value>, out: &mut crate::cdr::CdrWriter) {
-    let t = &schema.types()[index];
-    if t.fields.is_empty() {
-        out.write_raw(&[0]);
-        return;
-    }
-    for f in &t.fields {
-        let v = value.and_then(|v| v.field(&f.name)).or(f.default.as_ref());
-        encode_field(schema, &f.ty, v, out);
-    }
-}
-
-fn encode_field(schema: &Schema, ty: &FieldType, v: Option<&Value>, out: &mut crate::cdr::CdrWriter) {
-    let single = |v: Option<&Value>, out: &mut crate::cdr::CdrWriter| match ty.base {
-        BaseType::Message(i) => encode_message(schema, i, v, out),
-        BaseType::Primitive(p) => encode_primitive(p, v, out),
-    };
-    // The elements given: an array, or the bytes of a `uint8[]`.
-    let items: Vec<Option<Value>> = match v {
-        Some(Value::Array(a)) => a.iter().cloned().map(Some).collect(),
-        Some(Value::Bytes(b)) => b.iter().map(|&x| Some(Value::U64(x.into()))).collect(),
-        _ => Vec::new(),
-    };
-    match ty.array {
-        ArrayKind::Single => single(v, out),
-        ArrayKind::Fixed(n) => {
-            for k in 0..n {
-                single(items.get(k).and_then(Option::as_ref), out);
-            }
-        }
-        ArrayKind::Unbounded | ArrayKind::Bounded(_) => {
-            let n = match ty.array {
-                ArrayKind::Bounded(b) => items.len().min(b),
-                _ => items.len(),
-            };
-            out.write_u32(n as u32);
-            for item in items.iter().take(n) {
-                single(item.as_ref(), out);
-            }
-        }
-    }
-}
-
-fn encode_primitive(p: Primitive, v: Option<&Value>, out: &mut crate::cdr::CdrWriter) {
-    let int = || match v {
-        Some(Value::I64(i)) => *i as i128,
-        Some(Value::U64(u)) => *u as i128,
-        Some(Value::F64(f)) => *f as i128,
-        Some(Value::Bool(b)) => i128::from(*b),
-        _ => 0,
-    };
-    let float = || match v {
-        Some(Value::F64(f)) => *f,
-        Some(Value::I64(i)) => *i as f64,
-        Some(Value::U64(u)) => *u as f64,
-        _ => 0.0,
-    };
-    let mut put = |bytes: &[u8]| {
-        out.align(bytes.len());
-        out.write_raw(bytes);
-    };
-    match p {
-        Primitive::Bool => put(&[u8::from(matches!(v, Some(Value::Bool(true))) || int() != 0)]),
-        Primitive::Byte | Primitive::Char | Primitive::Uint8 => put(&[int() as u8]),
-        Primitive::Int8 => put(&(int() as i8).to_le_bytes()),
-        Primitive::Int16 => put(&(int() as i16).to_le_bytes()),
-        Primitive::Uint16 => put(&(int() as u16).to_le_bytes()),
-        Primitive::Int32 => put(&(int() as i32).to_le_bytes()),
-        Primitive::Uint32 => put(&(int() as u32).to_le_bytes()),
-        Primitive::Int64 => put(&(int() as i64).to_le_bytes()),
-        Primitive::Uint64 => put(&(int() as u64).to_le_bytes()),
-        Primitive::Float32 => put(&(float() as f32).to_le_bytes()),
-        Primitive::Float64 => put(&float().to_le_bytes()),
-        Primitive::String | Primitive::WString => {
-            let s = match v {
-                Some(Value::String(s)) => s.as_str(),
-                _ => "",
-            };
-            out.write_str(s);
-        }
     }
 }

@@ -196,7 +196,7 @@ impl FrameSink<'_> {
 /// `--out` with `{}`: the file of frame `k`.
 fn per_frame_path(out: &std::path::Path) -> Option<impl Fn(usize) -> PathBuf + '_> {
     let s = out.to_str()?;
-    s.contains("{}").then(move || move |k: usize| PathBuf::from(s.replacen("{}", &format!("{k:06}"), 1)))
+    s.contains("{}").then_some(move |k: usize| PathBuf::from(s.replacen("{}", &format!("{k:06}"), 1)))
 }
 
 /// The PointCloud2 topic to read of a bag with these (topic, type) pairs.

@@ -243,7 +243,7 @@ fn the_clouds_of_a_bag_ingest_from_ros1_and_from_its_conversion_alike() {
     let out = ingest(&[ros2.as_os_str(), "--out".as_ref(), pattern.as_os_str(), "--json".as_ref()]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     for k in 0..3 {
-        let f = tjy_cloud::read(&dir.join(format!("{k:06}.pcd"))).expect("frame file");
+        let f = tjy_cloud::read(dir.join(format!("{k:06}.pcd"))).expect("frame file");
         assert_eq!(f.xyz, c.xyz[100 * k..100 * (k + 1)].to_vec(), "frame {k}");
     }
     assert!(!dir.join("000003.pcd").exists());
