@@ -200,7 +200,7 @@ fn per_frame_path(out: &std::path::Path) -> Option<impl Fn(usize) -> PathBuf + '
 }
 
 /// The PointCloud2 topic to read of a bag with these (topic, type) pairs.
-fn cloud_topic(a: &IngestArgs, p: &std::path::Path, topics: &[(String, String)]) -> Result<String> {
+fn cloud_topic(a: &IngestArgs, p: &std::path::Path, topics: &[(String, String)], ros1: bool) -> Result<String> {
     let is_cloud = |t: &str| t == "sensor_msgs/msg/PointCloud2" || t == "sensor_msgs/PointCloud2";
     let clouds: Vec<&str> = topics.iter().filter(|(_, t)| is_cloud(t)).map(|(n, _)| n.as_str()).collect();
     let all = || topics.iter().map(|(n, t)| format!("{n} ({t})")).collect::<Vec<_>>().join(", ");
@@ -208,7 +208,10 @@ fn cloud_topic(a: &IngestArgs, p: &std::path::Path, topics: &[(String, String)])
         (Some(t), _) if clouds.contains(&t.as_str()) => Ok(t.clone()),
         (Some(t), _) => bail!("{}: no PointCloud2 topic {t} (topics: {})", p.display(), all()),
         (None, [one]) => Ok((*one).to_string()),
-        (None, []) => bail!("{}: a bag without PointCloud2 messages (topics: {})", p.display(), all()),
+        (None, []) => {
+            let what = if ros1 { "Ouster lidar packets or PointCloud2 messages" } else { "PointCloud2 messages" };
+            bail!("{}: a bag without {what} (topics: {})", p.display(), all())
+        }
         (None, many) => {
             bail!("{}: several PointCloud2 topics ({}): choose one with --bag-topic", p.display(), many.join(", "))
         }
@@ -227,7 +230,7 @@ fn bag_cloud(msg: &PointCloud2, record_ns: u64) -> Result<(Cloud, u64), tjy_msgs
 fn read_mcap_clouds(a: &IngestArgs, p: &std::path::Path, sink: &mut FrameSink<'_>) -> Result<serde_json::Value> {
     let reader = tjy_graph::bag::BagReader::open(p)?;
     let topics: Vec<(String, String)> = reader.topics().into_iter().map(|t| (t.name, t.type_name)).collect();
-    let topic = cloud_topic(a, p, &topics)?;
+    let topic = cloud_topic(a, p, &topics, false)?;
     let (before, mut malformed) = (sink.frames, 0usize);
     let mut stream = reader.messages();
     for m in &mut stream {
@@ -265,7 +268,7 @@ fn read_ros1_clouds(
 ) -> Result<serde_json::Value> {
     use tjy_graph::bag::ros1::Ros1Bag;
     let topics: Vec<(String, String)> = conns.values().map(|c| (c.topic.clone(), c.msgtype.clone())).collect();
-    let topic = cloud_topic(a, p, &topics)?;
+    let topic = cloud_topic(a, p, &topics, true)?;
     let mut types: std::collections::HashMap<u32, tjy_msgs::ros1::Ros1Type> = std::collections::HashMap::new();
     for c in conns.values().filter(|c| c.topic == topic) {
         let t = tjy_msgs::ros1::Ros1Type::new(&c.msgtype, &c.definition)

@@ -178,13 +178,13 @@ fn a_ros1_bag_of_ouster_packets_becomes_organised_frames() {
     assert_eq!((o["profile"].as_str(), o["prod_line"].as_str()), (Some("RNG15_RFL8_NIR8"), Some("OS-0-128")), "{o}");
     assert!(o["metadata"].as_str().is_some_and(|m| m.ends_with(":/os_node0/metadata")), "{o}");
     assert_eq!(o["capture"]["lidar_packets"].as_u64(), Some(32));
-    // A ROS 1 bag of anything else is refused by name.
+    // A ROS 1 bag of neither Ouster packets nor clouds is refused by name.
     let other = tmp("not_ouster.bag");
     std::fs::write(&other, b"#ROSBAG V2.0\n").expect("write");
     let out = tjy().arg("ingest").arg(&other).arg("--out").arg(&ply).output().expect("tjy");
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("without Ouster lidar packets"), "{err}");
+    assert!(err.contains("without Ouster lidar packets or PointCloud2 messages"), "{err}");
 }
 
 #[test]
