@@ -45,6 +45,8 @@ pub enum ConvertError {
     Message { src: PathBuf, topic: String, time_ns: u64, error: tjy_msgs::ros1::Ros1DecodeError },
     #[error("{src}: topic {topic} is recorded with two types, {first} and {second}")]
     TypeConflict { src: PathBuf, topic: String, first: String, second: String },
+    #[error("{src}: a message recorded at {time_ns} ns on connection {conn}, which the bag does not define before it")]
+    UnknownConnection { src: PathBuf, conn: u32, time_ns: u64 },
     #[error("{src}: none of the topics asked for ({asked}) is in the bag (it has {has})")]
     NoTopics { src: PathBuf, asked: String, has: String },
 }
@@ -73,6 +75,9 @@ pub struct ConvertSummary {
     pub topics: BTreeMap<String, ConvertedTopic>,
     /// Connections of the source left out by the topic filter.
     pub filtered_out: u64,
+    /// Messages skipped (with `skip_malformed`) because no connection record of theirs
+    /// came before them.
+    pub unknown_connection: u64,
 }
 
 /// Converts the ROS 1 bag `src` into a new ROS 2 bag folder `dst` (which must not exist).
@@ -115,7 +120,16 @@ fn convert_into(
             Some(t) => t.clone(),
             None => {
                 let t = match conns.get(&conn) {
-                    None => None,
+                    // A message before any record of its connection: nothing says what it is.
+                    None if opts.skip_malformed => {
+                        summary.skipped += 1;
+                        summary.unknown_connection += 1;
+                        return ControlFlow::Continue(());
+                    }
+                    None => {
+                        failure = Some(ConvertError::UnknownConnection { src: src.to_path_buf(), conn, time_ns });
+                        return ControlFlow::Break(());
+                    }
                     Some(c) if !wanted(&c.topic) => {
                         summary.filtered_out += 1;
                         None
@@ -234,4 +248,46 @@ fn resolve(
     }
     topic.latched |= c.latching;
     Ok(Some(ty))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn record(fields: &[(&str, &[u8])], data: &[u8]) -> Vec<u8> {
+        let mut h = Vec::new();
+        for (k, v) in fields {
+            let f = [k.as_bytes(), b"=", v].concat();
+            h.extend((f.len() as u32).to_le_bytes());
+            h.extend(f);
+        }
+        let mut r = (h.len() as u32).to_le_bytes().to_vec();
+        r.extend(h);
+        r.extend((data.len() as u32).to_le_bytes());
+        r.extend(data);
+        r
+    }
+
+    #[test]
+    fn a_message_before_its_connection_is_named_or_counted() {
+        let dir = std::env::temp_dir().join(format!("tjy_from_ros1_{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let src = dir.join("orphan.bag");
+        let time = [7u32.to_le_bytes(), 0u32.to_le_bytes()].concat();
+        let bytes = [
+            b"#ROSBAG V2.0\n".to_vec(),
+            record(&[("op", &[3])], &[]),
+            record(&[("op", &[2]), ("conn", &9u32.to_le_bytes()), ("time", &time)], b"\x00\x00\x00\x00"),
+        ]
+        .concat();
+        std::fs::write(&src, bytes).expect("write");
+        let dst = dir.join("out");
+        let e = convert_ros1(&src, &dst, &ConvertOptions::default()).expect_err("orphan message");
+        assert!(e.to_string().contains("connection 9") && e.to_string().contains("7000000000 ns"), "{e}");
+        assert!(!dst.exists());
+        let opts = ConvertOptions { skip_malformed: true, ..Default::default() };
+        let s = convert_ros1(&src, &dst, &opts).expect("skipped");
+        assert_eq!((s.messages, s.skipped, s.unknown_connection), (0, 1, 1));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }
