@@ -70,11 +70,11 @@ pub struct Ros1Type {
     migrate: Option<(Schema, Schema)>,
 }
 
-/// `pkg/Name` → `pkg/msg/Name`.
-fn ros2_name(canonical: &str) -> String {
-    match canonical.split_once('/') {
-        Some((p, n)) => format!("{p}/msg/{n}"),
-        None => canonical.to_string(),
+/// A ROS 1 type name (`pkg/Name`) in ROS 2 spelling (`pkg/msg/Name`); anything else as it is.
+pub fn ros2_type_name(ros1: &str) -> String {
+    match ros1.split_once('/') {
+        Some((p, n)) if !n.contains('/') => format!("{p}/msg/{n}"),
+        _ => ros1.to_string(),
     }
 }
 
@@ -109,49 +109,15 @@ impl Ros1Type {
                         && f.ty.array == ArrayKind::Single
                 })
         });
-        // Types are defined before use or after; sizes resolve in dependency order (the
-        // schema is acyclic), so iterate until every size is known.
-        let n = schema.types().len();
-        let mut min_size: Vec<Option<usize>> = vec![None; n];
-        while min_size.iter().any(Option::is_none) {
-            let mut progressed = false;
-            for (i, t) in schema.types().iter().enumerate() {
-                if min_size[i].is_some() {
-                    continue;
-                }
-                let mut total = Some(0usize);
-                for f in &t.fields {
-                    let one = match f.ty.base {
-                        BaseType::Primitive(p) => Some(ros1_size(p)),
-                        BaseType::Message(j) => min_size[j],
-                    };
-                    total = match (total, one, f.ty.array) {
-                        (Some(s), _, ArrayKind::Unbounded | ArrayKind::Bounded(_)) => Some(s + 4),
-                        (Some(s), Some(o), ArrayKind::Single) => Some(s + o),
-                        (Some(s), Some(o), ArrayKind::Fixed(k)) => Some(s.saturating_add(o.saturating_mul(k))),
-                        _ => None,
-                    };
-                }
-                if total.is_some() {
-                    min_size[i] = total;
-                    progressed = true;
-                }
-            }
-            if !progressed {
-                break;
-            }
-        }
-        let min_size: Vec<usize> = min_size.into_iter().map(|s| s.unwrap_or(0)).collect();
-        let ros2_name = ros2_name(&schema.root().name);
+        let mut memo = vec![None; schema.types().len()];
+        let min_size = (0..memo.len()).map(|i| ros1_min_size(schema.types(), &mut memo, i)).collect();
+        let ros2_name = ros2_type_name(&schema.root().name);
         let mut me = Self { schema, min_size, header, ros2_name, ros2_text: String::new(), migrate: None };
-        me.ros2_text = match me.registry_text() {
-            Some(Ok(text)) => text,
-            Some(Err(target)) => {
-                let converted = me.converted_text();
-                let own = Schema::parse(&me.ros2_name, &converted)?;
-                let text = crate::registry::by_name(&me.ros2_name).map(|e| e.descriptor.schema_text());
-                me.migrate = Some((target, own));
-                text.unwrap_or(converted)
+        me.ros2_text = match me.registry_definition() {
+            Some((text, None)) => text,
+            Some((text, Some(target))) => {
+                me.migrate = Some((target, Schema::parse(&me.ros2_name, &me.converted_text())?));
+                text
             }
             None => me.converted_text(),
         };
@@ -168,11 +134,6 @@ impl Ros1Type {
         &self.ros2_text
     }
 
-    /// The parsed ROS 1 definition.
-    pub fn schema(&self) -> &Schema {
-        &self.schema
-    }
-
     /// Rewrites one ROS 1 serialised message as CDR with its encapsulation header.
     ///
     /// # Errors
@@ -187,9 +148,8 @@ impl Ros1Type {
         }
         let cdr = w.into_inner();
         let Some((target, own)) = &self.migrate else { return Ok(cdr) };
-        let root = self.schema.root().short_name().to_string();
         let value = own.decode(&cdr).map_err(|e| Ros1DecodeError {
-            path: root.clone(),
+            path: self.schema.root().short_name().to_string(),
             offset: 0,
             what: format!("migrating to the ROS 2 definition: {e}"),
         })?;
@@ -198,17 +158,18 @@ impl Ros1Type {
         Ok(out.into_inner())
     }
 
-    /// This crate's ROS 2 definition of the type: `Ok(text)` when its wire form is the
-    /// converted ROS 1 one, `Err(schema)` when messages can be migrated to it.
-    fn registry_text(&self) -> Option<Result<String, Schema>> {
-        let entry = crate::registry::by_name(&self.ros2_name)?;
-        let text = entry.descriptor.schema_text();
+    /// This crate's ROS 2 definition of the type, when it has one that its messages are
+    /// written by: its text, and its schema when they must be migrated to it (`None`:
+    /// the converted wire form is already its own).
+    fn registry_definition(&self) -> Option<(String, Option<Schema>)> {
+        let text = crate::registry::by_name(&self.ros2_name)?.descriptor.schema_text();
         let ros2 = Schema::parse(&self.ros2_name, &text).ok()?;
-        if self.same_wire(self.schema.root_index(), &ros2, ros2.root_index()) {
-            return Some(Ok(text));
+        let (a, b) = (self.schema.root_index(), ros2.root_index());
+        if self.same_wire(a, &ros2, b) {
+            Some((text, None))
+        } else {
+            self.same_kinds(a, &ros2, b, 0).then_some((text, Some(ros2)))
         }
-        let migratable = self.same_kinds(self.schema.root_index(), &ros2, ros2.root_index(), 0);
-        migratable.then_some(Err(ros2))
     }
 
     /// Whether type `a` of this schema migrates to type `b` of `other`: every field of
@@ -297,6 +258,27 @@ impl Ros1Type {
         }
         out
     }
+}
+
+/// The fewest bytes one ROS 1 message of type `i` takes (the schema is acyclic).
+fn ros1_min_size(types: &[MessageType], memo: &mut [Option<usize>], i: usize) -> usize {
+    if let Some(s) = memo[i] {
+        return s;
+    }
+    let mut total = 0usize;
+    for f in &types[i].fields {
+        let one = match f.ty.base {
+            BaseType::Primitive(p) => ros1_size(p),
+            BaseType::Message(j) => ros1_min_size(types, memo, j),
+        };
+        total = total.saturating_add(match f.ty.array {
+            ArrayKind::Single => one,
+            ArrayKind::Fixed(k) => one.saturating_mul(k),
+            ArrayKind::Unbounded | ArrayKind::Bounded(_) => 4,
+        });
+    }
+    memo[i] = Some(total);
+    total
 }
 
 /// The bytes of one ROS 1 value (a string's length prefix for a string).
@@ -453,10 +435,6 @@ impl<'a> Transcode<'a> {
             BaseType::Message(i) => self.message(i),
             BaseType::Primitive(Primitive::String) => {
                 let n = self.u32()? as usize;
-                let left = self.input.len() - self.pos;
-                if n > left {
-                    return Err(self.error(format!("a string of {n} bytes, {left} left")));
-                }
                 let s = self.take(n)?;
                 self.out.write_u32(n as u32 + 1);
                 self.out.write_raw(s);

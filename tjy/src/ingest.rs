@@ -193,6 +193,9 @@ impl FrameSink<'_> {
     }
 }
 
+/// What a streamed input reports in `--json`: under which key (`ouster`, `bag`), and what.
+type Summary = (&'static str, serde_json::Value);
+
 /// `--out` with `{}`: the file of frame `k`.
 fn per_frame_path(out: &std::path::Path) -> Option<impl Fn(usize) -> PathBuf + '_> {
     let s = out.to_str()?;
@@ -227,7 +230,7 @@ fn bag_cloud(msg: &PointCloud2, record_ns: u64) -> Result<(Cloud, u64), tjy_msgs
 
 /// The PointCloud2 messages of an MCAP bag into `sink`, one cloud each; returns its
 /// summary.
-fn read_mcap_clouds(a: &IngestArgs, p: &std::path::Path, sink: &mut FrameSink<'_>) -> Result<serde_json::Value> {
+fn read_mcap_clouds(a: &IngestArgs, p: &std::path::Path, sink: &mut FrameSink<'_>) -> Result<Summary> {
     let reader = tjy_graph::bag::BagReader::open(p)?;
     let topics: Vec<(String, String)> = reader.topics().into_iter().map(|t| (t.name, t.type_name)).collect();
     let topic = cloud_topic(a, p, &topics, false)?;
@@ -255,7 +258,10 @@ fn read_mcap_clouds(a: &IngestArgs, p: &std::path::Path, sink: &mut FrameSink<'_
     if !damage.is_empty() {
         tracing::warn!(bag = %p.display(), "the bag is damaged; every intact message was read: {damage:?}");
     }
-    Ok(json!({"topic": topic, "clouds": sink.frames - before, "malformed": malformed, "damaged": !damage.is_empty()}))
+    Ok((
+        "bag",
+        json!({"topic": topic, "clouds": sink.frames - before, "malformed": malformed, "damaged": !damage.is_empty()}),
+    ))
 }
 
 /// The PointCloud2 messages of a ROS 1 bag (`conns`: every connection, from a first
@@ -265,7 +271,7 @@ fn read_ros1_clouds(
     p: &std::path::Path,
     conns: &std::collections::BTreeMap<u32, tjy_graph::bag::ros1::Ros1Connection>,
     sink: &mut FrameSink<'_>,
-) -> Result<serde_json::Value> {
+) -> Result<Summary> {
     use tjy_graph::bag::ros1::Ros1Bag;
     let topics: Vec<(String, String)> = conns.values().map(|c| (c.topic.clone(), c.msgtype.clone())).collect();
     let topic = cloud_topic(a, p, &topics, true)?;
@@ -296,24 +302,24 @@ fn read_ros1_clouds(
             std::ops::ControlFlow::Continue(())
         }
     })?;
-    Ok(json!({"topic": topic, "clouds": sink.frames - before, "malformed": malformed}))
+    Ok(("bag", json!({"topic": topic, "clouds": sink.frames - before, "malformed": malformed})))
 }
 
 /// An Ouster capture, its frames into `sink`; returns its summary.
-fn read_capture(a: &IngestArgs, p: &std::path::Path, sink: &mut FrameSink<'_>) -> Result<serde_json::Value> {
+fn read_capture(a: &IngestArgs, p: &std::path::Path, sink: &mut FrameSink<'_>) -> Result<Summary> {
     let meta = a.ouster_meta.clone().unwrap_or_else(|| tjy_cloud::io::ouster::default_metadata(p));
     let before = sink.frames;
     let (stats, info) =
         tjy_cloud::io::ouster::read_frames_with(p, &meta, a.ouster_returns, &mut |c, t| sink.take(c, t)).with_context(
             || format!("{}: reading it as an Ouster capture with metadata {}", p.display(), meta.display()),
         )?;
-    ouster_summary(p, &meta.display().to_string(), &info, sink.frames - before, &stats)
+    Ok(("ouster", ouster_summary(p, &meta.display().to_string(), &info, sink.frames - before, &stats)?))
 }
 
 /// A ROS 1 bag of ouster-ros packets (`*/PacketMsg` on a lidar packet topic), with the
 /// metadata from `--ouster-meta` or the bag's own metadata topic (a `std_msgs/String`);
 /// its frames into `sink`; returns its summary.
-fn read_ros1_ouster(a: &IngestArgs, p: &std::path::Path, sink: &mut FrameSink<'_>) -> Result<serde_json::Value> {
+fn read_ros1_ouster(a: &IngestArgs, p: &std::path::Path, sink: &mut FrameSink<'_>) -> Result<Summary> {
     use tjy_cloud::io::ouster::{Decoder, SensorInfo};
     use tjy_graph::bag::ros1::{ros1_bytes, Ros1Bag, Ros1Connection};
     let is_lidar = |c: &Ros1Connection| c.msgtype.ends_with("/PacketMsg") && c.topic.contains("lidar");
@@ -368,7 +374,7 @@ fn read_ros1_ouster(a: &IngestArgs, p: &std::path::Path, sink: &mut FrameSink<'_
     }
     stats.captured = messages;
     stats.not_udp = malformed;
-    ouster_summary(p, &meta, &info, sink.frames - before, &stats)
+    Ok(("ouster", ouster_summary(p, &meta, &info, sink.frames - before, &stats)?))
 }
 
 fn ouster_summary(
@@ -523,8 +529,7 @@ pub fn run(a: IngestArgs) -> Result<()> {
             let failed = match (read, sink.error.take()) {
                 (Err(e), _) => Some(e),
                 (Ok(_), Some(e)) => Some(e.context(format!("{}: writing its frames", p.display()))),
-                (Ok(summary), None) => {
-                    let key = if *kind == Packets::Mcap || summary.get("clouds").is_some() { "bag" } else { "ouster" };
+                (Ok((key, summary)), None) => {
                     per_input.push(json!({"path": p.display().to_string(), "points": sink.points - points0, "fields": sink.fields, key: summary}));
                     None
                 }

@@ -176,6 +176,7 @@ fn convert_into(
     }
     if !opts.topics.is_empty() && !conns.values().any(|c| wanted(&c.topic)) {
         let mut has: Vec<&str> = conns.values().map(|c| c.topic.as_str()).collect();
+        has.sort_unstable();
         has.dedup();
         return Err(ConvertError::NoTopics {
             src: src.to_path_buf(),
@@ -188,18 +189,10 @@ fn convert_into(
         let t = summary.topics.entry(c.topic.clone()).or_default();
         t.latched |= c.latching;
         if t.msgtype.is_empty() {
-            t.msgtype = ros2_type_name(&c.msgtype);
+            t.msgtype = tjy_msgs::ros1::ros2_type_name(&c.msgtype);
         }
     }
     Ok(summary)
-}
-
-/// `pkg/Name` → `pkg/msg/Name`.
-fn ros2_type_name(ros1: &str) -> String {
-    match ros1.split_once('/') {
-        Some((p, n)) if !n.contains('/') => format!("{p}/msg/{n}"),
-        _ => ros1.to_string(),
-    }
 }
 
 /// The type of a connection met for the first time: parsed (or reused), and checked
@@ -246,27 +239,13 @@ fn resolve(
             second: ty.ros2_name().to_string(),
         });
     }
-    topic.latched |= c.latching;
     Ok(Some(ty))
 }
 
 #[cfg(test)]
 mod tests {
+    use super::super::ros1::tests::record;
     use super::*;
-
-    fn record(fields: &[(&str, &[u8])], data: &[u8]) -> Vec<u8> {
-        let mut h = Vec::new();
-        for (k, v) in fields {
-            let f = [k.as_bytes(), b"=", v].concat();
-            h.extend((f.len() as u32).to_le_bytes());
-            h.extend(f);
-        }
-        let mut r = (h.len() as u32).to_le_bytes().to_vec();
-        r.extend(h);
-        r.extend((data.len() as u32).to_le_bytes());
-        r.extend(data);
-        r
-    }
 
     #[test]
     fn a_message_before_its_connection_is_named_or_counted() {

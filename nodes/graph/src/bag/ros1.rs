@@ -390,7 +390,7 @@ pub fn ros1_bytes(b: &[u8]) -> Option<&[u8]> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     fn encode(fields: &[(&str, &[u8])]) -> Vec<u8> {
@@ -403,7 +403,8 @@ mod tests {
         h
     }
 
-    fn record(fields: &[(&str, &[u8])], data: &[u8]) -> Vec<u8> {
+    /// One record: its header of `fields`, then `data` (also for `from_ros1`'s tests).
+    pub(crate) fn record(fields: &[(&str, &[u8])], data: &[u8]) -> Vec<u8> {
         let h = encode(fields);
         let mut r = (h.len() as u32).to_le_bytes().to_vec();
         r.extend(h);
